@@ -1,1 +1,182 @@
-fn main() {}
+//! `hdca-farm`: train control policies with Hypothesis-test Driven Coordinate Ascent.
+//!
+//! This binary is thin: it parses arguments, resolves settings once, sets up logging, calls the
+//! library code, and maps errors to exit codes in one place (0 ok, 1 runtime failure, 2 bad
+//! input: flags, config files, policy files).
+
+mod eval;
+mod settings;
+mod train;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use hdca_core::Algorithm;
+use hdca_tasks::models_dir;
+
+use settings::{Overrides, Settings};
+
+/// An error in what the user gave us (exit code 2).
+#[derive(Debug)]
+pub struct UserError(pub String);
+
+impl std::fmt::Display for UserError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+impl std::error::Error for UserError {}
+
+#[derive(Parser)]
+#[command(name = "hdca-farm", version, about = "Train control policies with Hypothesis-test Driven Coordinate Ascent")]
+struct Cli {
+    /// Log level (error, warn, info, debug, trace); RUST_LOG takes precedence when set.
+    #[arg(long, global = true, default_value = "info")]
+    log_level: String,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(clap::Args, Clone)]
+struct RunArgs {
+    /// Task: Hopper, Swimmer, HalfCheetah or Walker2d (Gymnasium v5 semantics).
+    #[arg(long)]
+    env: Option<String>,
+    /// TOML config file; its values override the task's defaults (configs/TASK.toml).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Directory for config, metrics.jsonl and policies (default runs/TASK-ALGO-seedSEED).
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+    /// Run seed.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Stop after this many iterations.
+    #[arg(long)]
+    max_iterations: Option<u64>,
+    /// Stop once this many environment steps are spent.
+    #[arg(long)]
+    max_env_steps: Option<u64>,
+    /// Stop when mean − std of the current policy reaches this.
+    #[arg(long)]
+    target: Option<f64>,
+    /// Candidates per iteration (n).
+    #[arg(long)]
+    candidates: Option<usize>,
+    /// Rollouts per evaluation (M >= 2).
+    #[arg(long)]
+    rollouts: Option<usize>,
+    /// Update rule.
+    #[arg(long, value_parser = parse_algo)]
+    algo: Option<Algorithm>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train in this process (no farm): the reference loop, handy for small runs and tests.
+    Train(RunArgs),
+    /// Run a policy file for some episodes and print mean, std and per-episode returns.
+    Eval {
+        /// Task the policy is for.
+        #[arg(long)]
+        env: String,
+        /// Policy file (JSON, see README).
+        #[arg(long)]
+        policy: PathBuf,
+        /// Episodes to run.
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        /// Seed of the episodes' initial states.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print one JSON object on stdout instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn parse_algo(s: &str) -> Result<Algorithm, String> {
+    match s.to_ascii_lowercase().as_str() {
+        "hdca" => Ok(Algorithm::Hdca),
+        "abca" => Ok(Algorithm::Abca),
+        _ => Err(format!("unknown algorithm {s:?}; expected hdca or abca")),
+    }
+}
+
+fn init_logging(level: &str) -> Result<(), UserError> {
+    use tracing_subscriber::EnvFilter;
+    let filter = match std::env::var("RUST_LOG") {
+        Ok(v) if !v.is_empty() => EnvFilter::try_new(v),
+        _ => EnvFilter::try_new(level),
+    }
+    .map_err(|e| UserError(format!("invalid log level {level:?}: {e}")))?;
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    Ok(())
+}
+
+impl RunArgs {
+    fn overrides(&self) -> Overrides {
+        Overrides {
+            env: self.env.clone(),
+            config: self.config.clone(),
+            seed: self.seed,
+            algo: self.algo,
+            max_iterations: self.max_iterations,
+            max_env_steps: self.max_env_steps,
+            target: self.target,
+            candidates: self.candidates,
+            rollouts: self.rollouts,
+        }
+    }
+
+    fn run_dir(&self, s: &Settings) -> PathBuf {
+        self.run_dir
+            .clone()
+            .unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}-seed{}", s.task, s.hdca.algorithm, s.hdca.seed)))
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Train(args) => {
+            let settings = Settings::resolve(&args.overrides())?;
+            let task = settings.task.load(&models_dir())?;
+            let spec = train::policy_spec(&settings, &task);
+            let mut evaluator = train::InProcess::new(task, spec.clone(), settings.normalize);
+            let dir = args.run_dir(&settings);
+            let summary = train::train(&settings, &spec, &dir, &mut evaluator)?;
+            let last = summary.last.as_ref();
+            println!(
+                "{}",
+                serde_json::json!({
+                    "run_dir": summary.run_dir.display().to_string(),
+                    "iterations": summary.iterations,
+                    "last_mean": last.map(|r| r.current.mean),
+                    "last_std": last.map(|r| r.current.std()),
+                    "stop": last.and_then(|r| r.stop.as_ref()).map(|s| s.to_string()),
+                })
+            );
+            Ok(())
+        }
+        Command::Eval { env, policy, episodes, seed, json } => eval::run(&env, &policy, episodes, seed, json),
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    if let Err(e) = init_logging(&cli.log_level) {
+        eprintln!("error: {e}");
+        return ExitCode::from(2);
+    }
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            let user = e.downcast_ref::<UserError>().is_some()
+                || e.downcast_ref::<hdca_tasks::TaskError>()
+                    .is_some_and(|t| matches!(t, hdca_tasks::TaskError::Unknown(_)));
+            eprintln!("error: {e:#}");
+            ExitCode::from(if user { 2 } else { 1 })
+        }
+    }
+}

@@ -39,9 +39,11 @@ pub mod kind {
     pub const ROLLOUT: u64 = 3;
     /// Initial policy parameters.
     pub const INIT: u64 = 4;
+    /// Episodes of the `eval` command.
+    pub const EVAL: u64 = 5;
 }
 
-/// A deterministic random stream (ChaCha8 keyed by [`derive`]).
+/// A deterministic random stream (ChaCha8 keyed by [`derive()`]).
 #[derive(Clone, Debug)]
 pub struct Stream {
     rng: ChaCha8Rng,

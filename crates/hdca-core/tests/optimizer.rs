@@ -2,8 +2,7 @@
 
 use hdca_core::{
     Algorithm, CoreError, EvalResult, Hdca, HdcaConfig, Optimizer, OptimizerState, Proposal, StopReason, Termination,
-    candidate_params,
-    draws::Stream,
+    candidate_params, draws::Stream,
 };
 
 fn config(algorithm: Algorithm, seed: u64) -> HdcaConfig {

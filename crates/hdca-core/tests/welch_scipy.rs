@@ -49,7 +49,13 @@ fn welch_matches_scipy_on_every_reference_case() {
         assert_eq!(out.margin > 0.0, t - crit > 0.0, "{name}: decision differs from scipy's");
         worst = (worst.0.max(et), worst.1.max(rel(out.df, df)), worst.2.max(rel(out.critical, crit)));
     }
-    eprintln!("worst relative error over {} cases: T {:.1e}, df {:.1e}, critical {:.1e}", cases.len(), worst.0, worst.1, worst.2);
+    eprintln!(
+        "worst relative error over {} cases: T {:.1e}, df {:.1e}, critical {:.1e}",
+        cases.len(),
+        worst.0,
+        worst.1,
+        worst.2
+    );
 }
 
 #[test]

@@ -100,20 +100,14 @@ pub enum PolicyFileError {
 
 impl PolicyFile {
     /// Build a document from a spec, its flat parameters and optional normalisation.
-    pub fn from_params(
-        task: &str,
-        spec: &PolicySpec,
-        params: &[f64],
-        norm: Option<(&Normalizer, u64)>,
-    ) -> Self {
+    pub fn from_params(task: &str, spec: &PolicySpec, params: &[f64], norm: Option<(&Normalizer, u64)>) -> Self {
         assert_eq!(params.len(), spec.num_params(), "parameter count");
         let rows = |flat: &[f64], r: usize, c: usize| (0..r).map(|i| flat[i * c..(i + 1) * c].to_vec()).collect();
         let (o, a) = (spec.obs_dim, spec.act_dim);
         let layers = match spec.arch {
-            Architecture::Linear { bias } => vec![PolicyLayer {
-                weight: rows(&params[..a * o], a, o),
-                bias: bias.then(|| params[a * o..].to_vec()),
-            }],
+            Architecture::Linear { bias } => {
+                vec![PolicyLayer { weight: rows(&params[..a * o], a, o), bias: bias.then(|| params[a * o..].to_vec()) }]
+            }
             Architecture::Mlp { hidden } => {
                 let (w1, rest) = params.split_at(hidden * o);
                 let (b1, rest) = rest.split_at(hidden);
@@ -172,14 +166,22 @@ impl PolicyFile {
             return Err(format!("format is {:?}, expected {POLICY_FORMAT:?}", self.format));
         }
         if self.version != POLICY_FORMAT_VERSION {
-            return Err(format!("format version {} is not supported (this build reads {POLICY_FORMAT_VERSION})", self.version));
+            return Err(format!(
+                "format version {} is not supported (this build reads {POLICY_FORMAT_VERSION})",
+                self.version
+            ));
         }
         let shapes: Vec<(usize, usize, bool)> = match self.architecture {
             Architecture::Linear { bias } => vec![(self.act_dim, self.obs_dim, bias)],
             Architecture::Mlp { hidden } => vec![(hidden, self.obs_dim, true), (self.act_dim, hidden, true)],
         };
         if self.layers.len() != shapes.len() {
-            return Err(format!("has {} layers, a {:?} policy has {}", self.layers.len(), self.architecture, shapes.len()));
+            return Err(format!(
+                "has {} layers, a {:?} policy has {}",
+                self.layers.len(),
+                self.architecture,
+                shapes.len()
+            ));
         }
         for (k, (layer, &(r, c, bias))) in self.layers.iter().zip(&shapes).enumerate() {
             if layer.weight.len() != r || layer.weight.iter().any(|row| row.len() != c) {
@@ -187,7 +189,9 @@ impl PolicyFile {
                 return Err(format!("layer {k} weight is {}x{got_c}, expected {r}x{c}", layer.weight.len()));
             }
             match (&layer.bias, bias) {
-                (Some(b), true) if b.len() != r => return Err(format!("layer {k} bias has {} entries, expected {r}", b.len())),
+                (Some(b), true) if b.len() != r => {
+                    return Err(format!("layer {k} bias has {} entries, expected {r}", b.len()));
+                }
                 (Some(_), false) => return Err(format!("layer {k} has a bias but the architecture has none")),
                 (None, true) => return Err(format!("layer {k} lacks its bias")),
                 _ => {}
@@ -208,7 +212,11 @@ impl PolicyFile {
     }
 
     /// Check the policy fits a task of the given sizes; returns spec, flat params, normaliser.
-    pub fn into_parts(self, obs_dim: usize, act_dim: usize) -> Result<(PolicySpec, Vec<f64>, Option<Normalizer>), String> {
+    pub fn into_parts(
+        self,
+        obs_dim: usize,
+        act_dim: usize,
+    ) -> Result<(PolicySpec, Vec<f64>, Option<Normalizer>), String> {
         if self.obs_dim != obs_dim || self.act_dim != act_dim {
             return Err(format!(
                 "policy has obs_dim {} and act_dim {}, the task needs {obs_dim} and {act_dim} (trained on {})",
@@ -242,7 +250,10 @@ mod tests {
         back.check().unwrap();
         let (spec2, params2, norm2) = back.into_parts(2, 2).unwrap();
         assert_eq!(spec2, spec);
-        assert_eq!(params2.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), params.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+        assert_eq!(
+            params2.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+            params.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+        );
         assert_eq!(norm2.unwrap(), norm);
     }
 }

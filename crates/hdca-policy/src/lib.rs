@@ -132,8 +132,8 @@ impl PolicySpec {
         let (o, a) = (self.obs_dim, self.act_dim);
         match norm {
             Some(n) => {
-                for i in 0..o {
-                    ws.z[i] = (obs[i] - n.mean[i]) / n.std[i];
+                for (((z, x), m), sd) in ws.z.iter_mut().zip(obs).zip(&n.mean).zip(&n.std) {
+                    *z = (x - m) / sd;
                 }
             }
             None => ws.z.copy_from_slice(obs),

@@ -15,5 +15,5 @@
 mod rollout;
 mod task;
 
-pub use rollout::{RolloutOutcome, evaluate_request, rollout};
+pub use rollout::{RolloutOutcome, Runner, rollout};
 pub use task::{MujocoTask, StepOutcome, TaskError, TaskId, TaskInfo, models_dir};

@@ -41,38 +41,65 @@ pub fn rollout(
     }
 }
 
-/// Evaluate one request of a proposal: apply its sparse perturbation to `base` in place, run its
-/// rollouts in seed order, and restore `base` exactly (saved values, not a subtraction), so no
-/// copy of the whole parameter vector is made per job.
-pub fn evaluate_request(
-    task: &mut MujocoTask,
-    spec: &PolicySpec,
-    base: &mut [f64],
-    proposal: &Proposal,
-    req: &EvalRequest,
-    norm: Option<&Normalizer>,
-    track_stats: bool,
-    ws: &mut Workspace,
-) -> EvalResult {
-    let saved: Vec<f64> = req.deltas.iter().zip(&proposal.block).map(|(_, &b)| base[b as usize]).collect();
-    for (&b, &d) in proposal.block.iter().zip(&req.deltas) {
-        base[b as usize] += d;
+/// A task, a policy shape and scratch space: what a process needs to evaluate requests.
+pub struct Runner {
+    /// The loaded task.
+    pub task: MujocoTask,
+    /// The policy shape (with the task's action bounds).
+    pub spec: PolicySpec,
+    /// Whether to gather observation statistics (normalising policies).
+    pub track_stats: bool,
+    ws: Workspace,
+}
+
+impl Runner {
+    /// A runner for `task` and `spec`.
+    pub fn new(task: MujocoTask, spec: PolicySpec, track_stats: bool) -> Self {
+        let ws = Workspace::new(&spec);
+        Self { task, spec, track_stats, ws }
     }
-    let mut stats = track_stats.then(|| RunningStats::new(spec.obs_dim));
-    let mut returns = Vec::with_capacity(req.seeds.len());
-    let mut steps = Vec::with_capacity(req.seeds.len());
-    for &seed in &req.seeds {
-        // Per-rollout statistics merged in seed order: the same floats however rollouts are batched.
-        let mut one = track_stats.then(|| RunningStats::new(spec.obs_dim));
-        let out = rollout(task, spec, base, norm, seed, one.as_mut(), ws);
-        if let (Some(all), Some(one)) = (stats.as_mut(), one.as_ref()) {
-            all.merge(one);
+
+    /// Evaluate one request: apply its sparse perturbation to `base` in place, run its rollouts in
+    /// seed order, and restore `base` exactly (saved values, not a subtraction), so no copy of the
+    /// whole parameter vector is made per job.
+    pub fn evaluate_request(
+        &mut self,
+        base: &mut [f64],
+        block: &[u32],
+        req: &EvalRequest,
+        norm: Option<&Normalizer>,
+    ) -> EvalResult {
+        let saved: Vec<f64> = block.iter().take(req.deltas.len()).map(|&b| base[b as usize]).collect();
+        for (&b, &d) in block.iter().zip(&req.deltas) {
+            base[b as usize] += d;
         }
-        returns.push(out.ret);
-        steps.push(out.steps as u64);
+        let dim = self.spec.obs_dim;
+        let mut stats = self.track_stats.then(|| RunningStats::new(dim));
+        let mut returns = Vec::with_capacity(req.seeds.len());
+        let mut steps = Vec::with_capacity(req.seeds.len());
+        for &seed in &req.seeds {
+            // Per-rollout statistics merged in seed order: the same floats however rollouts are batched.
+            let mut one = self.track_stats.then(|| RunningStats::new(dim));
+            let out = rollout(&mut self.task, &self.spec, base, norm, seed, one.as_mut(), &mut self.ws);
+            if let (Some(all), Some(one)) = (stats.as_mut(), one.as_ref()) {
+                all.merge(one);
+            }
+            returns.push(out.ret);
+            steps.push(out.steps as u64);
+        }
+        for (&b, &v) in block.iter().zip(&saved) {
+            base[b as usize] = v;
+        }
+        EvalResult { returns, steps, obs_stats: stats }
     }
-    for (&b, &v) in proposal.block.iter().zip(&saved) {
-        base[b as usize] = v;
+
+    /// Evaluate every request of `proposal` against base parameters `base`, in order.
+    pub fn evaluate_proposal(
+        &mut self,
+        base: &mut [f64],
+        proposal: &Proposal,
+        norm: Option<&Normalizer>,
+    ) -> Vec<EvalResult> {
+        proposal.evals.iter().map(|req| self.evaluate_request(base, &proposal.block, req, norm)).collect()
     }
-    EvalResult { returns, steps, obs_stats: stats }
 }

@@ -45,7 +45,9 @@ pub enum TaskError {
     #[error("unknown task {0:?}; known tasks: Hopper, Swimmer, HalfCheetah, Walker2d")]
     Unknown(String),
     /// The models folder or file is missing.
-    #[error("model file {0} not found; run scripts/provision (or set HDCA_FARM_MODELS to the folder of Gymnasium's MuJoCo XMLs)")]
+    #[error(
+        "model file {0} not found; run scripts/provision (or set HDCA_FARM_MODELS to the folder of Gymnasium's MuJoCo XMLs)"
+    )]
     MissingModel(PathBuf),
     /// MuJoCo refused the model.
     #[error("MuJoCo could not load {path}: {why}")]
@@ -165,8 +167,7 @@ impl MujocoTask {
         assert_eq!(nu, info.act_dim, "{} model has {nu} actuators", info.name);
         assert_eq!(init_qpos.len(), nq);
         assert_eq!(init_qvel.len(), nv);
-        let mut task =
-            Self { id, info, data, init_qpos, init_qvel, dt, obs: Vec::new(), steps: 0, act_low, act_high };
+        let mut task = Self { id, info, data, init_qpos, init_qvel, dt, obs: Vec::new(), steps: 0, act_low, act_high };
         task.obs = vec![0.0; task.info.obs_dim];
         task.write_obs();
         Ok(task)

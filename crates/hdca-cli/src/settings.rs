@@ -1,0 +1,281 @@
+//! Settings resolved once from the task's default config (configs/TASK.toml, embedded in the
+//! binary), an optional user config file, and command-line flags, in that order of precedence
+//! (later wins). Later code sees only the immutable [`Settings`].
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use hdca_core::{Algorithm, HdcaConfig, Termination};
+use hdca_policy::{Architecture, PolicySpec};
+use hdca_tasks::TaskId;
+use serde::{Deserialize, Serialize};
+
+use crate::UserError;
+
+/// The per-task default configs; their values are the defaults.
+fn default_config_text(task: TaskId) -> &'static str {
+    match task {
+        TaskId::Hopper => include_str!("../../../configs/hopper.toml"),
+        TaskId::Swimmer => include_str!("../../../configs/swimmer.toml"),
+        TaskId::HalfCheetah => include_str!("../../../configs/halfcheetah.toml"),
+        TaskId::Walker2d => include_str!("../../../configs/walker2d.toml"),
+    }
+}
+
+/// A config file; every key optional so that a user file may set only what it changes.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct ConfigFile {
+    /// Task name.
+    pub task: Option<String>,
+    /// hdca | abca.
+    pub algo: Option<Algorithm>,
+    /// Run seed.
+    pub seed: Option<u64>,
+    /// Policy section.
+    pub policy: Option<PolicySection>,
+    /// Optimizer section.
+    pub hdca: Option<HdcaSection>,
+    /// Termination section.
+    pub stop: Option<StopSection>,
+}
+
+/// `[policy]`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct PolicySection {
+    /// linear | mlp.
+    pub kind: Option<PolicyKind>,
+    /// Linear policies: add a bias vector.
+    pub bias: Option<bool>,
+    /// MLP: hidden units.
+    pub hidden: Option<usize>,
+    /// Observation normalisation (ARS V2).
+    pub normalize: Option<bool>,
+}
+
+/// Policy kinds a config can name.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PolicyKind {
+    /// Linear.
+    Linear,
+    /// One tanh hidden layer.
+    Mlp,
+}
+
+/// `[hdca]`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct HdcaSection {
+    /// s.
+    pub search_range: Option<f64>,
+    /// n.
+    pub candidates: Option<usize>,
+    /// c.
+    pub block_size: Option<usize>,
+    /// M.
+    pub rollouts: Option<usize>,
+    /// α.
+    pub alpha: Option<f64>,
+    /// Fresh evaluation of the current policy every iteration.
+    pub reevaluate_current: Option<bool>,
+}
+
+/// `[stop]`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct StopSection {
+    /// mean − std target.
+    pub target: Option<f64>,
+    /// Iteration limit.
+    pub max_iterations: Option<u64>,
+    /// Environment-step budget.
+    pub max_env_steps: Option<u64>,
+}
+
+macro_rules! overlay {
+    ($dst:expr, $src:expr, $($f:ident),*) => { $( if $src.$f.is_some() { $dst.$f = $src.$f.clone(); } )* };
+}
+
+impl ConfigFile {
+    /// Parse TOML text; `origin` names the file in errors.
+    pub fn parse(text: &str, origin: &str) -> Result<Self, UserError> {
+        toml::from_str(text).map_err(|e| UserError(format!("config file {origin}: {}", e.to_string().trim_end())))
+    }
+
+    /// Read and parse a config file.
+    pub fn read(path: &Path) -> Result<Self, UserError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| UserError(format!("cannot read config file {}: {e}", path.display())))?;
+        Self::parse(&text, &path.display().to_string())
+    }
+
+    /// Values of `other` replace those of `self` where `other` sets them.
+    pub fn overlay(&mut self, other: &ConfigFile) {
+        overlay!(self, other, task, algo, seed);
+        if let Some(p) = &other.policy {
+            let mine = self.policy.get_or_insert_with(Default::default);
+            overlay!(mine, p, kind, bias, hidden, normalize);
+        }
+        if let Some(h) = &other.hdca {
+            let mine = self.hdca.get_or_insert_with(Default::default);
+            overlay!(mine, h, search_range, candidates, block_size, rollouts, alpha, reevaluate_current);
+        }
+        if let Some(s) = &other.stop {
+            let mine = self.stop.get_or_insert_with(Default::default);
+            overlay!(mine, s, target, max_iterations, max_env_steps);
+        }
+    }
+}
+
+/// Flags that override config values.
+#[derive(Clone, Debug, Default)]
+pub struct Overrides {
+    /// --env.
+    pub env: Option<String>,
+    /// --config.
+    pub config: Option<PathBuf>,
+    /// --seed.
+    pub seed: Option<u64>,
+    /// --algo.
+    pub algo: Option<Algorithm>,
+    /// --max-iterations.
+    pub max_iterations: Option<u64>,
+    /// --max-env-steps.
+    pub max_env_steps: Option<u64>,
+    /// --target.
+    pub target: Option<f64>,
+    /// --candidates.
+    pub candidates: Option<usize>,
+    /// --rollouts.
+    pub rollouts: Option<usize>,
+}
+
+/// Fully resolved run settings.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Settings {
+    /// The task.
+    pub task: TaskId,
+    /// Optimizer configuration (includes seed and termination).
+    pub hdca: HdcaConfig,
+    /// Policy architecture.
+    pub arch: Architecture,
+    /// Observation normalisation.
+    pub normalize: bool,
+    /// The resolved config as a complete file (written to the run directory).
+    pub resolved: ConfigFile,
+}
+
+impl Settings {
+    /// Resolve defaults ← config file ← flags.
+    pub fn resolve(o: &Overrides) -> anyhow::Result<Settings> {
+        let user = o.config.as_deref().map(ConfigFile::read).transpose()?;
+        let task_name = o
+            .env
+            .clone()
+            .or_else(|| user.as_ref().and_then(|u| u.task.clone()))
+            .ok_or_else(|| UserError("no task given: pass --env TASK or set `task` in the config file".into()))?;
+        let task: TaskId = task_name.parse().map_err(|e: hdca_tasks::TaskError| UserError(e.to_string()))?;
+        let mut cfg = ConfigFile::parse(default_config_text(task), &format!("configs/{} (built in)", task))
+            .context("built-in default config")?;
+        if let Some(u) = &user {
+            cfg.overlay(u);
+        }
+        cfg.task = Some(task.to_string());
+        let flags = ConfigFile {
+            task: None,
+            algo: o.algo,
+            seed: o.seed,
+            policy: None,
+            hdca: Some(HdcaSection { candidates: o.candidates, rollouts: o.rollouts, ..Default::default() }),
+            stop: Some(StopSection {
+                target: o.target,
+                max_iterations: o.max_iterations,
+                max_env_steps: o.max_env_steps,
+            }),
+        };
+        cfg.overlay(&flags);
+        Self::from_complete(task, cfg)
+    }
+
+    /// Build settings from a resolved config (as stored in a run directory).
+    pub fn from_complete(task: TaskId, cfg: ConfigFile) -> anyhow::Result<Settings> {
+        let missing = |k: &str| UserError(format!("config lacks `{k}`"));
+        let p = cfg.policy.clone().unwrap_or_default();
+        let h = cfg.hdca.clone().unwrap_or_default();
+        let s = cfg.stop.clone().unwrap_or_default();
+        let arch = match p.kind.ok_or_else(|| missing("policy.kind"))? {
+            PolicyKind::Linear => Architecture::Linear { bias: p.bias.unwrap_or(false) },
+            PolicyKind::Mlp => {
+                Architecture::Mlp { hidden: p.hidden.ok_or_else(|| missing("policy.hidden (for kind = \"mlp\")"))? }
+            }
+        };
+        let hdca = HdcaConfig {
+            algorithm: cfg.algo.ok_or_else(|| missing("algo"))?,
+            search_range: h.search_range.ok_or_else(|| missing("hdca.search-range"))?,
+            candidates: h.candidates.ok_or_else(|| missing("hdca.candidates"))?,
+            block_size: h.block_size.ok_or_else(|| missing("hdca.block-size"))?,
+            rollouts: h.rollouts.ok_or_else(|| missing("hdca.rollouts"))?,
+            alpha: h.alpha.ok_or_else(|| missing("hdca.alpha"))?,
+            seed: cfg.seed.ok_or_else(|| missing("seed"))?,
+            reevaluate_current: h.reevaluate_current.unwrap_or(true),
+            termination: Termination {
+                target: s.target,
+                max_iterations: s.max_iterations,
+                max_env_steps: s.max_env_steps,
+            },
+        };
+        let settings = Settings { task, hdca, arch, normalize: p.normalize.unwrap_or(false), resolved: cfg };
+        let spec = settings.policy_spec_unbounded();
+        settings.hdca.validate(spec.num_params()).map_err(|e| UserError(e.to_string()))?;
+        Ok(settings)
+    }
+
+    /// The policy spec without action bounds (those come from the loaded model).
+    fn policy_spec_unbounded(&self) -> PolicySpec {
+        let info = self.task.info();
+        PolicySpec::new(self.arch, info.obs_dim, info.act_dim, vec![-1.0; info.act_dim], vec![1.0; info.act_dim])
+    }
+
+    /// The resolved config as TOML text.
+    pub fn resolved_toml(&self) -> String {
+        format!(
+            "# Resolved configuration of this run (defaults <- --config file <- flags).\n{}",
+            toml::to_string_pretty(&self.resolved).expect("serialisable")
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_default_config_resolves() {
+        for task in TaskId::ALL {
+            let s = Settings::resolve(&Overrides { env: Some(task.to_string()), ..Default::default() }).unwrap();
+            assert_eq!(s.task, task);
+            assert_eq!(s.hdca.termination.target, Some(task.info().threshold), "{task} target");
+        }
+    }
+
+    #[test]
+    fn unknown_key_is_named_with_the_file() {
+        let e = ConfigFile::parse("[hdca]\ncandidate = 3\n", "my.toml").unwrap_err();
+        assert!(e.0.contains("my.toml") && e.0.contains("candidate"), "{}", e.0);
+    }
+
+    #[test]
+    fn flags_override_files() {
+        let s = Settings::resolve(&Overrides {
+            env: Some("swimmer".into()),
+            seed: Some(99),
+            max_iterations: Some(3),
+            ..Default::default()
+        })
+        .unwrap();
+        assert_eq!(s.hdca.seed, 99);
+        assert_eq!(s.hdca.termination.max_iterations, Some(3));
+    }
+}

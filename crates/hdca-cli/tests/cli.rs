@@ -1,0 +1,119 @@
+//! The hdca-farm binary end to end: training, eval, and clear errors for bad input.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_hdca-farm"))
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("hdca-cli-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn run(cmd: &mut Command) -> Output {
+    cmd.output().expect("spawn hdca-farm")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn metrics(dir: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[test]
+fn hdca_improves_swimmer_from_zero_in_a_few_small_iterations() {
+    let dir = tmp("swimmer");
+    let o = run(bin()
+        .args(["train", "--env", "Swimmer", "--max-iterations", "4", "--candidates", "8"])
+        .arg("--run-dir")
+        .arg(&dir));
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m = metrics(&dir);
+    assert_eq!(m.len(), 4);
+    let first = m[0]["mean"].as_f64().unwrap();
+    // The zero policy drifts a few units; any working HDCA gets far beyond that in 4 iterations.
+    assert!(first.abs() < 20.0, "zero policy returned {first}");
+    assert!(m.iter().filter(|r| r["accepted"].as_bool().unwrap()).count() >= 2);
+    // Evaluate the trained policy independently with fresh episodes.
+    let o = run(bin()
+        .args(["eval", "--env", "Swimmer", "--episodes", "5", "--seed", "3", "--json", "--policy"])
+        .arg(dir.join("policy.json")));
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let mean = v["mean"].as_f64().unwrap();
+    assert!(mean > first + 50.0, "trained policy returns {mean}, zero policy {first}");
+    assert_eq!(v["returns"].as_array().unwrap().len(), 5);
+    for f in ["config.toml", "best.json", "status.json"] {
+        assert!(dir.join(f).is_file(), "{f} missing");
+    }
+}
+
+#[test]
+fn same_seed_gives_same_policy_bytes() {
+    let (a, b) = (tmp("det-a"), tmp("det-b"));
+    for d in [&a, &b] {
+        let o = run(bin()
+            .args(["train", "--env", "Hopper", "--max-iterations", "2", "--candidates", "4"])
+            .arg("--run-dir")
+            .arg(d));
+        assert!(o.status.success(), "{}", stderr(&o));
+    }
+    assert_eq!(std::fs::read(a.join("policy.json")).unwrap(), std::fs::read(b.join("policy.json")).unwrap());
+}
+
+fn assert_user_error(o: &Output, needles: &[&str]) {
+    assert_eq!(o.status.code(), Some(2), "expected exit 2, got {:?}: {}", o.status.code(), stderr(o));
+    let e = stderr(o);
+    for n in needles {
+        assert!(e.contains(n), "error should mention {n:?}: {e}");
+    }
+}
+
+#[test]
+fn unknown_task_is_named() {
+    assert_user_error(&run(bin().args(["train", "--env", "Hoppper"])), &["unknown task", "Hoppper", "Hopper"]);
+}
+
+#[test]
+fn rollouts_below_two_is_refused() {
+    assert_user_error(&run(bin().args(["train", "--env", "Swimmer", "--rollouts", "1"])), &["rollouts", "at least 2"]);
+}
+
+#[test]
+fn malformed_config_names_file_and_key() {
+    let d = tmp("cfg");
+    let f = d.join("bad.toml");
+    std::fs::write(&f, "[hdca]\nblock-sise = 3\n").unwrap();
+    assert_user_error(&run(bin().args(["train", "--env", "Swimmer", "--config"]).arg(&f)), &["bad.toml", "block-sise"]);
+    std::fs::write(&f, "[hdca\n").unwrap();
+    assert_user_error(&run(bin().args(["train", "--env", "Swimmer", "--config"]).arg(&f)), &["bad.toml"]);
+}
+
+#[test]
+fn policy_of_wrong_dimensions_or_format_is_refused() {
+    let dir = tmp("poldims");
+    let o = run(bin()
+        .args(["train", "--env", "Swimmer", "--max-iterations", "1", "--candidates", "2"])
+        .arg("--run-dir")
+        .arg(&dir));
+    assert!(o.status.success(), "{}", stderr(&o));
+    let pol = dir.join("policy.json");
+    assert_user_error(&run(bin().args(["eval", "--env", "Hopper", "--policy"]).arg(&pol)), &["obs_dim 8", "needs 11"]);
+    let junk = dir.join("junk.json");
+    std::fs::write(&junk, "{\"format\": \"something-else\"}").unwrap();
+    assert_user_error(&run(bin().args(["eval", "--env", "Swimmer", "--policy"]).arg(&junk)), &["junk.json"]);
+    let mut doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&pol).unwrap()).unwrap();
+    doc["layers"][0]["weight"][0].as_array_mut().unwrap().pop();
+    std::fs::write(&junk, doc.to_string()).unwrap();
+    assert_user_error(&run(bin().args(["eval", "--env", "Swimmer", "--policy"]).arg(&junk)), &["layer 0 weight"]);
+}
