@@ -13,6 +13,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use hdca_core::Algorithm;
+use hdca_policy::Architecture;
 use hdca_tasks::models_dir;
 
 use settings::{Overrides, Settings};
@@ -74,6 +75,28 @@ struct RunArgs {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Train on a farm of simulator processes (the main job).
+    Start {
+        #[command(flatten)]
+        run: RunArgs,
+        /// Simulator processes to fork.
+        #[arg(long, default_value_t = 2)]
+        workers: usize,
+    },
+    /// A farm worker (started by the supervisor; not for direct use).
+    #[command(hide = true)]
+    Worker {
+        #[arg(long)]
+        run_id: String,
+        #[arg(long)]
+        slot: u32,
+        #[arg(long)]
+        env: String,
+        #[arg(long)]
+        arch: String,
+        #[arg(long)]
+        normalize: bool,
+    },
     /// Train in this process (no farm): the reference loop, handy for small runs and tests.
     Train(RunArgs),
     /// Run a policy file for some episodes and print mean, std and per-episode returns.
@@ -137,8 +160,66 @@ impl RunArgs {
     }
 }
 
+fn arch_arg(a: Architecture) -> String {
+    match a {
+        Architecture::Linear { bias: false } => "linear".into(),
+        Architecture::Linear { bias: true } => "linear-bias".into(),
+        Architecture::Mlp { hidden } => format!("mlp:{hidden}"),
+    }
+}
+
+fn parse_arch(s: &str) -> Result<Architecture, UserError> {
+    match s {
+        "linear" => Ok(Architecture::Linear { bias: false }),
+        "linear-bias" => Ok(Architecture::Linear { bias: true }),
+        _ => s
+            .strip_prefix("mlp:")
+            .and_then(|h| h.parse().ok())
+            .map(|hidden| Architecture::Mlp { hidden })
+            .ok_or_else(|| UserError(format!("bad --arch {s:?}"))),
+    }
+}
+
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Start { run: args, workers } => {
+            let settings = Settings::resolve(&args.overrides())?;
+            if workers == 0 {
+                return Err(UserError("--workers must be at least 1".into()).into());
+            }
+            let task = settings.task.load(&models_dir())?;
+            let spec = train::policy_spec(&settings, &task);
+            drop(task);
+            let exe = std::env::current_exe()?;
+            let farm = hdca_farm::Farm::start(hdca_farm::FarmOptions {
+                workers,
+                task: settings.task,
+                spec: spec.clone(),
+                normalize: settings.normalize,
+                exe,
+                worker_command: vec!["worker".into()],
+                worker_args: {
+                    let mut v = vec!["--arch".to_string(), arch_arg(settings.arch)];
+                    if settings.normalize {
+                        v.push("--normalize".into());
+                    }
+                    v
+                },
+                depth: 2,
+            })?;
+            let dir = args.run_dir(&settings);
+            let mut evaluator = train::OnFarm(farm);
+            let summary = train::train(&settings, &spec, &dir, &mut evaluator)?;
+            evaluator.0.shutdown();
+            print_summary(&summary);
+            Ok(())
+        }
+        Command::Worker { run_id, slot, env, arch, normalize } => {
+            let task = env.parse().map_err(|e: hdca_tasks::TaskError| UserError(e.to_string()))?;
+            let args = hdca_farm::WorkerArgs { run_id, slot, task, arch: parse_arch(&arch)?, normalize };
+            hdca_farm::worker::run(&args)?;
+            Ok(())
+        }
         Command::Train(args) => {
             let settings = Settings::resolve(&args.overrides())?;
             let task = settings.task.load(&models_dir())?;
@@ -146,21 +227,26 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let mut evaluator = train::InProcess::new(task, spec.clone(), settings.normalize);
             let dir = args.run_dir(&settings);
             let summary = train::train(&settings, &spec, &dir, &mut evaluator)?;
-            let last = summary.last.as_ref();
-            println!(
-                "{}",
-                serde_json::json!({
-                    "run_dir": summary.run_dir.display().to_string(),
-                    "iterations": summary.iterations,
-                    "last_mean": last.map(|r| r.current.mean),
-                    "last_std": last.map(|r| r.current.std()),
-                    "stop": last.and_then(|r| r.stop.as_ref()).map(|s| s.to_string()),
-                })
-            );
+            print_summary(&summary);
             Ok(())
         }
         Command::Eval { env, policy, episodes, seed, json } => eval::run(&env, &policy, episodes, seed, json),
     }
+}
+
+/// One JSON line on stdout: where the run is and how it ended.
+fn print_summary(summary: &train::Summary) {
+    let last = summary.last.as_ref();
+    println!(
+        "{}",
+        serde_json::json!({
+            "run_dir": summary.run_dir.display().to_string(),
+            "iterations": summary.iterations,
+            "last_mean": last.map(|r| r.current.mean),
+            "last_std": last.map(|r| r.current.std()),
+            "stop": last.and_then(|r| r.stop.as_ref()).map(|s| s.to_string()),
+        })
+    );
 }
 
 fn main() -> ExitCode {
@@ -175,6 +261,13 @@ fn main() -> ExitCode {
             let user = e.downcast_ref::<UserError>().is_some()
                 || e.downcast_ref::<hdca_tasks::TaskError>()
                     .is_some_and(|t| matches!(t, hdca_tasks::TaskError::Unknown(_)));
+            let interrupted = e
+                .downcast_ref::<hdca_farm::FarmError>()
+                .is_some_and(|f| matches!(f, hdca_farm::FarmError::Interrupted));
+            if interrupted {
+                eprintln!("interrupted: workers stopped; the run directory's status.json says where");
+                return ExitCode::from(130);
+            }
             eprintln!("error: {e:#}");
             ExitCode::from(if user { 2 } else { 1 })
         }

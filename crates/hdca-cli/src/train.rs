@@ -55,6 +55,20 @@ impl Evaluator for InProcess {
     }
 }
 
+/// Evaluation on a farm of worker processes.
+pub struct OnFarm(pub hdca_farm::Farm);
+
+impl Evaluator for OnFarm {
+    fn evaluate(
+        &mut self,
+        proposal: &Proposal,
+        params: &[f64],
+        norm: Option<&Normalizer>,
+    ) -> anyhow::Result<Vec<EvalResult>> {
+        Ok(self.0.evaluate(proposal, params, norm)?)
+    }
+}
+
 /// The policy spec of a run, with the loaded model's action bounds.
 pub fn policy_spec(settings: &Settings, task: &MujocoTask) -> PolicySpec {
     let info = task.info();
@@ -90,6 +104,7 @@ pub fn train(
     let started = Instant::now();
     let mut best_score = f64::NEG_INFINITY;
     let mut last = None;
+    PolicyFile::from_params(&task_name, spec, opt.params(), None).write(&run_dir.join("policy.json"))?;
     tracing::info!(task = %task_name, algo = %settings.hdca.algorithm, params = spec.num_params(), run_dir = %run_dir.display(), "training");
 
     while let Ok(proposal) = opt.ask() {
@@ -97,7 +112,23 @@ pub fn train(
         let params_before = opt.params().to_vec();
         let count_before = opt.obs_stats().map_or(0, |s| s.count);
         let t0 = Instant::now();
-        let results = evaluator.evaluate(&proposal, &params_before, norm.as_ref())?;
+        let results = match evaluator.evaluate(&proposal, &params_before, norm.as_ref()) {
+            Ok(r) => r,
+            Err(e) => {
+                let interrupted = e
+                    .downcast_ref::<hdca_farm::FarmError>()
+                    .is_some_and(|f| matches!(f, hdca_farm::FarmError::Interrupted));
+                let status = json!({
+                    "state": if interrupted { "interrupted" } else { "failed" },
+                    "iteration": opt.iteration(),
+                    "note": "stopped during this iteration; policy.json holds the policy it started from",
+                    "error": format!("{e:#}"),
+                    "elapsed_s": started.elapsed().as_secs_f64(),
+                });
+                write_atomic(&run_dir.join("status.json"), format!("{status:#}\n").as_bytes())?;
+                return Err(e);
+            }
+        };
         let eval_secs = t0.elapsed().as_secs_f64();
         let report = opt.tell(&results).context("optimizer rejected the results")?;
         let elapsed = started.elapsed().as_secs_f64();

@@ -1,0 +1,64 @@
+//! The rollout farm: a supervisor process that forks long-lived simulator processes, streams
+//! them the base policy (once per version) and sparse candidate perturbations, and collects
+//! their returns over iceoryx2 zero-copy shared memory. The HDCA update itself stays in the
+//! supervisor (hdca-core); workers only run rollouts.
+//!
+//! ```text
+//!  supervisor ── hdca/w0/in (policy, jobs) ──▶ worker 0 (MuJoCo model, kept)
+//!      │     └── hdca/w1/in ─────────────────▶ worker 1
+//!      ◀──────── hdca/results (returns, steps, obs stats) ── all workers
+//! ```
+//!
+//! Results are placed by request index, never by arrival order, so the policies a run produces
+//! do not depend on the number of workers or on scheduling.
+
+pub mod supervisor;
+pub mod worker;
+
+pub use supervisor::{Farm, FarmOptions, sweep_stale_namespaces};
+pub use worker::WorkerArgs;
+
+/// Farm failures.
+#[derive(Debug, thiserror::Error)]
+pub enum FarmError {
+    /// Bad farm settings.
+    #[error("{0}")]
+    Config(String),
+    /// iceoryx2 refused something.
+    #[error("iceoryx2: {0}")]
+    Ipc(String),
+    /// A worker could not be started.
+    #[error("cannot start worker: {0}")]
+    Spawn(String),
+    /// A worker's handshake did not match the run.
+    #[error("worker handshake refused: {0}")]
+    Handshake(String),
+    /// A worker process exited.
+    #[error("worker {slot} died ({status})")]
+    WorkerDied {
+        /// Its slot.
+        slot: u32,
+        /// Exit status or signal.
+        status: String,
+    },
+    /// A worker reported an error.
+    #[error("worker {slot} failed: {message}")]
+    Worker {
+        /// Its slot.
+        slot: u32,
+        /// What it said.
+        message: String,
+    },
+    /// A malformed or unexpected result.
+    #[error("bad result: {0}")]
+    BadResult(String),
+    /// A malformed message to a worker.
+    #[error("protocol error: {0}")]
+    Protocol(String),
+    /// The task could not be loaded.
+    #[error("{0}")]
+    Task(String),
+    /// SIGINT/SIGTERM.
+    #[error("interrupted")]
+    Interrupted,
+}

@@ -1,0 +1,469 @@
+//! The supervisor side of the farm: forks workers (fork + exec of this binary's hidden `worker`
+//! subcommand, iceoryx2 nodes created only after exec), hands out jobs, collects results.
+
+use std::collections::VecDeque;
+use std::os::unix::process::CommandExt;
+use std::path::PathBuf;
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+use hdca_core::{EvalResult, Proposal, RunningStats};
+use hdca_policy::{Normalizer, PolicySpec};
+use hdca_proto::*;
+use hdca_tasks::TaskId;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::{BackpressureAction, BackpressureInfo};
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+
+use crate::FarmError;
+use crate::worker::send_words;
+
+/// How to build a farm.
+#[derive(Clone, Debug)]
+pub struct FarmOptions {
+    /// Worker processes.
+    pub workers: usize,
+    /// Task every worker loads.
+    pub task: TaskId,
+    /// Policy shape (with the task's action bounds).
+    pub spec: PolicySpec,
+    /// Whether results carry observation statistics.
+    pub normalize: bool,
+    /// The executable to start workers from (normally this binary).
+    pub exe: PathBuf,
+    /// Arguments placed before the worker's own (e.g. `["worker"]`).
+    pub worker_command: Vec<String>,
+    /// Extra arguments describing the policy shape to the worker.
+    pub worker_args: Vec<String>,
+    /// Jobs queued per worker at once (2 keeps a worker busy while its last result travels).
+    pub depth: usize,
+}
+
+type InboxPublisher = Publisher<ipc::Service, [u64], InHeader>;
+
+struct Slot {
+    id: u32,
+    child: Child,
+    publisher: InboxPublisher,
+    notifier: Notifier<ipc::Service>,
+    version: Option<u64>,
+    /// (job id, request index) held by this worker, in dispatch order.
+    in_flight: Vec<(u64, usize)>,
+    ready: bool,
+}
+
+struct Ports {
+    node: Node<ipc::Service>,
+    results: Subscriber<ipc::Service, [u64], OutHeader>,
+    listener: Listener<ipc::Service>,
+    slots: Vec<Slot>,
+}
+
+/// A running farm of worker processes.
+pub struct Farm {
+    opts: FarmOptions,
+    run_id: String,
+    ports: Option<Ports>,
+    next_job: u64,
+    /// Jobs sent so far.
+    pub jobs_sent: u64,
+    /// Policy messages sent so far.
+    pub policies_sent: u64,
+}
+
+fn ipc_err(e: impl std::fmt::Debug) -> FarmError {
+    FarmError::Ipc(format!("{e:?}"))
+}
+
+fn new_run_id() -> String {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
+    format!("{:08x}", hdca_core::draws::mix64(nanos ^ ((std::process::id() as u64) << 32)) as u32)
+}
+
+fn pid_alive(pid: i32) -> bool {
+    std::path::Path::new(&format!("/proc/{pid}")).exists()
+}
+
+/// Remove the iceoryx2 resources of earlier runs whose supervisor is gone (crashed or killed).
+pub fn sweep_stale_namespaces() -> usize {
+    let Ok(entries) = std::fs::read_dir(IOX_ROOT) else { return 0 };
+    let mut removed = 0;
+    for e in entries.flatten() {
+        let run_id = e.file_name().to_string_lossy().into_owned();
+        let owner = std::fs::read_to_string(e.path().join("owner.pid")).ok().and_then(|s| s.trim().parse::<i32>().ok());
+        if owner.is_some_and(pid_alive) {
+            continue;
+        }
+        remove_namespace(&run_id);
+        removed += 1;
+    }
+    removed
+}
+
+fn remove_namespace(run_id: &str) {
+    let prefix = shm_prefix(run_id);
+    if let Ok(entries) = std::fs::read_dir("/dev/shm") {
+        for e in entries.flatten() {
+            if e.file_name().to_string_lossy().starts_with(&prefix) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+    let _ = std::fs::remove_dir_all(format!("{IOX_ROOT}/{run_id}"));
+}
+
+impl Farm {
+    /// Create the run's services, start the workers and wait for each one's handshake.
+    pub fn start(opts: FarmOptions) -> Result<Farm, FarmError> {
+        if opts.workers == 0 {
+            return Err(FarmError::Config("--workers must be at least 1".into()));
+        }
+        let swept = sweep_stale_namespaces();
+        if swept > 0 {
+            tracing::info!(swept, "removed iceoryx2 resources of dead earlier runs");
+        }
+        let run_id = new_run_id();
+        std::fs::create_dir_all(format!("{IOX_ROOT}/{run_id}")).map_err(|e| FarmError::Ipc(e.to_string()))?;
+        std::fs::write(format!("{IOX_ROOT}/{run_id}/owner.pid"), std::process::id().to_string())
+            .map_err(|e| FarmError::Ipc(e.to_string()))?;
+        let mut farm = Farm { opts, run_id, ports: None, next_job: 0, jobs_sent: 0, policies_sent: 0 };
+        farm.ports = Some(farm.create_ports()?);
+        farm.await_hellos(Duration::from_secs(60))?;
+        Ok(farm)
+    }
+
+    /// The run's iceoryx2 namespace id.
+    pub fn run_id(&self) -> &str {
+        &self.run_id
+    }
+
+    /// Process ids of the live workers.
+    pub fn worker_pids(&self) -> Vec<u32> {
+        self.ports.as_ref().map_or(vec![], |p| p.slots.iter().map(|s| s.child.id()).collect())
+    }
+
+    fn create_ports(&self) -> Result<Ports, FarmError> {
+        let n = self.opts.workers;
+        let cfg = run_config(&self.run_id);
+        let node = NodeBuilder::new()
+            .name(&NodeName::new("supervisor").map_err(ipc_err)?)
+            .config(&cfg)
+            .create::<ipc::Service>()
+            .map_err(ipc_err)?;
+        let results_name = ServiceName::new(RESULTS_SERVICE).map_err(ipc_err)?;
+        // Every in-flight job's result plus each worker's hello fits: no result can be dropped or
+        // overwritten (safe overflow off), and no worker ever blocks on a full queue.
+        let buffer = n * (self.opts.depth + 2) + 4;
+        let results = node
+            .service_builder(&results_name)
+            .publish_subscribe::<[u64]>()
+            .user_header::<OutHeader>()
+            .max_publishers(n + 1)
+            .max_subscribers(1)
+            .max_nodes(n + 2)
+            .subscriber_max_buffer_size(buffer)
+            .subscriber_max_borrowed_samples(2)
+            .history_size(0)
+            .enable_safe_overflow(false)
+            .create()
+            .map_err(ipc_err)?;
+        let results_ev = node
+            .service_builder(&results_name)
+            .event()
+            .max_notifiers(n + 1)
+            .max_listeners(1)
+            .max_nodes(n + 2)
+            .create()
+            .map_err(ipc_err)?;
+        let sub = results.subscriber_builder().buffer_size(buffer).create().map_err(ipc_err)?;
+        let listener = results_ev.listener_builder().create().map_err(ipc_err)?;
+        let mut slots = Vec::with_capacity(n);
+        for id in 0..n as u32 {
+            slots.push(self.create_slot(&node, id)?);
+        }
+        Ok(Ports { node, results: sub, listener, slots })
+    }
+
+    fn create_slot(&self, node: &Node<ipc::Service>, id: u32) -> Result<Slot, FarmError> {
+        let name = ServiceName::new(&inbox_service(id)).map_err(ipc_err)?;
+        let inbox = node
+            .service_builder(&name)
+            .publish_subscribe::<[u64]>()
+            .user_header::<InHeader>()
+            .max_publishers(1)
+            .max_subscribers(1)
+            .max_nodes(3)
+            // depth jobs + one policy + one shutdown, with room to spare.
+            .subscriber_max_buffer_size(self.opts.depth + 4)
+            .subscriber_max_borrowed_samples(2)
+            .history_size(0)
+            .enable_safe_overflow(false)
+            .create()
+            .map_err(ipc_err)?;
+        let inbox_ev = node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(1)
+            .max_listeners(1)
+            .max_nodes(3)
+            .create()
+            .map_err(ipc_err)?;
+        let n_words = self.opts.spec.num_params() + 2 * self.opts.spec.obs_dim + 16;
+        let publisher = inbox
+            .publisher_builder()
+            .initial_max_slice_len(n_words)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            // The inbox is sized so a live worker never makes us wait; a send that cannot be
+            // delivered within 5 s means the worker is gone, and must not hang the supervisor.
+            .set_backpressure_handler(|i: &BackpressureInfo| {
+                if i.elapsed_time > Duration::from_secs(5) {
+                    BackpressureAction::DiscardDataAndFail
+                } else {
+                    BackpressureAction::Retry
+                }
+            })
+            .create()
+            .map_err(ipc_err)?;
+        let notifier = inbox_ev.notifier_builder().default_event_id(EVENT_INBOX).create().map_err(ipc_err)?;
+        let child = self.spawn_worker(id)?;
+        Ok(Slot { id, child, publisher, notifier, version: None, in_flight: Vec::new(), ready: false })
+    }
+
+    fn spawn_worker(&self, slot: u32) -> Result<Child, FarmError> {
+        let mut cmd = Command::new(&self.opts.exe);
+        cmd.args(&self.opts.worker_command)
+            .args(["--run-id", &self.run_id, "--slot", &slot.to_string(), "--env", &self.opts.task.to_string()])
+            .args(&self.opts.worker_args);
+        let parent = std::process::id() as i32;
+        // SAFETY: between fork and exec we only make async-signal-safe calls (prctl, getppid, _exit).
+        unsafe {
+            cmd.pre_exec(move || {
+                // Die with the supervisor, even if it is SIGKILLed: no orphan survives it.
+                nix::sys::prctl::set_pdeathsig(nix::sys::signal::Signal::SIGKILL).map_err(std::io::Error::from)?;
+                if nix::unistd::getppid().as_raw() != parent {
+                    nix::libc::_exit(1);
+                }
+                Ok(())
+            });
+        }
+        let child = cmd.spawn().map_err(|e| FarmError::Spawn(format!("{}: {e}", self.opts.exe.display())))?;
+        tracing::debug!(slot, pid = child.id(), "worker started");
+        Ok(child)
+    }
+
+    fn await_hellos(&mut self, timeout: Duration) -> Result<(), FarmError> {
+        let deadline = Instant::now() + timeout;
+        while self.ports.as_ref().expect("ports").slots.iter().any(|s| !s.ready) {
+            if Instant::now() > deadline {
+                return Err(FarmError::Handshake("workers did not report ready within 60 s".into()));
+            }
+            self.check_children()?;
+            self.pump(Duration::from_millis(100), &mut |_, _, _| Ok(()))?;
+        }
+        tracing::info!(workers = self.opts.workers, run_id = %self.run_id, "farm ready");
+        Ok(())
+    }
+
+    fn check_children(&mut self) -> Result<(), FarmError> {
+        for s in &mut self.ports.as_mut().expect("ports").slots {
+            if let Ok(Some(status)) = s.child.try_wait() {
+                return Err(FarmError::WorkerDied { slot: s.id, status: status.to_string() });
+            }
+        }
+        Ok(())
+    }
+
+    /// Wait up to `timeout` for messages and handle them; results go to `on_result`.
+    fn pump(
+        &mut self,
+        timeout: Duration,
+        on_result: &mut dyn FnMut(&mut Slot, usize, JobResult) -> Result<(), FarmError>,
+    ) -> Result<(), FarmError> {
+        let ports = self.ports.as_mut().expect("ports");
+        let waitset = WaitSetBuilder::new().create::<ipc::Service>().map_err(ipc_err)?;
+        let _guard = waitset.attach_notification(&ports.listener).map_err(ipc_err)?;
+        let r = waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout).map_err(ipc_err)?;
+        if r == WaitSetRunResult::TerminationRequest || r == WaitSetRunResult::Interrupt {
+            return Err(FarmError::Interrupted);
+        }
+        ports.listener.try_wait(|_| {}).map_err(ipc_err)?;
+        let (expected_task, obs_dim, act_dim, n_params) = (
+            task_code(self.opts.task.info().name),
+            self.opts.spec.obs_dim as u32,
+            self.opts.spec.act_dim as u32,
+            self.opts.spec.num_params() as u32,
+        );
+        while let Some(sample) = ports.results.receive().map_err(ipc_err)? {
+            let h = *sample.user_header();
+            let words = sample.payload().to_vec();
+            drop(sample);
+            let Some(slot) = ports.slots.iter_mut().find(|s| s.id == h.worker) else {
+                tracing::warn!(worker = h.worker, "message from an unknown worker slot ignored");
+                continue;
+            };
+            if h.protocol != PROTOCOL_VERSION {
+                return Err(FarmError::Handshake(format!(
+                    "worker {} speaks protocol {}, the supervisor {PROTOCOL_VERSION}",
+                    h.worker, h.protocol
+                )));
+            }
+            match h.kind {
+                MSG_HELLO => {
+                    if h.task != expected_task || h.obs_dim != obs_dim || h.act_dim != act_dim || h.n_params != n_params
+                    {
+                        return Err(FarmError::Handshake(format!(
+                            "worker {} (pid {}) has task code {:#x}, obs {}, act {}, params {}; the run needs {:#x}, {obs_dim}, {act_dim}, {n_params}",
+                            h.worker, h.pid, h.task, h.obs_dim, h.act_dim, h.n_params, expected_task
+                        )));
+                    }
+                    slot.ready = true;
+                }
+                MSG_RESULT => {
+                    let Some(pos) = slot.in_flight.iter().position(|&(j, _)| j == h.job_id) else {
+                        return Err(FarmError::BadResult(format!(
+                            "worker {} answered job {} it does not hold",
+                            h.worker, h.job_id
+                        )));
+                    };
+                    let (_, req) = slot.in_flight.remove(pos);
+                    let r = decode_result(&h, &words).map_err(|e| FarmError::BadResult(e.0))?;
+                    on_result(slot, req, r)?;
+                }
+                MSG_ERROR => {
+                    return Err(FarmError::Worker { slot: h.worker, message: decode_text(h.n_rollouts, &words) });
+                }
+                k => return Err(FarmError::BadResult(format!("worker {} sent unknown message kind {k}", h.worker))),
+            }
+        }
+        Ok(())
+    }
+
+    /// Evaluate every request of `proposal` on the farm; results come back in request order.
+    pub fn evaluate(
+        &mut self,
+        proposal: &Proposal,
+        params: &[f64],
+        norm: Option<&Normalizer>,
+    ) -> Result<Vec<EvalResult>, FarmError> {
+        let version = proposal.iteration;
+        let policy_words = encode_policy(params, norm.map(|n| (n.mean.as_slice(), n.std.as_slice())));
+        let policy_header = InHeader {
+            protocol: PROTOCOL_VERSION,
+            kind: MSG_POLICY,
+            version,
+            iteration: proposal.iteration,
+            n_params: params.len() as u32,
+            obs_dim: norm.map_or(0, |n| n.mean.len() as u32),
+            ..Default::default()
+        };
+        let m = proposal.evals.first().map_or(0, |e| e.seeds.len());
+        let obs_dim = self.opts.spec.obs_dim;
+        let normalize = self.opts.normalize;
+        let mut queue: VecDeque<usize> = (0..proposal.evals.len()).collect();
+        let mut results: Vec<Option<EvalResult>> = vec![None; proposal.evals.len()];
+        let mut remaining = proposal.evals.len();
+        let mut last_check = Instant::now();
+        while remaining > 0 {
+            // Hand out work: every worker keeps up to `depth` jobs; the queue is in request order.
+            let depth = self.opts.depth;
+            let ports = self.ports.as_mut().expect("ports");
+            for slot in ports.slots.iter_mut().filter(|s| s.ready) {
+                while slot.in_flight.len() < depth
+                    && let Some(req) = queue.pop_front()
+                {
+                    if slot.version != Some(version) {
+                        send_words(&slot.publisher, policy_header, &policy_words)?;
+                        slot.version = Some(version);
+                        self.policies_sent += 1;
+                    }
+                    let e = &proposal.evals[req];
+                    let block: &[u32] = if e.deltas.is_empty() { &[] } else { &proposal.block };
+                    let job_id = self.next_job;
+                    self.next_job += 1;
+                    let h = InHeader {
+                        protocol: PROTOCOL_VERSION,
+                        kind: MSG_JOB,
+                        version,
+                        job_id,
+                        iteration: proposal.iteration,
+                        n_params: params.len() as u32,
+                        obs_dim: normalize as u32,
+                        n_block: block.len() as u32,
+                        n_seeds: e.seeds.len() as u32,
+                    };
+                    send_words(&slot.publisher, h, &encode_job(block, &e.deltas, &e.seeds))?;
+                    slot.in_flight.push((job_id, req));
+                    self.jobs_sent += 1;
+                }
+                slot.notifier.notify().map_err(ipc_err)?;
+            }
+            self.pump(Duration::from_millis(100), &mut |slot, req, r| {
+                if r.returns.len() != m {
+                    return Err(FarmError::BadResult(format!(
+                        "worker {} returned {} rollouts for a job of {m}",
+                        slot.id,
+                        r.returns.len()
+                    )));
+                }
+                let obs_stats = match (normalize, r.stats) {
+                    (true, Some((count, mean, m2))) if mean.len() == obs_dim && m2.len() == obs_dim => {
+                        Some(RunningStats { count, mean, m2 })
+                    }
+                    (false, None) => None,
+                    _ => {
+                        return Err(FarmError::BadResult(format!(
+                            "worker {} sent wrong observation statistics",
+                            slot.id
+                        )));
+                    }
+                };
+                results[req] = Some(EvalResult { returns: r.returns, steps: r.steps, obs_stats });
+                remaining -= 1;
+                Ok(())
+            })?;
+            if last_check.elapsed() > Duration::from_millis(100) {
+                self.check_children()?;
+                last_check = Instant::now();
+            }
+        }
+        Ok(results.into_iter().map(|r| r.expect("all filled")).collect())
+    }
+
+    /// Stop the workers and remove every iceoryx2 resource of the run.
+    pub fn shutdown(&mut self) {
+        let Some(mut ports) = self.ports.take() else { return };
+        for s in &ports.slots {
+            let h = InHeader { protocol: PROTOCOL_VERSION, kind: MSG_SHUTDOWN, ..Default::default() };
+            if send_words(&s.publisher, h, &[]).is_ok() {
+                let _ = s.notifier.notify();
+            }
+        }
+        let deadline = Instant::now() + Duration::from_secs(3);
+        for s in &mut ports.slots {
+            loop {
+                match s.child.try_wait() {
+                    Ok(Some(_)) | Err(_) => break,
+                    Ok(None) if Instant::now() > deadline => {
+                        let _ = s.child.kill();
+                        let _ = s.child.wait();
+                        break;
+                    }
+                    Ok(None) => std::thread::sleep(Duration::from_millis(10)),
+                }
+            }
+        }
+        let _ = ports.node.try_cleanup_dead_nodes();
+        drop(ports);
+        remove_namespace(&self.run_id);
+    }
+}
+
+impl Drop for Farm {
+    fn drop(&mut self) {
+        self.shutdown();
+    }
+}

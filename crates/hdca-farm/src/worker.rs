@@ -1,0 +1,204 @@
+//! The worker process: loads its MuJoCo model once, then serves jobs from its inbox until told
+//! to stop (or until the supervisor dies: the parent-death signal kills it).
+
+use std::time::Duration;
+
+use hdca_core::EvalRequest;
+use hdca_policy::{Architecture, Normalizer, PolicySpec};
+use hdca_proto::*;
+use hdca_tasks::{Runner, TaskId, models_dir};
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+
+use crate::FarmError;
+
+/// What a worker is started with (from the hidden `worker` subcommand's flags).
+#[derive(Clone, Debug)]
+pub struct WorkerArgs {
+    /// The run's iceoryx2 namespace id.
+    pub run_id: String,
+    /// This worker's slot.
+    pub slot: u32,
+    /// Task to load.
+    pub task: TaskId,
+    /// Policy shape.
+    pub arch: Architecture,
+    /// Whether jobs gather observation statistics.
+    pub normalize: bool,
+}
+
+fn open_retry<T, E: std::fmt::Debug>(what: &str, mut f: impl FnMut() -> Result<T, E>) -> Result<T, FarmError> {
+    // The supervisor creates every service before it starts us, so this only rides out races.
+    let mut last = None;
+    for _ in 0..200 {
+        match f() {
+            Ok(v) => return Ok(v),
+            Err(e) => last = Some(format!("{e:?}")),
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    Err(FarmError::Ipc(format!("worker could not open {what}: {}", last.unwrap_or_default())))
+}
+
+/// Serve jobs until shutdown. Returns Ok on an orderly stop.
+pub fn run(args: &WorkerArgs) -> Result<(), FarmError> {
+    let task = args.task.load(&models_dir()).map_err(|e| FarmError::Task(e.to_string()))?;
+    let info = task.info().clone();
+    let spec =
+        PolicySpec::new(args.arch, info.obs_dim, info.act_dim, task.act_low().to_vec(), task.act_high().to_vec());
+    let n_params = spec.num_params();
+    let mut runner = Runner::new(task, spec, args.normalize);
+
+    let cfg = run_config(&args.run_id);
+    let ipc = |e: &dyn std::fmt::Debug| FarmError::Ipc(format!("{e:?}"));
+    let node = NodeBuilder::new()
+        .name(&NodeName::new(&format!("worker-{}", args.slot)).map_err(|e| ipc(&e))?)
+        .config(&cfg)
+        .create::<ipc::Service>()
+        .map_err(|e| ipc(&e))?;
+    let inbox_name = ServiceName::new(&inbox_service(args.slot)).map_err(|e| ipc(&e))?;
+    let results_name = ServiceName::new(RESULTS_SERVICE).map_err(|e| ipc(&e))?;
+    let inbox = open_retry("inbox", || {
+        node.service_builder(&inbox_name).publish_subscribe::<[u64]>().user_header::<InHeader>().open()
+    })?;
+    let inbox_ev = open_retry("inbox event", || node.service_builder(&inbox_name).event().open())?;
+    let results = open_retry("results", || {
+        node.service_builder(&results_name).publish_subscribe::<[u64]>().user_header::<OutHeader>().open()
+    })?;
+    let results_ev = open_retry("results event", || node.service_builder(&results_name).event().open())?;
+    let sub = inbox.subscriber_builder().create().map_err(|e| ipc(&e))?;
+    let listener = inbox_ev.listener_builder().create().map_err(|e| ipc(&e))?;
+    let publisher = results
+        .publisher_builder()
+        .initial_max_slice_len(64)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .create()
+        .map_err(|e| ipc(&e))?;
+    let notifier = results_ev.notifier_builder().default_event_id(EVENT_RESULT).create().map_err(|e| ipc(&e))?;
+
+    let send = |h: OutHeader, words: &[u64]| -> Result<(), FarmError> {
+        send_words(&publisher, h, words)?;
+        notifier.notify().map_err(|e| FarmError::Ipc(format!("{e:?}")))?;
+        Ok(())
+    };
+    let base_header = OutHeader {
+        protocol: PROTOCOL_VERSION,
+        worker: args.slot,
+        obs_dim: info.obs_dim as u32,
+        act_dim: info.act_dim as u32,
+        n_params: n_params as u32,
+        task: task_code(info.name),
+        pid: std::process::id(),
+        ..Default::default()
+    };
+    // Subscriber and listener exist now, so nothing the supervisor sends after our hello is lost.
+    send(OutHeader { kind: MSG_HELLO, ..base_header }, &[])?;
+    tracing::debug!(slot = args.slot, task = info.name, "worker ready");
+
+    let mut params: Vec<f64> = vec![0.0; n_params];
+    let mut norm: Option<Normalizer> = None;
+    let mut version: Option<u64> = None;
+    let mut stop = false;
+    let mut failure: Option<FarmError> = None;
+
+    let waitset = WaitSetBuilder::new().create::<ipc::Service>().map_err(|e| ipc(&e))?;
+    let guard = waitset.attach_notification(&listener).map_err(|e| ipc(&e))?;
+    let mut handle = || -> Result<bool, FarmError> {
+        // Level-triggered: drain the listener, then every waiting message.
+        listener.try_wait(|_| {}).map_err(|e| FarmError::Ipc(format!("{e:?}")))?;
+        loop {
+            let Some(sample) = sub.receive().map_err(|e| FarmError::Ipc(format!("{e:?}")))? else { return Ok(false) };
+            let h = *sample.user_header();
+            if h.protocol != PROTOCOL_VERSION {
+                let (len, w) = encode_text(&format!(
+                    "protocol mismatch: worker speaks {PROTOCOL_VERSION}, message has {}",
+                    h.protocol
+                ));
+                send(OutHeader { kind: MSG_ERROR, n_rollouts: len, job_id: h.job_id, ..base_header }, &w)?;
+                continue;
+            }
+            match h.kind {
+                MSG_POLICY => {
+                    let (p, n) = decode_policy(&h, sample.payload()).map_err(|e| FarmError::Protocol(e.0))?;
+                    drop(sample);
+                    if p.len() != n_params {
+                        return Err(FarmError::Protocol(format!(
+                            "policy of {} parameters, expected {n_params}",
+                            p.len()
+                        )));
+                    }
+                    params = p;
+                    norm = n.map(|(mean, std)| Normalizer { mean, std });
+                    version = Some(h.version);
+                }
+                MSG_JOB => {
+                    let job = decode_job(&h, sample.payload(), n_params).map_err(|e| FarmError::Protocol(e.0))?;
+                    drop(sample);
+                    if version != Some(h.version) {
+                        return Err(FarmError::Protocol(format!(
+                            "job {} needs policy version {} but the worker holds {version:?}",
+                            h.job_id, h.version
+                        )));
+                    }
+                    let req = EvalRequest { index: 0, deltas: job.deltas, seeds: job.seeds };
+                    let r = runner.evaluate_request(&mut params, &job.block, &req, norm.as_ref());
+                    let stats = r.obs_stats.as_ref().map(|s| (s.count, s.mean.as_slice(), s.m2.as_slice()));
+                    let words = encode_result(&r.returns, &r.steps, stats);
+                    let out = OutHeader {
+                        kind: MSG_RESULT,
+                        n_rollouts: r.returns.len() as u32,
+                        job_id: h.job_id,
+                        iteration: h.iteration,
+                        version: h.version,
+                        obs_dim: if stats.is_some() { info.obs_dim as u32 } else { 0 },
+                        ..base_header
+                    };
+                    send(out, &words)?;
+                }
+                MSG_SHUTDOWN => return Ok(true),
+                other => return Err(FarmError::Protocol(format!("unknown message kind {other}"))),
+            }
+        }
+    };
+    loop {
+        let r = waitset.wait_and_process_once_with_timeout(
+            |id| {
+                if id.has_event_from(&guard) {
+                    match handle() {
+                        Ok(true) => stop = true,
+                        Ok(false) => {}
+                        Err(e) => failure = Some(e),
+                    }
+                }
+                if stop || failure.is_some() { CallbackProgression::Stop } else { CallbackProgression::Continue }
+            },
+            Duration::from_secs(1),
+        );
+        if let Some(e) = failure.take() {
+            return Err(e);
+        }
+        match r {
+            Ok(WaitSetRunResult::TerminationRequest) => return Ok(()),
+            Ok(_) if stop => return Ok(()),
+            Ok(_) => {}
+            Err(e) => return Err(FarmError::Ipc(format!("worker wait failed: {e:?}"))),
+        }
+    }
+}
+
+/// Loan a slice, fill it with `words`, send. Shared by worker and supervisor.
+pub(crate) fn send_words<H: std::fmt::Debug + ZeroCopySend + Default + Copy>(
+    publisher: &Publisher<ipc::Service, [u64], H>,
+    header: H,
+    words: &[u64],
+) -> Result<(), FarmError> {
+    let mut sample = publisher.loan_slice_uninit(words.len()).map_err(|e| FarmError::Ipc(format!("loan: {e:?}")))?;
+    *sample.user_header_mut() = header;
+    let sample = sample.write_from_slice(words);
+    let delivered = sample.send().map_err(|e| FarmError::Ipc(format!("send: {e:?}")))?;
+    if delivered == 0 {
+        return Err(FarmError::Ipc("message reached no subscriber".into()));
+    }
+    Ok(())
+}

@@ -1,0 +1,294 @@
+//! The hdca-farm wire protocol: the messages a supervisor and its workers exchange over iceoryx2,
+//! their service names, and the protocol version checked in the handshake.
+//!
+//! Only publish-subscribe and event services are used, so the same services could later be
+//! carried between hosts by iceoryx2's Zenoh tunnel (which relays just those two patterns).
+//!
+//! Services (names are relative to a per-run iceoryx2 namespace, see [`run_config`]):
+//! - `hdca/w<slot>/in`, pub-sub `[u64]` with [`InHeader`] plus an event service of the same name:
+//!   supervisor → one worker. Carries [`MSG_POLICY`] (the base policy, once per version), [`MSG_JOB`]
+//!   (one evaluation: sparse perturbation + rollout seeds) and [`MSG_SHUTDOWN`]. One inbox per
+//!   worker means no broadcast filtering and a FIFO order: a policy always precedes its jobs.
+//! - `hdca/results`, pub-sub `[u64]` with [`OutHeader`] plus an event service: all workers →
+//!   supervisor. Carries [`MSG_HELLO`] (handshake), [`MSG_RESULT`] and [`MSG_ERROR`].
+//!
+//! Payloads are `u64` words so every field is aligned: f64 values travel as their bit patterns
+//! (`f64::to_bits`), which also makes results bit-exact. Layouts:
+//! - policy: `n_params` parameters, then (if `obs_dim > 0`) `obs_dim` means and `obs_dim` divisors;
+//! - job: `n_block` coordinate indices, `n_block` deltas, `n_seeds` rollout seeds;
+//! - result: `n_rollouts` returns, `n_rollouts` step counts, then (if `obs_dim > 0`) the
+//!   observation statistics: count, `obs_dim` means, `obs_dim` M2 sums;
+//! - error: `n_rollouts` holds the byte length of a UTF-8 message packed little-endian in the words.
+
+use iceoryx2::prelude::*;
+
+/// Bumped on any change to the messages or their meaning; checked in the hello handshake.
+pub const PROTOCOL_VERSION: u32 = 1;
+
+/// Supervisor → worker: the base policy of a version.
+pub const MSG_POLICY: u32 = 1;
+/// Supervisor → worker: one evaluation.
+pub const MSG_JOB: u32 = 2;
+/// Supervisor → worker: exit now.
+pub const MSG_SHUTDOWN: u32 = 3;
+/// Worker → supervisor: ready, with what the worker is.
+pub const MSG_HELLO: u32 = 10;
+/// Worker → supervisor: the outcome of a job.
+pub const MSG_RESULT: u32 = 11;
+/// Worker → supervisor: the worker could not do something (message in payload).
+pub const MSG_ERROR: u32 = 12;
+
+/// Event id a supervisor notifies after writing to an inbox.
+pub const EVENT_INBOX: EventId = EventId::new(1);
+/// Event id a worker notifies after writing a result.
+pub const EVENT_RESULT: EventId = EventId::new(2);
+
+/// Header of supervisor → worker messages.
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("hdca_farm::InHeader")]
+pub struct InHeader {
+    /// [`PROTOCOL_VERSION`].
+    pub protocol: u32,
+    /// [`MSG_POLICY`], [`MSG_JOB`] or [`MSG_SHUTDOWN`].
+    pub kind: u32,
+    /// Policy version the message belongs to (jobs name the version they need).
+    pub version: u64,
+    /// Job id (unique within a run).
+    pub job_id: u64,
+    /// Optimizer iteration.
+    pub iteration: u64,
+    /// Parameter count (policy).
+    pub n_params: u32,
+    /// Normalisation length (policy; 0 = none) or 1/0 for "gather statistics" (job).
+    pub obs_dim: u32,
+    /// Block size (job).
+    pub n_block: u32,
+    /// Rollouts (job).
+    pub n_seeds: u32,
+}
+
+/// Header of worker → supervisor messages.
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("hdca_farm::OutHeader")]
+pub struct OutHeader {
+    /// [`PROTOCOL_VERSION`].
+    pub protocol: u32,
+    /// [`MSG_HELLO`], [`MSG_RESULT`] or [`MSG_ERROR`].
+    pub kind: u32,
+    /// The worker's slot.
+    pub worker: u32,
+    /// Rollouts in this result (or the error message's byte length).
+    pub n_rollouts: u32,
+    /// Job answered.
+    pub job_id: u64,
+    /// Iteration of the job.
+    pub iteration: u64,
+    /// Policy version used.
+    pub version: u64,
+    /// Observation size of the worker's task; statistics length in results (0 = none).
+    pub obs_dim: u32,
+    /// Action size of the worker's task (hello).
+    pub act_dim: u32,
+    /// Parameter count the worker expects (hello).
+    pub n_params: u32,
+    /// Task code ([`task_code`]) (hello).
+    pub task: u32,
+    /// Process id (hello).
+    pub pid: u32,
+    /// Unused, zero.
+    pub reserved: u32,
+}
+
+/// A stable 32-bit code for a task name (FNV-1a), compared in the handshake.
+pub fn task_code(name: &str) -> u32 {
+    name.bytes().fold(0x811c_9dc5u32, |h, b| (h ^ b as u32).wrapping_mul(0x0100_0193))
+}
+
+/// Inbox service name of worker `slot`.
+pub fn inbox_service(slot: u32) -> String {
+    format!("hdca/w{slot}/in")
+}
+
+/// The results service name.
+pub const RESULTS_SERVICE: &str = "hdca/results";
+
+/// Root folder of the per-run iceoryx2 namespaces.
+pub const IOX_ROOT: &str = "/tmp/hdca-farm-iox2";
+
+/// The iceoryx2 config of run `run_id`: its own shared-memory prefix and root path, so two runs
+/// (or parallel tests) on one machine never see each other's services.
+pub fn run_config(run_id: &str) -> Config {
+    let mut cfg = Config::default();
+    cfg.global.prefix = FileName::new(shm_prefix(run_id).as_bytes()).expect("valid prefix");
+    cfg.global.set_root_path(
+        &iceoryx2::prelude::Path::new(format!("{IOX_ROOT}/{run_id}/").as_bytes()).expect("valid root path"),
+    );
+    cfg
+}
+
+/// The `/dev/shm` name prefix of run `run_id`'s resources.
+pub fn shm_prefix(run_id: &str) -> String {
+    format!("hf{run_id}_")
+}
+
+/// Errors decoding a message.
+#[derive(Debug, PartialEq, Eq)]
+pub struct DecodeError(pub String);
+
+impl std::fmt::Display for DecodeError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+impl std::error::Error for DecodeError {}
+
+/// Words of a policy message.
+pub fn encode_policy(params: &[f64], norm: Option<(&[f64], &[f64])>) -> Vec<u64> {
+    let mut w: Vec<u64> = params.iter().map(|x| x.to_bits()).collect();
+    if let Some((mean, std)) = norm {
+        w.extend(mean.iter().chain(std).map(|x| x.to_bits()));
+    }
+    w
+}
+
+/// Decoded policy: parameters and optional (mean, std).
+pub type DecodedPolicy = (Vec<f64>, Option<(Vec<f64>, Vec<f64>)>);
+
+/// Decode a policy message.
+pub fn decode_policy(h: &InHeader, words: &[u64]) -> Result<DecodedPolicy, DecodeError> {
+    let (n, o) = (h.n_params as usize, h.obs_dim as usize);
+    if words.len() != n + 2 * o {
+        return Err(DecodeError(format!("policy message has {} words, header says {}", words.len(), n + 2 * o)));
+    }
+    let f = |s: &[u64]| s.iter().map(|&x| f64::from_bits(x)).collect::<Vec<_>>();
+    let norm = (o > 0).then(|| (f(&words[n..n + o]), f(&words[n + o..])));
+    Ok((f(&words[..n]), norm))
+}
+
+/// Words of a job message.
+pub fn encode_job(block: &[u32], deltas: &[f64], seeds: &[u64]) -> Vec<u64> {
+    block.iter().map(|&b| b as u64).chain(deltas.iter().map(|d| d.to_bits())).chain(seeds.iter().copied()).collect()
+}
+
+/// A decoded job.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Job {
+    /// Block coordinates (empty for the current policy).
+    pub block: Vec<u32>,
+    /// Deltas on those coordinates.
+    pub deltas: Vec<f64>,
+    /// Rollout seeds.
+    pub seeds: Vec<u64>,
+}
+
+/// Decode a job message, checking indices against `n_params`.
+pub fn decode_job(h: &InHeader, words: &[u64], n_params: usize) -> Result<Job, DecodeError> {
+    let (b, s) = (h.n_block as usize, h.n_seeds as usize);
+    if words.len() != 2 * b + s {
+        return Err(DecodeError(format!("job {} has {} words, header says {}", h.job_id, words.len(), 2 * b + s)));
+    }
+    let block: Vec<u32> = words[..b].iter().map(|&x| x as u32).collect();
+    if let Some(bad) = words[..b].iter().find(|&&x| x as usize >= n_params) {
+        return Err(DecodeError(format!(
+            "job {} perturbs coordinate {bad} of a {n_params}-parameter policy",
+            h.job_id
+        )));
+    }
+    Ok(Job {
+        block,
+        deltas: words[b..2 * b].iter().map(|&x| f64::from_bits(x)).collect(),
+        seeds: words[2 * b..].to_vec(),
+    })
+}
+
+/// Words of a result message.
+pub fn encode_result(returns: &[f64], steps: &[u64], stats: Option<(u64, &[f64], &[f64])>) -> Vec<u64> {
+    let mut w: Vec<u64> = returns.iter().map(|r| r.to_bits()).chain(steps.iter().copied()).collect();
+    if let Some((count, mean, m2)) = stats {
+        w.push(count);
+        w.extend(mean.iter().chain(m2).map(|x| x.to_bits()));
+    }
+    w
+}
+
+/// A decoded result.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobResult {
+    /// Return per rollout.
+    pub returns: Vec<f64>,
+    /// Steps per rollout.
+    pub steps: Vec<u64>,
+    /// (count, mean, m2) of observations, if gathered.
+    pub stats: Option<(u64, Vec<f64>, Vec<f64>)>,
+}
+
+/// Decode a result message.
+pub fn decode_result(h: &OutHeader, words: &[u64]) -> Result<JobResult, DecodeError> {
+    let (m, o) = (h.n_rollouts as usize, h.obs_dim as usize);
+    let want = 2 * m + if o > 0 { 1 + 2 * o } else { 0 };
+    if words.len() != want {
+        return Err(DecodeError(format!(
+            "result of job {} has {} words, header implies {want}",
+            h.job_id,
+            words.len()
+        )));
+    }
+    let f = |s: &[u64]| s.iter().map(|&x| f64::from_bits(x)).collect::<Vec<_>>();
+    let stats = (o > 0).then(|| (words[2 * m], f(&words[2 * m + 1..2 * m + 1 + o]), f(&words[2 * m + 1 + o..])));
+    Ok(JobResult { returns: f(&words[..m]), steps: words[m..2 * m].to_vec(), stats })
+}
+
+/// Words carrying a UTF-8 message.
+pub fn encode_text(msg: &str) -> (u32, Vec<u64>) {
+    let bytes = msg.as_bytes();
+    let words = bytes
+        .chunks(8)
+        .map(|c| {
+            let mut b = [0u8; 8];
+            b[..c.len()].copy_from_slice(c);
+            u64::from_le_bytes(b)
+        })
+        .collect();
+    (bytes.len() as u32, words)
+}
+
+/// The message carried by [`encode_text`] words.
+pub fn decode_text(len: u32, words: &[u64]) -> String {
+    let bytes: Vec<u8> = words.iter().flat_map(|w| w.to_le_bytes()).take(len as usize).collect();
+    String::from_utf8_lossy(&bytes).into_owned()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn job_and_result_round_trip() {
+        let words = encode_job(&[3, 1], &[0.25, -1e-300], &[7, u64::MAX]);
+        let h = InHeader { n_block: 2, n_seeds: 2, ..Default::default() };
+        let j = decode_job(&h, &words, 4).unwrap();
+        assert_eq!(j, Job { block: vec![3, 1], deltas: vec![0.25, -1e-300], seeds: vec![7, u64::MAX] });
+        assert!(decode_job(&h, &words, 3).is_err(), "index 3 of a 3-parameter policy");
+        let words = encode_result(&[1.5, f64::MIN_POSITIVE], &[10, 20], Some((5, &[0.1], &[0.2])));
+        let oh = OutHeader { n_rollouts: 2, obs_dim: 1, ..Default::default() };
+        let r = decode_result(&oh, &words).unwrap();
+        assert_eq!(r.returns, vec![1.5, f64::MIN_POSITIVE]);
+        assert_eq!(r.stats, Some((5, vec![0.1], vec![0.2])));
+        assert!(decode_result(&OutHeader { n_rollouts: 3, ..oh }, &words).is_err());
+    }
+
+    #[test]
+    fn text_round_trips() {
+        let (n, w) = encode_text("worker refused: task mismatch ✓");
+        assert_eq!(decode_text(n, &w), "worker refused: task mismatch ✓");
+    }
+
+    #[test]
+    fn header_sizes_are_stable() {
+        // Python workers (a later issue) must use the same sizes; a change here is a protocol change.
+        assert_eq!(std::mem::size_of::<InHeader>(), 48);
+        assert_eq!(std::mem::size_of::<OutHeader>(), 64);
+    }
+}
