@@ -4,6 +4,7 @@
 //! library code, and maps errors to exit codes in one place (0 ok, 1 runtime failure, 2 bad
 //! input: flags, config files, policy files).
 
+mod bench;
 mod eval;
 mod settings;
 mod train;
@@ -83,6 +84,28 @@ enum Command {
         #[arg(long, default_value_t = 2)]
         workers: usize,
     },
+    /// Benchmark the farm against the no-IPC limit (run through scripts/bench).
+    #[command(hide = true)]
+    Bench {
+        #[arg(long, default_value = "Hopper")]
+        env: String,
+        #[arg(long, value_delimiter = ',', default_value = "1,2")]
+        workers: Vec<usize>,
+        #[arg(long, default_value_t = 8.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 3)]
+        reps: usize,
+    },
+    /// One no-IPC stepping loop (used by `bench`).
+    #[command(hide = true)]
+    BenchLoop {
+        #[arg(long)]
+        env: String,
+        #[arg(long)]
+        seconds: f64,
+        #[arg(long, default_value_t = 0)]
+        offset: u64,
+    },
     /// A farm worker (started by the supervisor; not for direct use).
     #[command(hide = true)]
     Worker {
@@ -127,6 +150,27 @@ fn parse_algo(s: &str) -> Result<Algorithm, String> {
     }
 }
 
+/// The run directory's log file, once a run directory is known.
+static RUN_LOG: std::sync::OnceLock<std::sync::Mutex<std::fs::File>> = std::sync::OnceLock::new();
+
+/// Log lines go to stderr and, once set, to the run directory's `run.log`.
+struct Tee;
+
+impl std::io::Write for Tee {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let _ = std::io::stderr().write_all(buf);
+        if let Some(f) = RUN_LOG.get()
+            && let Ok(mut f) = f.lock()
+        {
+            let _ = f.write_all(buf);
+        }
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        std::io::stderr().flush()
+    }
+}
+
 fn init_logging(level: &str) -> Result<(), UserError> {
     use tracing_subscriber::EnvFilter;
     let filter = match std::env::var("RUST_LOG") {
@@ -134,7 +178,17 @@ fn init_logging(level: &str) -> Result<(), UserError> {
         _ => EnvFilter::try_new(level),
     }
     .map_err(|e| UserError(format!("invalid log level {level:?}: {e}")))?;
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    tracing_subscriber::fmt().with_env_filter(filter).with_ansi(false).with_writer(|| Tee).init();
+    // iceoryx2 logs through its own logger; keep it to warnings and errors.
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Warn);
+    Ok(())
+}
+
+/// Start copying log lines to `dir/run.log` (appending, so a resumed run keeps its history).
+fn log_to_run_dir(dir: &std::path::Path) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir)?;
+    let f = std::fs::OpenOptions::new().create(true).append(true).open(dir.join("run.log"))?;
+    let _ = RUN_LOG.set(std::sync::Mutex::new(f));
     Ok(())
 }
 
@@ -187,6 +241,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if workers == 0 {
                 return Err(UserError("--workers must be at least 1".into()).into());
             }
+            let dir = args.run_dir(&settings);
+            log_to_run_dir(&dir)?;
             let task = settings.task.load(&models_dir())?;
             let spec = train::policy_spec(&settings, &task);
             drop(task);
@@ -207,12 +263,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 },
                 depth: 2,
             })?;
-            let dir = args.run_dir(&settings);
             let mut evaluator = train::OnFarm(farm);
             let summary = train::train(&settings, &spec, &dir, &mut evaluator)?;
             evaluator.0.shutdown();
             print_summary(&summary);
             Ok(())
+        }
+        Command::Bench { env, workers, seconds, reps } => {
+            let task = env.parse().map_err(|e: hdca_tasks::TaskError| UserError(e.to_string()))?;
+            bench::run(task, &workers, seconds, reps)
+        }
+        Command::BenchLoop { env, seconds, offset } => {
+            let task = env.parse().map_err(|e: hdca_tasks::TaskError| UserError(e.to_string()))?;
+            bench::run_loop(task, seconds, offset)
         }
         Command::Worker { run_id, slot, env, arch, normalize } => {
             let task = env.parse().map_err(|e: hdca_tasks::TaskError| UserError(e.to_string()))?;
@@ -222,10 +285,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Train(args) => {
             let settings = Settings::resolve(&args.overrides())?;
+            let dir = args.run_dir(&settings);
+            log_to_run_dir(&dir)?;
             let task = settings.task.load(&models_dir())?;
             let spec = train::policy_spec(&settings, &task);
             let mut evaluator = train::InProcess::new(task, spec.clone(), settings.normalize);
-            let dir = args.run_dir(&settings);
             let summary = train::train(&settings, &spec, &dir, &mut evaluator)?;
             print_summary(&summary);
             Ok(())

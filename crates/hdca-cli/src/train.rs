@@ -163,7 +163,8 @@ pub fn train(
         });
         writeln!(metrics, "{line}")?;
         metrics.flush()?;
-        eprintln!(
+        let _ = writeln!(
+            crate::Tee,
             "iter {:>4} | return {:>9.2} ± {:<8.2} | {} | margin {:>+8.3} | {:>6.2}M steps | {:>7.0} rollouts/s | {}",
             report.iteration,
             report.current.mean,

@@ -350,7 +350,8 @@ impl Farm {
         norm: Option<&Normalizer>,
     ) -> Result<Vec<EvalResult>, FarmError> {
         let version = proposal.iteration;
-        let policy_words = encode_policy(params, norm.map(|n| (n.mean.as_slice(), n.std.as_slice())));
+        // Encoded only if some worker lacks this version (once per version, not per job).
+        let mut policy_words: Option<Vec<u64>> = None;
         let policy_header = InHeader {
             protocol: PROTOCOL_VERSION,
             kind: MSG_POLICY,
@@ -368,15 +369,21 @@ impl Farm {
         let mut remaining = proposal.evals.len();
         let mut last_check = Instant::now();
         while remaining > 0 {
-            // Hand out work: every worker keeps up to `depth` jobs; the queue is in request order.
-            let depth = self.opts.depth;
+            // Hand out work in request order: every worker keeps up to `depth` jobs queued so it
+            // never waits for the supervisor, except near the end of the queue, where a second
+            // queued job would leave another worker idle while this one still has work.
             let ports = self.ports.as_mut().expect("ports");
+            let ready = ports.slots.iter().filter(|s| s.ready).count();
             for slot in ports.slots.iter_mut().filter(|s| s.ready) {
+                let depth = if queue.len() > ready { self.opts.depth } else { 1 };
                 while slot.in_flight.len() < depth
                     && let Some(req) = queue.pop_front()
                 {
                     if slot.version != Some(version) {
-                        send_words(&slot.publisher, policy_header, &policy_words)?;
+                        let words = policy_words.get_or_insert_with(|| {
+                            encode_policy(params, norm.map(|n| (n.mean.as_slice(), n.std.as_slice())))
+                        });
+                        send_words(&slot.publisher, policy_header, words)?;
                         slot.version = Some(version);
                         self.policies_sent += 1;
                     }

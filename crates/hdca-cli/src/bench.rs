@@ -1,0 +1,216 @@
+//! `hdca-farm bench` (hidden; run through scripts/bench): the farm's throughput against the
+//! physical limit measured in the same invocation, job round-trip latency and peak memory.
+//!
+//! The limit: K single-process loops, started side by side as separate processes, each stepping
+//! the same Rust task with the same fixed linear policy through the same rollout code, with no
+//! IPC at all. The farm: K workers doing exactly that work, fed by the supervisor over iceoryx2.
+//! Both count environment steps per wall-clock second over the same duration; repetitions
+//! alternate the two and the median ratio is reported.
+
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use hdca_core::draws::{Stream, derive, kind};
+use hdca_core::{EvalRequest, Proposal};
+use hdca_farm::{Farm, FarmOptions};
+use hdca_policy::{Architecture, PolicySpec};
+use hdca_tasks::{Runner, TaskId, models_dir};
+use serde_json::json;
+
+const ROLLOUTS_PER_JOB: usize = 4;
+
+fn fixed_linear_params(spec: &PolicySpec) -> Vec<f64> {
+    // A fixed, mildly active policy: Hopper episodes of varied length, not all instant falls.
+    let mut rng = Stream::new(12345, &[kind::INIT]);
+    (0..spec.num_params()).map(|_| rng.uniform(-0.1, 0.1)).collect()
+}
+
+fn spec_for(task: &hdca_tasks::MujocoTask, arch: Architecture) -> PolicySpec {
+    let i = task.info();
+    PolicySpec::new(arch, i.obs_dim, i.act_dim, task.act_low().to_vec(), task.act_high().to_vec())
+}
+
+/// One no-IPC loop for `seconds`; prints `{"steps": N, "secs": T}`.
+pub fn run_loop(task_id: TaskId, seconds: f64, offset: u64) -> anyhow::Result<()> {
+    let task = task_id.load(&models_dir())?;
+    let spec = spec_for(&task, Architecture::Linear { bias: false });
+    let mut params = fixed_linear_params(&spec);
+    let mut runner = Runner::new(task, spec, false);
+    let (mut steps, mut job) = (0u64, 0u64);
+    let start = Instant::now();
+    while start.elapsed().as_secs_f64() < seconds {
+        let seeds = (0..ROLLOUTS_PER_JOB as u64).map(|m| derive(offset, &[kind::ROLLOUT, job, m])).collect();
+        let r = runner.evaluate_request(&mut params, &[], &EvalRequest { index: 0, deltas: vec![], seeds }, None);
+        steps += r.steps.iter().sum::<u64>();
+        job += 1;
+    }
+    println!("{}", json!({"steps": steps, "secs": start.elapsed().as_secs_f64()}));
+    Ok(())
+}
+
+fn limit_steps_per_s(exe: &PathBuf, task: TaskId, k: usize, seconds: f64) -> anyhow::Result<f64> {
+    let children: Vec<_> = (0..k)
+        .map(|i| {
+            Command::new(exe)
+                .args([
+                    "--log-level",
+                    "warn",
+                    "bench-loop",
+                    "--env",
+                    &task.to_string(),
+                    "--seconds",
+                    &seconds.to_string(),
+                ])
+                .args(["--offset", &i.to_string()])
+                .stdout(Stdio::piped())
+                .spawn()
+        })
+        .collect::<Result<_, _>>()?;
+    let mut total = 0.0;
+    for c in children {
+        let out = c.wait_with_output()?;
+        anyhow::ensure!(out.status.success(), "bench-loop failed");
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout)?;
+        total += v["steps"].as_f64().unwrap() / v["secs"].as_f64().unwrap();
+    }
+    Ok(total)
+}
+
+fn farm_options(exe: &PathBuf, task: TaskId, spec: PolicySpec, workers: usize, arch: &str) -> FarmOptions {
+    FarmOptions {
+        workers,
+        task,
+        spec,
+        normalize: false,
+        exe: exe.clone(),
+        worker_command: vec!["--log-level".into(), "warn".into(), "worker".into()],
+        worker_args: vec!["--arch".into(), arch.into()],
+        depth: 2,
+    }
+}
+
+fn farm_steps_per_s(farm: &mut Farm, params: &[f64], seconds: f64, jobs_per_batch: usize) -> anyhow::Result<f64> {
+    let (mut steps, mut iteration) = (0u64, 0u64);
+    let start = Instant::now();
+    while start.elapsed().as_secs_f64() < seconds {
+        let evals = (0..jobs_per_batch as u64)
+            .map(|j| EvalRequest {
+                index: j as u32,
+                deltas: vec![],
+                seeds: (0..ROLLOUTS_PER_JOB as u64).map(|m| derive(99, &[kind::ROLLOUT, iteration, j, m])).collect(),
+            })
+            .collect();
+        let p = Proposal { iteration, block: vec![], evals };
+        for r in farm.evaluate(&p, params, None)? {
+            steps += r.steps.iter().sum::<u64>();
+        }
+        iteration += 1;
+    }
+    Ok(steps as f64 / start.elapsed().as_secs_f64())
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let n = v.len();
+    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+}
+
+fn vm_hwm_kib(pid: u32) -> Option<u64> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    s.lines().find(|l| l.starts_with("VmHWM:"))?.split_whitespace().nth(1)?.parse().ok()
+}
+
+/// Round-trip latency of a job that runs no rollout, so only IPC and bookkeeping are timed.
+fn latency(exe: &PathBuf, hidden: usize, jobs: usize) -> anyhow::Result<serde_json::Value> {
+    let task = TaskId::Hopper.load(&models_dir())?;
+    let arch = Architecture::Mlp { hidden };
+    let spec = spec_for(&task, arch);
+    let n_params = spec.num_params();
+    let params = vec![0.001; n_params];
+    let mut farm = Farm::start(farm_options(exe, TaskId::Hopper, spec, 1, &format!("mlp:{hidden}")))?;
+    let block: Vec<u32> = (0..10).collect();
+    let one = |iteration: u64| Proposal {
+        iteration,
+        block: block.clone(),
+        evals: vec![EvalRequest { index: 1, deltas: vec![0.01; 10], seeds: vec![] }],
+    };
+    // The first job of a version carries the base policy to the worker once.
+    let t = Instant::now();
+    farm.evaluate(&one(0), &params, None)?;
+    let first = t.elapsed().as_secs_f64() * 1e6;
+    let mut lat: Vec<f64> = (0..jobs)
+        .map(|_| {
+            let t = Instant::now();
+            farm.evaluate(&one(0), &params, None).map(|_| t.elapsed().as_secs_f64() * 1e6)
+        })
+        .collect::<Result<_, _>>()?;
+    lat.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let p = |q: f64| lat[((lat.len() as f64 - 1.0) * q).round() as usize];
+    let worker_hwm = farm.worker_pids().first().and_then(|&pid| vm_hwm_kib(pid));
+    Ok(json!({"params": n_params, "jobs": jobs, "p50_us": p(0.5), "p99_us": p(0.99),
+              "first_job_with_policy_us": first, "worker_peak_rss_kib": worker_hwm,
+              "policies_sent": farm.policies_sent, "jobs_sent": farm.jobs_sent}))
+}
+
+/// The whole benchmark; a human table on stderr, one JSON document on stdout.
+pub fn run(task: TaskId, workers: &[usize], seconds: f64, reps: usize) -> anyhow::Result<()> {
+    let exe = std::env::current_exe()?;
+    let t = task.load(&models_dir())?;
+    let spec = spec_for(&t, Architecture::Linear { bias: false });
+    let params = fixed_linear_params(&spec);
+    drop(t);
+    let mut throughput = Vec::new();
+    for &k in workers {
+        let mut farm = Farm::start(farm_options(&exe, task, spec.clone(), k, "linear"))?;
+        let (mut limits, mut farms, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
+        for rep in 0..reps {
+            // Alternate the order so slow drift of the shared machine hits both sides alike.
+            let (l, f) = if rep % 2 == 0 {
+                let l = limit_steps_per_s(&exe, task, k, seconds)?;
+                (l, farm_steps_per_s(&mut farm, &params, seconds, 32 * k)?)
+            } else {
+                let f = farm_steps_per_s(&mut farm, &params, seconds, 32 * k)?;
+                (limit_steps_per_s(&exe, task, k, seconds)?, f)
+            };
+            eprintln!(
+                "  {task} workers={k} rep {rep}: limit {l:>9.0} steps/s  farm {f:>9.0} steps/s  ratio {:.3}",
+                f / l
+            );
+            limits.push(l);
+            farms.push(f);
+            ratios.push(f / l);
+        }
+        let worker_hwm = farm.worker_pids().first().and_then(|&pid| vm_hwm_kib(pid));
+        drop(farm);
+        let r = json!({"workers": k, "seconds_per_side": seconds, "reps": reps,
+            "limit_steps_per_s_median": median(&mut limits), "farm_steps_per_s_median": median(&mut farms),
+            "ratio_median": median(&mut ratios.clone()), "ratios": ratios, "worker_peak_rss_kib": worker_hwm});
+        eprintln!(
+            "{task} workers={k}: median limit {:.0} steps/s, farm {:.0} steps/s, ratio {:.3} (target >= 0.95)",
+            r["limit_steps_per_s_median"].as_f64().unwrap(),
+            r["farm_steps_per_s_median"].as_f64().unwrap(),
+            r["ratio_median"].as_f64().unwrap()
+        );
+        throughput.push(r);
+    }
+    let lat_small = latency(&exe, 66, 2000)?;
+    eprintln!(
+        "latency, {} params: p50 {:.0} us, p99 {:.0} us",
+        lat_small["params"], lat_small["p50_us"], lat_small["p99_us"]
+    );
+    let lat_big = latency(&exe, 6667, 2000)?;
+    eprintln!(
+        "latency, {} params: p50 {:.0} us, p99 {:.0} us",
+        lat_big["params"], lat_big["p50_us"], lat_big["p99_us"]
+    );
+    let sup_hwm = vm_hwm_kib(std::process::id());
+    eprintln!("peak RSS: supervisor (bench process) {} KiB", sup_hwm.unwrap_or(0));
+    println!(
+        "{:#}",
+        json!({"task": task.to_string(), "throughput": throughput, "latency": [lat_small, lat_big],
+               "supervisor_peak_rss_kib": sup_hwm, "nproc": std::thread::available_parallelism().map_or(0, |n| n.get())})
+    );
+    let _ = Duration::ZERO;
+    Ok(())
+}

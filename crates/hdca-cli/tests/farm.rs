@@ -1,0 +1,148 @@
+//! The farm with real worker processes and real iceoryx2 messages.
+
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_hdca-farm"))
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("hdca-farm-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn shm_files_with_prefix(prefix: &str) -> Vec<String> {
+    std::fs::read_dir("/dev/shm")
+        .map(|d| {
+            d.flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with(prefix))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// The run id the supervisor logged ("farm ready ... run_id=XXXXXXXX").
+fn run_id_from_log(stderr: &str) -> Option<String> {
+    let i = stderr.find("run_id=")?;
+    Some(stderr[i + 7..].chars().take_while(|c| c.is_ascii_hexdigit()).collect())
+}
+
+#[test]
+fn policies_are_identical_for_one_two_and_three_workers() {
+    let mut bytes = Vec::new();
+    for workers in ["1", "2", "3"] {
+        let dir = tmp(&format!("det{workers}"));
+        let o = bin()
+            .args(["--log-level", "warn", "start", "--env", "Hopper", "--workers", workers, "--max-iterations", "3"])
+            .args(["--candidates", "6"])
+            .arg("--run-dir")
+            .arg(&dir)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "workers={workers}: {}", String::from_utf8_lossy(&o.stderr));
+        bytes.push((std::fs::read(dir.join("policy.json")).unwrap(), std::fs::read(dir.join("best.json")).unwrap()));
+        let metrics = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+        assert_eq!(metrics.lines().count(), 3);
+    }
+    // The in-process trainer is the reference the farm must reproduce.
+    let dir = tmp("det-inproc");
+    let o = bin()
+        .args(["--log-level", "warn", "train", "--env", "Hopper", "--max-iterations", "3", "--candidates", "6"])
+        .arg("--run-dir")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    bytes.push((std::fs::read(dir.join("policy.json")).unwrap(), std::fs::read(dir.join("best.json")).unwrap()));
+    for b in &bytes[1..] {
+        assert!(b == &bytes[0], "policy bytes differ between worker counts");
+    }
+}
+
+#[test]
+fn sigterm_stops_the_run_removes_workers_and_shared_memory() {
+    let dir = tmp("sigterm");
+    let mut child = bin()
+        .args(["start", "--env", "HalfCheetah", "--workers", "2", "--max-iterations", "1000"])
+        .arg("--run-dir")
+        .arg(&dir)
+        .stderr(Stdio::piped())
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    // Wait (bounded) for the first iteration to be recorded, so the farm is mid-run.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while std::fs::read_to_string(dir.join("metrics.jsonl")).map_or(true, |m| m.is_empty()) {
+        assert!(Instant::now() < deadline, "no iteration recorded within 120 s");
+        assert!(child.try_wait().unwrap().is_none(), "supervisor exited early");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let workers = worker_pids(child.id());
+    assert_eq!(workers.len(), 2, "expected 2 worker processes, found {workers:?}");
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGTERM).unwrap();
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(130), "{stderr}");
+    for pid in workers {
+        assert!(!std::path::Path::new(&format!("/proc/{pid}")).exists(), "worker {pid} survived");
+    }
+    let run_id = run_id_from_log(&stderr).expect("run id in the log");
+    assert!(shm_files_with_prefix(&format!("hf{run_id}_")).is_empty(), "shared memory left behind");
+    let status: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("status.json")).unwrap()).unwrap();
+    assert_eq!(status["state"], "interrupted");
+    assert!(status["iteration"].as_u64().unwrap() >= 1);
+}
+
+/// Children of `pid` (from /proc).
+fn worker_pids(pid: u32) -> Vec<u32> {
+    std::fs::read_to_string(format!("/proc/{pid}/task/{pid}/children"))
+        .unwrap_or_default()
+        .split_whitespace()
+        .filter_map(|p| p.parse().ok())
+        .collect()
+}
+
+/// CPU seconds (user + system) a process has used, from /proc/PID/stat.
+fn cpu_seconds(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    let fields: Vec<&str> = stat.rsplit_once(')').unwrap().1.split_whitespace().collect();
+    let ticks: f64 = fields[11].parse::<f64>().unwrap() + fields[12].parse::<f64>().unwrap();
+    // SAFETY: sysconf has no preconditions.
+    ticks / unsafe { nix::libc::sysconf(nix::libc::_SC_CLK_TCK) } as f64
+}
+
+#[test]
+fn an_idle_farm_uses_no_cpu() {
+    // A farm whose workers have nothing to do must block in iceoryx2 waits, not spin. This
+    // measures CPU time, not wall time: a spinning process burns ~1 CPU-second per second.
+    let farm = hdca_farm::Farm::start(hdca_farm::FarmOptions {
+        workers: 2,
+        task: hdca_tasks::TaskId::Swimmer,
+        spec: hdca_policy::PolicySpec::new(
+            hdca_policy::Architecture::Linear { bias: false },
+            8,
+            2,
+            vec![-1.0; 2],
+            vec![1.0; 2],
+        ),
+        normalize: false,
+        exe: PathBuf::from(env!("CARGO_BIN_EXE_hdca-farm")),
+        worker_command: vec!["worker".into()],
+        worker_args: vec!["--arch".into(), "linear".into()],
+        depth: 2,
+    })
+    .unwrap();
+    let pids = farm.worker_pids();
+    let before: Vec<f64> = pids.iter().map(|&p| cpu_seconds(p)).collect();
+    std::thread::sleep(Duration::from_secs(2));
+    let used: Vec<f64> = pids.iter().zip(&before).map(|(&p, b)| cpu_seconds(p) - b).collect();
+    drop(farm);
+    for u in &used {
+        assert!(*u < 0.2, "an idle worker used {u:.2} CPU-seconds in 2 s: {used:?}");
+    }
+}
