@@ -7,7 +7,7 @@
 //! Both count environment steps per wall-clock second over the same duration; repetitions
 //! alternate the two and the median ratio is reported.
 
-use std::path::PathBuf;
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -49,7 +49,7 @@ pub fn run_loop(task_id: TaskId, seconds: f64, offset: u64) -> anyhow::Result<()
     Ok(())
 }
 
-fn limit_steps_per_s(exe: &PathBuf, task: TaskId, k: usize, seconds: f64) -> anyhow::Result<f64> {
+fn limit_steps_per_s(exe: &Path, task: TaskId, k: usize, seconds: f64) -> anyhow::Result<f64> {
     let children: Vec<_> = (0..k)
         .map(|i| {
             Command::new(exe)
@@ -77,13 +77,13 @@ fn limit_steps_per_s(exe: &PathBuf, task: TaskId, k: usize, seconds: f64) -> any
     Ok(total)
 }
 
-fn farm_options(exe: &PathBuf, task: TaskId, spec: PolicySpec, workers: usize, arch: &str) -> FarmOptions {
+fn farm_options(exe: &Path, task: TaskId, spec: PolicySpec, workers: usize, arch: &str) -> FarmOptions {
     FarmOptions {
         workers,
         task,
         spec,
         normalize: false,
-        exe: exe.clone(),
+        exe: exe.to_path_buf(),
         worker_command: vec!["--log-level".into(), "warn".into(), "worker".into()],
         worker_args: vec!["--arch".into(), arch.into()],
         depth: 2,
@@ -122,7 +122,7 @@ fn vm_hwm_kib(pid: u32) -> Option<u64> {
 }
 
 /// Round-trip latency of a job that runs no rollout, so only IPC and bookkeeping are timed.
-fn latency(exe: &PathBuf, hidden: usize, jobs: usize) -> anyhow::Result<serde_json::Value> {
+fn latency(exe: &Path, hidden: usize, jobs: usize) -> anyhow::Result<serde_json::Value> {
     let task = TaskId::Hopper.load(&models_dir())?;
     let arch = Architecture::Mlp { hidden };
     let spec = spec_for(&task, arch);
