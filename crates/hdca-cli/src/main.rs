@@ -5,8 +5,10 @@
 //! input: flags, config files, policy files).
 
 mod bench;
+mod checkpoint;
 mod eval;
 mod settings;
+mod status;
 mod train;
 
 use std::path::PathBuf;
@@ -15,7 +17,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 use hdca_core::Algorithm;
 use hdca_policy::Architecture;
-use hdca_tasks::models_dir;
+use hdca_tasks::{TaskId, models_dir};
 
 use settings::{Overrides, Settings};
 
@@ -122,14 +124,52 @@ enum Command {
     },
     /// Train in this process (no farm): the reference loop, handy for small runs and tests.
     Train(RunArgs),
-    /// Run a policy file for some episodes and print mean, std and per-episode returns.
-    Eval {
-        /// Task the policy is for.
+    /// Continue a stopped or killed run from its newest checkpoint.
+    Resume {
+        /// The run directory.
+        run_dir: PathBuf,
+        /// Simulator processes to fork (0 = train in this process).
+        #[arg(long, default_value_t = 2)]
+        workers: usize,
+        /// New iteration limit (counts all iterations of the run).
         #[arg(long)]
-        env: String,
+        max_iterations: Option<u64>,
+        /// New environment-step budget.
+        #[arg(long)]
+        max_env_steps: Option<u64>,
+        /// Resume even though the run directory's config.toml differs from the checkpoint's.
+        #[arg(long)]
+        force_config: bool,
+    },
+    /// Show where a run is: iteration, returns, whether a live supervisor owns it.
+    Status {
+        /// The run directory.
+        run_dir: PathBuf,
+        /// Print one JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write a run's current policy (or its best with --best) to a policy file.
+    Export {
+        /// The run directory.
+        run_dir: PathBuf,
+        /// Output file.
+        #[arg(long)]
+        out: PathBuf,
+        /// Export best.json instead of policy.json.
+        #[arg(long)]
+        best: bool,
+    },
+    /// Run a policy for some episodes and print mean, std and per-episode returns.
+    Eval {
+        /// A run directory (uses its policy.json and task); or give --env and --policy.
+        run_dir: Option<PathBuf>,
+        /// Task the policy is for (default: the run directory's task).
+        #[arg(long)]
+        env: Option<String>,
         /// Policy file (JSON, see README).
         #[arg(long)]
-        policy: PathBuf,
+        policy: Option<PathBuf>,
         /// Episodes to run.
         #[arg(long, default_value_t = 10)]
         episodes: usize,
@@ -237,36 +277,88 @@ fn parse_arch(s: &str) -> Result<Architecture, UserError> {
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Start { run: args, workers } => {
-            let settings = Settings::resolve(&args.overrides())?;
             if workers == 0 {
-                return Err(UserError("--workers must be at least 1".into()).into());
+                return Err(UserError("--workers must be at least 1 (or use `train` for in-process)".into()).into());
             }
+            let settings = Settings::resolve(&args.overrides())?;
             let dir = args.run_dir(&settings);
+            let _lock = checkpoint::RunLock::acquire(&dir)?;
             log_to_run_dir(&dir)?;
-            let task = settings.task.load(&models_dir())?;
-            let spec = train::policy_spec(&settings, &task);
-            drop(task);
-            let exe = std::env::current_exe()?;
-            let farm = hdca_farm::Farm::start(hdca_farm::FarmOptions {
-                workers,
-                task: settings.task,
-                spec: spec.clone(),
-                normalize: settings.normalize,
-                exe,
-                worker_command: vec!["worker".into()],
-                worker_args: {
-                    let mut v = vec!["--arch".to_string(), arch_arg(settings.arch)];
-                    if settings.normalize {
-                        v.push("--normalize".into());
-                    }
-                    v
-                },
-                depth: 2,
-            })?;
-            let mut evaluator = train::OnFarm(farm);
-            let summary = train::train(&settings, &spec, &dir, &mut evaluator)?;
-            evaluator.0.shutdown();
-            print_summary(&summary);
+            let spec = spec_of(&settings)?;
+            let session = train::fresh_session(&settings, &spec, &dir)?;
+            run_session(&settings, &spec, &dir, session, workers)
+        }
+        Command::Train(args) => {
+            let settings = Settings::resolve(&args.overrides())?;
+            let dir = args.run_dir(&settings);
+            let _lock = checkpoint::RunLock::acquire(&dir)?;
+            log_to_run_dir(&dir)?;
+            let spec = spec_of(&settings)?;
+            let session = train::fresh_session(&settings, &spec, &dir)?;
+            run_session(&settings, &spec, &dir, session, 0)
+        }
+        Command::Resume { run_dir, workers, max_iterations, max_env_steps, force_config } => {
+            let _lock = checkpoint::RunLock::acquire(&run_dir)?;
+            log_to_run_dir(&run_dir)?;
+            let cfg_path = run_dir.join("config.toml");
+            let file_cfg = settings::ConfigFile::read(&cfg_path)?;
+            let (path, mut ckpt) = checkpoint::newest(&run_dir)?;
+            let strip_stop = |c: &settings::ConfigFile| settings::ConfigFile { stop: None, ..c.clone() };
+            if strip_stop(&file_cfg) != strip_stop(&ckpt.config) {
+                if !force_config {
+                    return Err(UserError(format!(
+                        "{} differs from the configuration checkpoint {} was written with; \
+                         restore it, or pass --force-config to continue with the edited file",
+                        cfg_path.display(),
+                        path.display()
+                    ))
+                    .into());
+                }
+                tracing::warn!("continuing with the edited {}", cfg_path.display());
+            }
+            let cfg = if force_config { file_cfg } else { ckpt.config.clone() };
+            let task: TaskId = cfg
+                .task
+                .as_deref()
+                .unwrap_or_default()
+                .parse()
+                .map_err(|e: hdca_tasks::TaskError| UserError(e.to_string()))?;
+            let mut settings = Settings::from_complete(task, cfg)?;
+            let mut termination = ckpt.optimizer.config.termination.clone();
+            if max_iterations.is_some() {
+                termination.max_iterations = max_iterations;
+            }
+            if max_env_steps.is_some() {
+                termination.max_env_steps = max_env_steps;
+            }
+            if force_config {
+                // The edited hyperparameters take over; the seed and counters continue.
+                let mut c = settings.hdca.clone();
+                c.seed = ckpt.optimizer.config.seed;
+                ckpt.optimizer.config = c;
+            }
+            settings.hdca.termination = termination.clone();
+            let spec = spec_of(&settings)?;
+            if ckpt.optimizer.params.len() != spec.num_params() {
+                return Err(UserError(format!(
+                    "checkpoint {} holds {} parameters, the configured policy has {}",
+                    path.display(),
+                    ckpt.optimizer.params.len(),
+                    spec.num_params()
+                ))
+                .into());
+            }
+            tracing::info!(checkpoint = %path.display(), iteration = ckpt.optimizer.iteration, "resuming");
+            let mut session = train::resumed_session(&run_dir, ckpt)?;
+            session.opt.set_termination(termination);
+            run_session(&settings, &spec, &run_dir, session, workers)
+        }
+        Command::Status { run_dir, json } => status::run(&run_dir, json),
+        Command::Export { run_dir, out, best } => {
+            let src = run_dir.join(if best { "best.json" } else { "policy.json" });
+            let doc = hdca_policy::PolicyFile::read(&src).map_err(|e| UserError(e.to_string()))?;
+            doc.write(&out)?;
+            eprintln!("wrote {} ({} policy for {})", out.display(), if best { "best" } else { "current" }, doc.task);
             Ok(())
         }
         Command::Bench { env, workers, seconds, reps } => {
@@ -283,19 +375,61 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             hdca_farm::worker::run(&args)?;
             Ok(())
         }
-        Command::Train(args) => {
-            let settings = Settings::resolve(&args.overrides())?;
-            let dir = args.run_dir(&settings);
-            log_to_run_dir(&dir)?;
-            let task = settings.task.load(&models_dir())?;
-            let spec = train::policy_spec(&settings, &task);
-            let mut evaluator = train::InProcess::new(task, spec.clone(), settings.normalize);
-            let summary = train::train(&settings, &spec, &dir, &mut evaluator)?;
-            print_summary(&summary);
-            Ok(())
+        Command::Eval { run_dir, env, policy, episodes, seed, json } => {
+            let (env, policy) = match (run_dir, env, policy) {
+                (Some(dir), env, None) => {
+                    let cfg = settings::ConfigFile::read(&dir.join("config.toml"))?;
+                    (env.or(cfg.task).unwrap_or_default(), dir.join("policy.json"))
+                }
+                (None, Some(env), Some(policy)) => (env, policy),
+                _ => {
+                    return Err(UserError("give a run directory, or both --env and --policy".into()).into());
+                }
+            };
+            eval::run(&env, &policy, episodes, seed, json)
         }
-        Command::Eval { env, policy, episodes, seed, json } => eval::run(&env, &policy, episodes, seed, json),
     }
+}
+
+fn spec_of(settings: &Settings) -> anyhow::Result<hdca_policy::PolicySpec> {
+    let task = settings.task.load(&models_dir())?;
+    Ok(train::policy_spec(settings, &task))
+}
+
+/// Run a session in process (`workers == 0`) or on a farm, then print the summary.
+fn run_session(
+    settings: &Settings,
+    spec: &hdca_policy::PolicySpec,
+    dir: &std::path::Path,
+    session: train::Session,
+    workers: usize,
+) -> anyhow::Result<()> {
+    let summary = if workers == 0 {
+        let task = settings.task.load(&models_dir())?;
+        let mut evaluator = train::InProcess::new(task, spec.clone(), settings.normalize);
+        train::run(settings, spec, dir, session, &mut evaluator)?
+    } else {
+        let mut worker_args = vec!["--arch".to_string(), arch_arg(settings.arch)];
+        if settings.normalize {
+            worker_args.push("--normalize".into());
+        }
+        let farm = hdca_farm::Farm::start(hdca_farm::FarmOptions {
+            workers,
+            task: settings.task,
+            spec: spec.clone(),
+            normalize: settings.normalize,
+            exe: std::env::current_exe()?,
+            worker_command: vec!["worker".into()],
+            worker_args,
+            depth: 2,
+        })?;
+        let mut evaluator = train::OnFarm(farm);
+        let summary = train::run(settings, spec, dir, session, &mut evaluator)?;
+        evaluator.0.shutdown();
+        summary
+    };
+    print_summary(&summary);
+    Ok(())
 }
 
 /// One JSON line on stdout: where the run is and how it ended.

@@ -1,11 +1,13 @@
-//! The training loop shared by every way of evaluating (in process now, the farm later): ask the
-//! optimizer, evaluate, tell, record. It owns the run directory:
+//! The training loop shared by every way of evaluating (in process or on the farm) and by fresh
+//! and resumed runs: ask the optimizer, evaluate, tell, record, checkpoint. It owns the run
+//! directory:
 //!
 //! - `config.toml`   the resolved configuration;
 //! - `metrics.jsonl` one JSON object per iteration (see README "metrics.jsonl");
 //! - `policy.json`   the current policy after the latest iteration (policy file format);
 //! - `best.json`     the policy whose fresh evaluation had the highest mean − std so far;
-//! - `status.json`   where the run stopped and why.
+//! - `status.json`   where the run stopped and why;
+//! - `checkpoints/`  the last few checkpoints (see [`crate::checkpoint`]).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -17,6 +19,7 @@ use hdca_policy::{Normalizer, PolicyFile, PolicySpec};
 use hdca_tasks::{MujocoTask, Runner};
 use serde_json::json;
 
+use crate::checkpoint::{self, Checkpoint};
 use crate::settings::Settings;
 
 /// Something that evaluates a proposal's requests against base parameters θ^i.
@@ -28,6 +31,14 @@ pub trait Evaluator {
         params: &[f64],
         norm: Option<&Normalizer>,
     ) -> anyhow::Result<Vec<EvalResult>>;
+    /// (worker restarts, jobs re-queued) so far in this process.
+    fn fault_counters(&self) -> (u64, u64) {
+        (0, 0)
+    }
+    /// Process ids of live workers, for `status`.
+    fn worker_pids(&self) -> Vec<u32> {
+        Vec::new()
+    }
 }
 
 /// Evaluation in this process, one rollout after another.
@@ -67,6 +78,12 @@ impl Evaluator for OnFarm {
     ) -> anyhow::Result<Vec<EvalResult>> {
         Ok(self.0.evaluate(proposal, params, norm)?)
     }
+    fn fault_counters(&self) -> (u64, u64) {
+        (self.0.worker_restarts, self.0.jobs_requeued)
+    }
+    fn worker_pids(&self) -> Vec<u32> {
+        self.0.worker_pids()
+    }
 }
 
 /// The policy spec of a run, with the loaded model's action bounds.
@@ -85,32 +102,114 @@ pub struct Summary {
     pub run_dir: PathBuf,
 }
 
-/// Train from scratch into `run_dir`, evaluating with `evaluator`.
-pub fn train(
+/// An optimizer with the bookkeeping that survives a resume.
+pub struct Session {
+    /// The optimizer.
+    pub opt: Hdca,
+    /// Best mean − std so far.
+    pub best_score: Option<f64>,
+    /// Wall time of earlier sessions.
+    pub elapsed_before: f64,
+    /// Worker restarts of earlier sessions.
+    pub restarts_before: u64,
+    /// Jobs re-queued in earlier sessions.
+    pub requeued_before: u64,
+}
+
+/// A fresh run into `run_dir`.
+pub fn fresh_session(settings: &Settings, spec: &PolicySpec, run_dir: &Path) -> anyhow::Result<Session> {
+    std::fs::create_dir_all(run_dir).with_context(|| format!("creating run directory {}", run_dir.display()))?;
+    if !checkpoint::list(run_dir).is_empty() {
+        return Err(crate::UserError(format!(
+            "{} already holds a run; continue it with `hdca-farm resume {}` or pick another --run-dir",
+            run_dir.display(),
+            run_dir.display()
+        ))
+        .into());
+    }
+    write_atomic(&run_dir.join("config.toml"), settings.resolved_toml().as_bytes())?;
+    std::fs::File::create(run_dir.join("metrics.jsonl"))?;
+    let obs_dim = settings.normalize.then_some(spec.obs_dim);
+    let opt = Hdca::new(settings.hdca.clone(), spec.initial_params(settings.hdca.seed), obs_dim)
+        .map_err(|e| crate::UserError(e.to_string()))?;
+    PolicyFile::from_params(&settings.task.to_string(), spec, opt.params(), None)
+        .write(&run_dir.join("policy.json"))?;
+    Ok(Session { opt, best_score: None, elapsed_before: 0.0, restarts_before: 0, requeued_before: 0 })
+}
+
+/// Continue a run from its checkpoint; drops metrics lines of iterations the checkpoint predates
+/// (they were written after it, by an iteration that is about to be run again identically).
+pub fn resumed_session(run_dir: &Path, ckpt: Checkpoint) -> anyhow::Result<Session> {
+    let opt = Hdca::restore(ckpt.optimizer).map_err(|e| crate::UserError(e.to_string()))?;
+    let metrics_path = run_dir.join("metrics.jsonl");
+    let kept: Vec<String> = std::fs::read_to_string(&metrics_path)
+        .unwrap_or_default()
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["iteration"].as_u64())
+                .is_some_and(|i| i < opt.iteration())
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    write_atomic(&metrics_path, kept.concat().as_bytes())?;
+    Ok(Session {
+        opt,
+        best_score: ckpt.best_score,
+        elapsed_before: ckpt.elapsed_s,
+        restarts_before: ckpt.worker_restarts,
+        requeued_before: ckpt.jobs_requeued,
+    })
+}
+
+fn write_checkpoint(
+    settings: &Settings,
+    run_dir: &Path,
+    s: &Session,
+    elapsed: f64,
+    ev: &dyn Evaluator,
+) -> anyhow::Result<()> {
+    let (r, q) = ev.fault_counters();
+    let ckpt = Checkpoint {
+        format: checkpoint::CHECKPOINT_FORMAT.into(),
+        version: checkpoint::CHECKPOINT_VERSION,
+        config: settings.resolved.clone(),
+        optimizer: s.opt.state(),
+        best_score: s.best_score,
+        elapsed_s: elapsed,
+        worker_restarts: s.restarts_before + r,
+        jobs_requeued: s.requeued_before + q,
+    };
+    checkpoint::write(run_dir, &ckpt)?;
+    Ok(())
+}
+
+/// Run iterations until the optimizer stops (or evaluation fails), checkpointing after each.
+pub fn run(
     settings: &Settings,
     spec: &PolicySpec,
     run_dir: &Path,
+    mut s: Session,
     evaluator: &mut dyn Evaluator,
 ) -> anyhow::Result<Summary> {
-    std::fs::create_dir_all(run_dir).with_context(|| format!("creating run directory {}", run_dir.display()))?;
-    write_atomic(&run_dir.join("config.toml"), settings.resolved_toml().as_bytes())?;
-    let obs_dim = settings.normalize.then_some(spec.obs_dim);
-    let mut opt = Hdca::new(settings.hdca.clone(), spec.initial_params(settings.hdca.seed), obs_dim)
-        .map_err(|e| crate::UserError(e.to_string()))?;
-    let metrics_path = run_dir.join("metrics.jsonl");
-    let mut metrics =
-        std::fs::File::create(&metrics_path).with_context(|| format!("creating {}", metrics_path.display()))?;
     let task_name = settings.task.to_string();
     let started = Instant::now();
-    let mut best_score = f64::NEG_INFINITY;
+    let elapsed = |t: &Instant| s_elapsed(t);
+    fn s_elapsed(t: &Instant) -> f64 {
+        t.elapsed().as_secs_f64()
+    }
+    let mut metrics = std::fs::OpenOptions::new().append(true).create(true).open(run_dir.join("metrics.jsonl"))?;
+    write_checkpoint(settings, run_dir, &s, s.elapsed_before, evaluator)?;
     let mut last = None;
-    PolicyFile::from_params(&task_name, spec, opt.params(), None).write(&run_dir.join("policy.json"))?;
-    tracing::info!(task = %task_name, algo = %settings.hdca.algorithm, params = spec.num_params(), run_dir = %run_dir.display(), "training");
+    tracing::info!(task = %task_name, algo = %settings.hdca.algorithm, params = spec.num_params(),
+                   iteration = s.opt.iteration(), run_dir = %run_dir.display(), "training");
+    write_live(run_dir, evaluator);
 
-    while let Ok(proposal) = opt.ask() {
-        let norm = opt.obs_stats().map(Normalizer::from_stats);
-        let params_before = opt.params().to_vec();
-        let count_before = opt.obs_stats().map_or(0, |s| s.count);
+    while let Ok(proposal) = s.opt.ask() {
+        let norm = s.opt.obs_stats().map(Normalizer::from_stats);
+        let params_before = s.opt.params().to_vec();
+        let count_before = s.opt.obs_stats().map_or(0, |st| st.count);
         let t0 = Instant::now();
         let results = match evaluator.evaluate(&proposal, &params_before, norm.as_ref()) {
             Ok(r) => r,
@@ -120,30 +219,31 @@ pub fn train(
                     .is_some_and(|f| matches!(f, hdca_farm::FarmError::Interrupted));
                 let status = json!({
                     "state": if interrupted { "interrupted" } else { "failed" },
-                    "iteration": opt.iteration(),
-                    "note": "stopped during this iteration; policy.json holds the policy it started from",
+                    "iteration": s.opt.iteration(),
+                    "note": "stopped during this iteration; `hdca-farm resume` continues from the last checkpoint",
                     "error": format!("{e:#}"),
-                    "elapsed_s": started.elapsed().as_secs_f64(),
+                    "elapsed_s": s.elapsed_before + elapsed(&started),
                 });
                 write_atomic(&run_dir.join("status.json"), format!("{status:#}\n").as_bytes())?;
                 return Err(e);
             }
         };
         let eval_secs = t0.elapsed().as_secs_f64();
-        let report = opt.tell(&results).context("optimizer rejected the results")?;
-        let elapsed = started.elapsed().as_secs_f64();
+        let report = s.opt.tell(&results).context("optimizer rejected the results")?;
+        let total_elapsed = s.elapsed_before + elapsed(&started);
         let score = report.current.mean - report.current.std();
         // θ^i (the policy just measured) is what the score belongs to.
-        if score > best_score {
-            best_score = score;
+        if s.best_score.is_none_or(|b| score > b) {
+            s.best_score = Some(score);
             PolicyFile::from_params(&task_name, spec, &params_before, norm.as_ref().map(|n| (n, count_before)))
                 .write(&run_dir.join("best.json"))?;
         }
-        let norm_after = opt.obs_stats().map(Normalizer::from_stats);
-        let count_after = opt.obs_stats().map_or(0, |s| s.count);
-        PolicyFile::from_params(&task_name, spec, opt.params(), norm_after.as_ref().map(|n| (n, count_after)))
+        let norm_after = s.opt.obs_stats().map(Normalizer::from_stats);
+        let count_after = s.opt.obs_stats().map_or(0, |st| st.count);
+        PolicyFile::from_params(&task_name, spec, s.opt.params(), norm_after.as_ref().map(|n| (n, count_after)))
             .write(&run_dir.join("policy.json"))?;
         let rollouts_this = (proposal.evals.len() * settings.hdca.rollouts) as f64;
+        let (restarts, requeued) = evaluator.fault_counters();
         let line = json!({
             "iteration": report.iteration,
             "mean": report.current.mean,
@@ -156,13 +256,17 @@ pub fn train(
             "iteration_env_steps": report.iteration_env_steps,
             "env_steps": report.env_steps,
             "rollouts": report.rollouts,
-            "elapsed_s": elapsed,
+            "elapsed_s": total_elapsed,
             "rollouts_per_s": rollouts_this / eval_secs.max(1e-9),
             "env_steps_per_s": report.iteration_env_steps as f64 / eval_secs.max(1e-9),
-            "stop": report.stop.as_ref().map(|s| s.to_string()),
+            "worker_restarts": s.restarts_before + restarts,
+            "jobs_requeued": s.requeued_before + requeued,
+            "stop": report.stop.as_ref().map(|r| r.to_string()),
         });
         writeln!(metrics, "{line}")?;
         metrics.flush()?;
+        write_checkpoint(settings, run_dir, &s, total_elapsed, evaluator)?;
+        write_live(run_dir, evaluator);
         let _ = writeln!(
             crate::Tee,
             "iter {:>4} | return {:>9.2} ± {:<8.2} | {} | margin {:>+8.3} | {:>6.2}M steps | {:>7.0} rollouts/s | {}",
@@ -173,7 +277,7 @@ pub fn train(
             report.best_margin,
             report.env_steps as f64 / 1e6,
             rollouts_this / eval_secs.max(1e-9),
-            hms(elapsed),
+            hms(total_elapsed),
         );
         let stop = report.stop.clone();
         last = Some(report);
@@ -184,12 +288,20 @@ pub fn train(
     }
     let status = json!({
         "state": "finished",
-        "iteration": opt.iteration(),
-        "stop": opt.stopped().map(|s| s.to_string()),
-        "elapsed_s": started.elapsed().as_secs_f64(),
+        "iteration": s.opt.iteration(),
+        "stop": s.opt.stopped().map(|r| r.to_string()),
+        "elapsed_s": s.elapsed_before + elapsed(&started),
     });
     write_atomic(&run_dir.join("status.json"), format!("{status:#}\n").as_bytes())?;
-    Ok(Summary { iterations: opt.iteration(), last, run_dir: run_dir.to_path_buf() })
+    Ok(Summary { iterations: s.opt.iteration(), last, run_dir: run_dir.to_path_buf() })
+}
+
+/// `live.json`: who runs this directory now (read by `status`).
+fn write_live(run_dir: &Path, ev: &dyn Evaluator) {
+    let (r, q) = ev.fault_counters();
+    let doc = json!({"supervisor_pid": std::process::id(), "worker_pids": ev.worker_pids(),
+                     "worker_restarts_this_session": r, "jobs_requeued_this_session": q});
+    let _ = write_atomic(&run_dir.join("live.json"), format!("{doc:#}\n").as_bytes());
 }
 
 fn finite_or_null(x: f64) -> serde_json::Value {
@@ -204,7 +316,9 @@ pub fn hms(secs: f64) -> String {
 
 /// Write a file atomically: temporary file, fsync, rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let tmp = path.with_extension("partial");
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".partial");
+    let tmp = PathBuf::from(tmp);
     let mut f = std::fs::File::create(&tmp).with_context(|| format!("writing {}", tmp.display()))?;
     f.write_all(bytes)?;
     f.sync_all()?;

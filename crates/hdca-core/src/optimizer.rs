@@ -310,6 +310,30 @@ impl Hdca {
         Ok(Self { state, pending: None })
     }
 
+    /// Replace the stopping rule (e.g. `resume --max-iterations K`). A stop caused by a limit the
+    /// new rule no longer imposes is lifted; a reached target stays reached.
+    pub fn set_termination(&mut self, termination: Termination) {
+        let st = &mut self.state;
+        st.config.termination = termination;
+        let t = &st.config.termination;
+        let still = match &st.stopped {
+            Some(StopReason::MaxIterations) => t.max_iterations.is_some_and(|m| st.iteration >= m),
+            Some(StopReason::MaxEnvSteps) => t.max_env_steps.is_some_and(|m| st.env_steps >= m),
+            Some(StopReason::TargetReached { .. }) => true,
+            None => false,
+        };
+        if !still {
+            st.stopped = None;
+        }
+        if st.stopped.is_none() {
+            if t.max_iterations.is_some_and(|m| st.iteration >= m) {
+                st.stopped = Some(StopReason::MaxIterations);
+            } else if t.max_env_steps.is_some_and(|m| st.env_steps >= m) {
+                st.stopped = Some(StopReason::MaxEnvSteps);
+            }
+        }
+    }
+
     /// Hyperparameters.
     pub fn config(&self) -> &HdcaConfig {
         &self.state.config

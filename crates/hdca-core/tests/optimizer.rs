@@ -214,3 +214,24 @@ fn carried_current_scores_skip_the_current_evaluation() {
     assert_eq!(p1.evals.len(), 8);
     assert!(p1.evals.iter().all(|e| e.index != 0));
 }
+
+#[test]
+fn raising_the_iteration_limit_lifts_the_stop() {
+    let mut cfg = config(Algorithm::Hdca, 6);
+    cfg.termination.max_iterations = Some(2);
+    let mut opt = Hdca::new(cfg, vec![0.0; 6], None).unwrap();
+    run(&mut opt, 0.1);
+    assert_eq!(opt.stopped(), Some(&StopReason::MaxIterations));
+    let mut t = opt.config().termination.clone();
+    t.max_iterations = Some(4);
+    opt.set_termination(t);
+    assert!(opt.ask().is_ok());
+    run(&mut opt, 0.1);
+    assert_eq!(opt.iteration(), 4);
+    // The run resumed with a larger limit ends where a run with that limit from the start ends.
+    let mut cfg = config(Algorithm::Hdca, 6);
+    cfg.termination.max_iterations = Some(4);
+    let mut straight = Hdca::new(cfg, vec![0.0; 6], None).unwrap();
+    run(&mut straight, 0.1);
+    assert_eq!(straight.params(), opt.params());
+}

@@ -15,7 +15,7 @@
 pub mod supervisor;
 pub mod worker;
 
-pub use supervisor::{Farm, FarmOptions, sweep_stale_namespaces};
+pub use supervisor::{Farm, FarmOptions, MAX_ATTEMPTS, MAX_EARLY_DEATHS, sweep_stale_namespaces};
 pub use worker::WorkerArgs;
 
 /// Farm failures.
@@ -58,6 +58,30 @@ pub enum FarmError {
     /// The task could not be loaded.
     #[error("{0}")]
     Task(String),
+    /// Replacement workers keep dying before their handshake.
+    #[error(
+        "worker slot {slot} is in a crash loop: {deaths} replacements in a row died before reporting ready (last: {last})"
+    )]
+    CrashLoop {
+        /// The slot.
+        slot: u32,
+        /// Deaths in a row.
+        deaths: u32,
+        /// The last failure.
+        last: String,
+    },
+    /// A request made every worker that took it fail.
+    #[error(
+        "request {request} failed on {attempts} workers in a row (last: {last}); stopping rather than guessing its result"
+    )]
+    Poisoned {
+        /// Request index within the iteration.
+        request: usize,
+        /// Attempts made.
+        attempts: u32,
+        /// The last failure.
+        last: String,
+    },
     /// SIGINT/SIGTERM.
     #[error("interrupted")]
     Interrupted,

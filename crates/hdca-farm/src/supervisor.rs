@@ -54,6 +54,10 @@ struct Slot {
     /// (job id, request index) held by this worker, in dispatch order.
     in_flight: Vec<(u64, usize)>,
     ready: bool,
+    /// When this worker last made progress (got work while idle, or answered a job).
+    last_progress: Instant,
+    /// Replacements of this slot that died before their handshake, in a row.
+    early_deaths: u32,
 }
 
 struct Ports {
@@ -73,6 +77,36 @@ pub struct Farm {
     pub jobs_sent: u64,
     /// Policy messages sent so far.
     pub policies_sent: u64,
+    /// Worker processes replaced after a crash, hang or bad message.
+    pub worker_restarts: u64,
+    /// Jobs handed to another worker because theirs failed.
+    pub jobs_requeued: u64,
+    /// Attempts per request of the current proposal.
+    attempts: Vec<u32>,
+    /// Iteration of the proposal being evaluated.
+    current_iteration: u64,
+}
+
+/// Failed attempts after which a request is declared poisoned and the run stops.
+pub const MAX_ATTEMPTS: u32 = 3;
+/// Replacements dying before their handshake, in a row, that make a crash loop.
+pub const MAX_EARLY_DEATHS: u32 = 3;
+
+/// How long a worker may go without answering its oldest job: generous, because a stalled
+/// machine must not look like a hung worker; a true hang is caught anyway.
+/// `HDCA_FARM_JOB_DEADLINE` (seconds) replaces the formula, for tests of hung workers.
+fn job_deadline(rollouts: usize) -> Duration {
+    if let Some(secs) = std::env::var("HDCA_FARM_JOB_DEADLINE").ok().and_then(|v| v.parse::<f64>().ok()) {
+        return Duration::from_secs_f64(secs);
+    }
+    Duration::from_secs(20) + Duration::from_secs(3) * rollouts as u32
+}
+
+/// Why a worker is being replaced.
+enum Fault {
+    Died(String),
+    Hung,
+    Bad(String),
 }
 
 fn ipc_err(e: impl std::fmt::Debug) -> FarmError {
@@ -130,7 +164,18 @@ impl Farm {
         std::fs::create_dir_all(format!("{IOX_ROOT}/{run_id}")).map_err(|e| FarmError::Ipc(e.to_string()))?;
         std::fs::write(format!("{IOX_ROOT}/{run_id}/owner.pid"), std::process::id().to_string())
             .map_err(|e| FarmError::Ipc(e.to_string()))?;
-        let mut farm = Farm { opts, run_id, ports: None, next_job: 0, jobs_sent: 0, policies_sent: 0 };
+        let mut farm = Farm {
+            opts,
+            run_id,
+            ports: None,
+            next_job: 0,
+            jobs_sent: 0,
+            policies_sent: 0,
+            worker_restarts: 0,
+            jobs_requeued: 0,
+            attempts: Vec::new(),
+            current_iteration: 0,
+        };
         farm.ports = Some(farm.create_ports()?);
         farm.await_hellos(Duration::from_secs(60))?;
         Ok(farm)
@@ -230,7 +275,17 @@ impl Farm {
             .map_err(ipc_err)?;
         let notifier = inbox_ev.notifier_builder().default_event_id(EVENT_INBOX).create().map_err(ipc_err)?;
         let child = self.spawn_worker(id)?;
-        Ok(Slot { id, child, publisher, notifier, version: None, in_flight: Vec::new(), ready: false })
+        Ok(Slot {
+            id,
+            child,
+            publisher,
+            notifier,
+            version: None,
+            in_flight: Vec::new(),
+            ready: false,
+            last_progress: Instant::now(),
+            early_deaths: 0,
+        })
     }
 
     fn spawn_worker(&self, slot: u32) -> Result<Child, FarmError> {
@@ -261,85 +316,175 @@ impl Farm {
             if Instant::now() > deadline {
                 return Err(FarmError::Handshake("workers did not report ready within 60 s".into()));
             }
-            self.check_children()?;
+            self.check_children(0)?;
             self.pump(Duration::from_millis(100), &mut |_, _, _| Ok(()))?;
         }
         tracing::info!(workers = self.opts.workers, run_id = %self.run_id, "farm ready");
         Ok(())
     }
 
-    fn check_children(&mut self) -> Result<(), FarmError> {
-        for s in &mut self.ports.as_mut().expect("ports").slots {
+    /// Find dead or hung workers, replace them, and return the requests they held.
+    fn check_children(&mut self, rollouts: usize) -> Result<Vec<usize>, FarmError> {
+        let mut faults = Vec::new();
+        for (i, s) in self.ports.as_mut().expect("ports").slots.iter_mut().enumerate() {
             if let Ok(Some(status)) = s.child.try_wait() {
-                return Err(FarmError::WorkerDied { slot: s.id, status: status.to_string() });
+                faults.push((i, Fault::Died(status.to_string())));
+            } else if !s.in_flight.is_empty() && s.last_progress.elapsed() > job_deadline(rollouts) {
+                faults.push((i, Fault::Hung));
             }
         }
-        Ok(())
+        let mut requeue = Vec::new();
+        for (i, f) in faults {
+            requeue.extend(self.replace_worker(i, f)?);
+        }
+        Ok(requeue)
+    }
+
+    /// Kill (if needed) and reap worker `i`, clean its iceoryx2 resources, start a replacement in
+    /// the same slot, and return the requests it held.
+    fn replace_worker(&mut self, i: usize, fault: Fault) -> Result<Vec<usize>, FarmError> {
+        let ports = self.ports.as_mut().expect("ports");
+        let slot = &mut ports.slots[i];
+        let pid = slot.child.id();
+        let why = match &fault {
+            Fault::Died(status) => format!("died ({status})"),
+            Fault::Hung => "exceeded its job deadline".to_string(),
+            Fault::Bad(m) => format!("sent a bad message: {m}"),
+        };
+        let _ = slot.child.kill();
+        let _ = slot.child.wait(); // reap: an unreaped zombie would keep its node looking alive
+        if slot.ready {
+            slot.early_deaths = 0;
+        } else {
+            slot.early_deaths += 1;
+            if slot.early_deaths >= MAX_EARLY_DEATHS {
+                return Err(FarmError::CrashLoop { slot: slot.id, deaths: slot.early_deaths, last: why });
+            }
+        }
+        let held: Vec<usize> = slot.in_flight.drain(..).map(|(_, r)| r).collect();
+        tracing::warn!(
+            slot = slot.id,
+            pid,
+            jobs = held.len(),
+            "worker {why}; re-queueing its jobs and starting a replacement"
+        );
+        let cleaned = ports.node.try_cleanup_dead_nodes();
+        tracing::debug!(cleanups = cleaned.cleanups, failed = cleaned.failed_cleanups, "dead iceoryx2 nodes removed");
+        // Drain whatever the dead worker still had queued for us: its inbox subscriber is gone,
+        // and a fresh subscriber starts empty.
+        let id = slot.id;
+        let child = self.spawn_worker(id)?;
+        let slot = &mut self.ports.as_mut().expect("ports").slots[i];
+        slot.child = child;
+        slot.ready = false;
+        slot.version = None;
+        slot.last_progress = Instant::now();
+        self.worker_restarts += 1;
+        self.jobs_requeued += held.len() as u64;
+        for &r in &held {
+            if let Some(a) = self.attempts.get_mut(r) {
+                *a += 1;
+                if *a >= MAX_ATTEMPTS {
+                    return Err(FarmError::Poisoned { request: r, attempts: *a, last: why });
+                }
+            }
+        }
+        Ok(held)
     }
 
     /// Wait up to `timeout` for messages and handle them; results go to `on_result`.
     fn pump(
         &mut self,
         timeout: Duration,
-        on_result: &mut dyn FnMut(&mut Slot, usize, JobResult) -> Result<(), FarmError>,
-    ) -> Result<(), FarmError> {
-        let ports = self.ports.as_mut().expect("ports");
-        let waitset = WaitSetBuilder::new().create::<ipc::Service>().map_err(ipc_err)?;
-        let _guard = waitset.attach_notification(&ports.listener).map_err(ipc_err)?;
-        let r = waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout).map_err(ipc_err)?;
-        if r == WaitSetRunResult::TerminationRequest || r == WaitSetRunResult::Interrupt {
-            return Err(FarmError::Interrupted);
-        }
-        ports.listener.try_wait(|_| {}).map_err(ipc_err)?;
+        on_result: &mut dyn FnMut(&mut Slot, usize, JobResult) -> Result<(), String>,
+    ) -> Result<Vec<usize>, FarmError> {
+        let mut bad: Vec<(usize, String)> = Vec::new();
+        let current_iteration = self.current_iteration;
         let (expected_task, obs_dim, act_dim, n_params) = (
             task_code(self.opts.task.info().name),
             self.opts.spec.obs_dim as u32,
             self.opts.spec.act_dim as u32,
             self.opts.spec.num_params() as u32,
         );
+        let ports = self.ports.as_mut().expect("ports");
+        {
+            let waitset = WaitSetBuilder::new().create::<ipc::Service>().map_err(ipc_err)?;
+            let _guard = waitset.attach_notification(&ports.listener).map_err(ipc_err)?;
+            let r =
+                waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout).map_err(ipc_err)?;
+            if r == WaitSetRunResult::TerminationRequest || r == WaitSetRunResult::Interrupt {
+                return Err(FarmError::Interrupted);
+            }
+        }
+        ports.listener.try_wait(|_| {}).map_err(ipc_err)?;
         while let Some(sample) = ports.results.receive().map_err(ipc_err)? {
             let h = *sample.user_header();
             let words = sample.payload().to_vec();
             drop(sample);
-            let Some(slot) = ports.slots.iter_mut().find(|s| s.id == h.worker) else {
+            let Some(idx) = ports.slots.iter().position(|s| s.id == h.worker) else {
                 tracing::warn!(worker = h.worker, "message from an unknown worker slot ignored");
                 continue;
             };
+            if bad.iter().any(|(i, _)| *i == idx) {
+                continue; // already condemned; its later messages are not trusted either
+            }
+            let slot = &mut ports.slots[idx];
             if h.protocol != PROTOCOL_VERSION {
-                return Err(FarmError::Handshake(format!(
-                    "worker {} speaks protocol {}, the supervisor {PROTOCOL_VERSION}",
-                    h.worker, h.protocol
-                )));
+                bad.push((idx, format!("protocol version {} (the supervisor speaks {PROTOCOL_VERSION})", h.protocol)));
+                continue;
             }
             match h.kind {
                 MSG_HELLO => {
                     if h.task != expected_task || h.obs_dim != obs_dim || h.act_dim != act_dim || h.n_params != n_params
                     {
-                        return Err(FarmError::Handshake(format!(
-                            "worker {} (pid {}) has task code {:#x}, obs {}, act {}, params {}; the run needs {:#x}, {obs_dim}, {act_dim}, {n_params}",
-                            h.worker, h.pid, h.task, h.obs_dim, h.act_dim, h.n_params, expected_task
-                        )));
+                        bad.push((
+                            idx,
+                            format!(
+                                "a handshake with task code {:#x}, obs {}, act {}, params {}; the run needs {expected_task:#x}, {obs_dim}, {act_dim}, {n_params}",
+                                h.task, h.obs_dim, h.act_dim, h.n_params
+                            ),
+                        ));
+                        continue;
                     }
                     slot.ready = true;
+                    slot.early_deaths = 0;
                 }
                 MSG_RESULT => {
                     let Some(pos) = slot.in_flight.iter().position(|&(j, _)| j == h.job_id) else {
-                        return Err(FarmError::BadResult(format!(
-                            "worker {} answered job {} it does not hold",
-                            h.worker, h.job_id
-                        )));
+                        bad.push((idx, format!("a result for job {} it does not hold", h.job_id)));
+                        continue;
                     };
-                    let (_, req) = slot.in_flight.remove(pos);
-                    let r = decode_result(&h, &words).map_err(|e| FarmError::BadResult(e.0))?;
-                    on_result(slot, req, r)?;
+                    let checked = decode_result(&h, &words).map_err(|e| e.0).and_then(|r| {
+                        if let Some(x) = r.returns.iter().find(|x| !x.is_finite()) {
+                            Err(format!("a non-finite return {x} for job {}", h.job_id))
+                        } else if h.iteration != current_iteration {
+                            Err(format!("a result for iteration {} during iteration {current_iteration}", h.iteration))
+                        } else {
+                            Ok(r)
+                        }
+                    });
+                    let (_, req) = slot.in_flight[pos];
+                    match checked.and_then(|r| on_result(slot, req, r)) {
+                        Ok(()) => {
+                            slot.in_flight.remove(pos);
+                            slot.last_progress = Instant::now();
+                        }
+                        Err(why) => bad.push((idx, why)),
+                    }
                 }
                 MSG_ERROR => {
-                    return Err(FarmError::Worker { slot: h.worker, message: decode_text(h.n_rollouts, &words) });
+                    let msg = decode_text(h.n_rollouts, &words);
+                    tracing::error!(slot = h.worker, "worker reported: {msg}");
+                    bad.push((idx, format!("an error: {msg}")));
                 }
-                k => return Err(FarmError::BadResult(format!("worker {} sent unknown message kind {k}", h.worker))),
+                k => bad.push((idx, format!("unknown message kind {k}"))),
             }
         }
-        Ok(())
+        let mut requeue = Vec::new();
+        for (idx, why) in bad {
+            requeue.extend(self.replace_worker(idx, Fault::Bad(why))?);
+        }
+        Ok(requeue)
     }
 
     /// Evaluate every request of `proposal` on the farm; results come back in request order.
@@ -364,6 +509,8 @@ impl Farm {
         let m = proposal.evals.first().map_or(0, |e| e.seeds.len());
         let obs_dim = self.opts.spec.obs_dim;
         let normalize = self.opts.normalize;
+        self.current_iteration = proposal.iteration;
+        self.attempts = vec![0; proposal.evals.len()];
         let mut queue: VecDeque<usize> = (0..proposal.evals.len()).collect();
         let mut results: Vec<Option<EvalResult>> = vec![None; proposal.evals.len()];
         let mut remaining = proposal.evals.len();
@@ -376,6 +523,9 @@ impl Farm {
             let ready = ports.slots.iter().filter(|s| s.ready).count();
             for slot in ports.slots.iter_mut().filter(|s| s.ready) {
                 let depth = if queue.len() > ready { self.opts.depth } else { 1 };
+                if slot.in_flight.is_empty() && !queue.is_empty() {
+                    slot.last_progress = Instant::now();
+                }
                 while slot.in_flight.len() < depth
                     && let Some(req) = queue.pop_front()
                 {
@@ -401,6 +551,8 @@ impl Farm {
                         obs_dim: normalize as u32,
                         n_block: block.len() as u32,
                         n_seeds: e.seeds.len() as u32,
+                        request: req as u32,
+                        reserved: 0,
                     };
                     send_words(&slot.publisher, h, &encode_job(block, &e.deltas, &e.seeds))?;
                     slot.in_flight.push((job_id, req));
@@ -408,33 +560,35 @@ impl Farm {
                 }
                 slot.notifier.notify().map_err(ipc_err)?;
             }
-            self.pump(Duration::from_millis(100), &mut |slot, req, r| {
-                if r.returns.len() != m {
-                    return Err(FarmError::BadResult(format!(
-                        "worker {} returned {} rollouts for a job of {m}",
-                        slot.id,
-                        r.returns.len()
-                    )));
+            let requeue = self.pump(Duration::from_millis(100), &mut |_slot, req, r| {
+                if r.returns.len() != m || r.steps.len() != m {
+                    return Err(format!("{} rollouts for a job of {m}", r.returns.len()));
+                }
+                if results[req].is_some() {
+                    return Err(format!("a second result for request {req}"));
                 }
                 let obs_stats = match (normalize, r.stats) {
                     (true, Some((count, mean, m2))) if mean.len() == obs_dim && m2.len() == obs_dim => {
                         Some(RunningStats { count, mean, m2 })
                     }
                     (false, None) => None,
-                    _ => {
-                        return Err(FarmError::BadResult(format!(
-                            "worker {} sent wrong observation statistics",
-                            slot.id
-                        )));
-                    }
+                    _ => return Err("wrong observation statistics".into()),
                 };
                 results[req] = Some(EvalResult { returns: r.returns, steps: r.steps, obs_stats });
                 remaining -= 1;
                 Ok(())
             })?;
+            // Requeued requests go first, in request order; a result never depends on who ran it.
+            let mut again = requeue;
             if last_check.elapsed() > Duration::from_millis(100) {
-                self.check_children()?;
+                again.extend(self.check_children(m)?);
                 last_check = Instant::now();
+            }
+            again.sort_unstable();
+            for r in again.into_iter().rev() {
+                if results[r].is_none() {
+                    queue.push_front(r);
+                }
             }
         }
         Ok(results.into_iter().map(|r| r.expect("all filled")).collect())

@@ -28,6 +28,62 @@ pub struct WorkerArgs {
     pub normalize: bool,
 }
 
+/// A fault the worker injects on purpose (tests only), from `HDCA_FARM_FAULT`:
+/// comma-separated `KIND@SELECTOR` rules. Kinds: `segv`, `abort`, `kill` (SIGKILL itself),
+/// `hang`, `nan` (a NaN return), `wrongjob` (answer with another job id), `exit` (exit 3).
+/// Selectors: `job=N` (the run's N-th job, once: a re-queued job gets a new id),
+/// `iter=I:req=R` (request R of iteration I, on every attempt: a poisoned request), and
+/// `start` (before the handshake: a crash loop).
+#[derive(Clone, Debug, PartialEq)]
+struct FaultRule {
+    kind: String,
+    job: Option<u64>,
+    iter_req: Option<(u64, u32)>,
+    at_start: bool,
+}
+
+fn fault_rules() -> Vec<FaultRule> {
+    let Ok(spec) = std::env::var("HDCA_FARM_FAULT") else { return Vec::new() };
+    spec.split(',')
+        .filter_map(|rule| {
+            let (kind, sel) = rule.trim().split_once('@')?;
+            let mut r = FaultRule { kind: kind.into(), job: None, iter_req: None, at_start: sel == "start" };
+            if let Some(n) = sel.strip_prefix("job=") {
+                r.job = n.parse().ok();
+            } else if let Some(rest) = sel.strip_prefix("iter=") {
+                let (i, req) = rest.split_once(":req=")?;
+                r.iter_req = Some((i.parse().ok()?, req.parse().ok()?));
+            }
+            Some(r)
+        })
+        .collect()
+}
+
+fn inject(kind: &str) {
+    tracing::warn!(kind, "fault injector firing");
+    match kind {
+        "segv" => {
+            // Rust's runtime handles SIGSEGV (stack-overflow detection) and a raised one would
+            // return; restore the default action so this dies the way a crash inside MuJoCo does.
+            // SAFETY: setting a signal to its default disposition has no preconditions.
+            unsafe {
+                let _ =
+                    nix::sys::signal::signal(nix::sys::signal::Signal::SIGSEGV, nix::sys::signal::SigHandler::SigDfl);
+            }
+            let _ = nix::sys::signal::raise(nix::sys::signal::Signal::SIGSEGV);
+        }
+        "abort" => std::process::abort(),
+        "kill" => {
+            let _ = nix::sys::signal::raise(nix::sys::signal::Signal::SIGKILL);
+        }
+        "hang" => loop {
+            std::thread::sleep(Duration::from_secs(3600));
+        },
+        "exit" => std::process::exit(3),
+        _ => {}
+    }
+}
+
 fn open_retry<T, E: std::fmt::Debug>(what: &str, mut f: impl FnMut() -> Result<T, E>) -> Result<T, FarmError> {
     // The supervisor creates every service before it starts us, so this only rides out races.
     let mut last = None;
@@ -43,6 +99,10 @@ fn open_retry<T, E: std::fmt::Debug>(what: &str, mut f: impl FnMut() -> Result<T
 
 /// Serve jobs until shutdown. Returns Ok on an orderly stop.
 pub fn run(args: &WorkerArgs) -> Result<(), FarmError> {
+    let faults = fault_rules();
+    if let Some(f) = faults.iter().find(|f| f.at_start) {
+        inject(&f.kind);
+    }
     let task = args.task.load(&models_dir()).map_err(|e| FarmError::Task(e.to_string()))?;
     let info = task.info().clone();
     let spec =
@@ -141,14 +201,25 @@ pub fn run(args: &WorkerArgs) -> Result<(), FarmError> {
                             h.job_id, h.version
                         )));
                     }
+                    let fault =
+                        faults.iter().find(|f| f.job == Some(h.job_id) || f.iter_req == Some((h.iteration, h.request)));
+                    if let Some(f) = fault {
+                        inject(&f.kind);
+                    }
                     let req = EvalRequest { index: 0, deltas: job.deltas, seeds: job.seeds };
-                    let r = runner.evaluate_request(&mut params, &job.block, &req, norm.as_ref());
+                    let mut r = runner.evaluate_request(&mut params, &job.block, &req, norm.as_ref());
+                    let mut job_id = h.job_id;
+                    match fault.map(|f| f.kind.as_str()) {
+                        Some("nan") if !r.returns.is_empty() => r.returns[0] = f64::NAN,
+                        Some("wrongjob") => job_id += 1_000_000,
+                        _ => {}
+                    }
                     let stats = r.obs_stats.as_ref().map(|s| (s.count, s.mean.as_slice(), s.m2.as_slice()));
                     let words = encode_result(&r.returns, &r.steps, stats);
                     let out = OutHeader {
                         kind: MSG_RESULT,
                         n_rollouts: r.returns.len() as u32,
-                        job_id: h.job_id,
+                        job_id,
                         iteration: h.iteration,
                         version: h.version,
                         obs_dim: if stats.is_some() { info.obs_dim as u32 } else { 0 },

@@ -66,6 +66,10 @@ pub struct InHeader {
     pub n_block: u32,
     /// Rollouts (job).
     pub n_seeds: u32,
+    /// Index of the request within its iteration's proposal (job; 0 = current policy).
+    pub request: u32,
+    /// Unused, zero.
+    pub reserved: u32,
 }
 
 /// Header of worker → supervisor messages.
@@ -288,7 +292,7 @@ mod tests {
     #[test]
     fn header_sizes_are_stable() {
         // Python workers (a later issue) must use the same sizes; a change here is a protocol change.
-        assert_eq!(std::mem::size_of::<InHeader>(), 48);
+        assert_eq!(std::mem::size_of::<InHeader>(), 56);
         assert_eq!(std::mem::size_of::<OutHeader>(), 64);
     }
 }

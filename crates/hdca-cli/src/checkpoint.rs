@@ -1,0 +1,170 @@
+//! Checkpoints of a run and the run-directory lock.
+//!
+//! After every iteration the supervisor writes `checkpoints/iter-NNNNNNNN.json` (the state
+//! *before* iteration NNNNNNNN) atomically: a `.partial` file, fsync, rename, fsync of the folder.
+//! The last [`KEEP`] are kept. A checkpoint holds everything needed to continue bit for bit: the
+//! optimizer state (parameters, counters, observation statistics; there is no generator state),
+//! the resolved config, and the run's bookkeeping.
+//!
+//! Resume takes the newest checkpoint that parses; a truncated or corrupt one is reported by name
+//! and skipped. A checkpoint of another format version, or whose config differs from the run
+//! directory's `config.toml`, is refused (the config check can be overridden).
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use hdca_core::OptimizerState;
+use nix::fcntl::{Flock, FlockArg};
+use serde::{Deserialize, Serialize};
+
+use crate::UserError;
+use crate::settings::ConfigFile;
+
+/// `format` of checkpoint files.
+pub const CHECKPOINT_FORMAT: &str = "hdca-farm-checkpoint";
+/// Checkpoint layout version.
+pub const CHECKPOINT_VERSION: u32 = 1;
+/// Checkpoints kept.
+pub const KEEP: usize = 3;
+
+/// A checkpoint document.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Checkpoint {
+    /// [`CHECKPOINT_FORMAT`].
+    pub format: String,
+    /// [`CHECKPOINT_VERSION`].
+    pub version: u32,
+    /// The resolved config the run was started with.
+    pub config: ConfigFile,
+    /// Optimizer state before the next iteration.
+    pub optimizer: OptimizerState,
+    /// Best mean − std seen so far (None before the first iteration).
+    pub best_score: Option<f64>,
+    /// Wall time spent in earlier sessions of this run.
+    pub elapsed_s: f64,
+    /// Worker processes replaced so far.
+    pub worker_restarts: u64,
+    /// Jobs re-queued so far.
+    pub jobs_requeued: u64,
+}
+
+/// Only the fields needed to decide whether a file is a checkpoint of a version we read.
+#[derive(Deserialize)]
+struct Probe {
+    format: String,
+    version: u32,
+}
+
+fn dir(run_dir: &Path) -> PathBuf {
+    run_dir.join("checkpoints")
+}
+
+/// Write `ckpt` atomically and prune old ones.
+pub fn write(run_dir: &Path, ckpt: &Checkpoint) -> anyhow::Result<PathBuf> {
+    let d = dir(run_dir);
+    std::fs::create_dir_all(&d)?;
+    let path = d.join(format!("iter-{:08}.json", ckpt.optimizer.iteration));
+    crate::train::write_atomic(&path, serde_json::to_string(ckpt)?.as_bytes())?;
+    // Make the rename itself durable.
+    File::open(&d).and_then(|f| f.sync_all()).ok();
+    let mut all = list(run_dir);
+    while all.len() > KEEP {
+        let old = all.remove(0);
+        std::fs::remove_file(&old).ok();
+    }
+    Ok(path)
+}
+
+/// Checkpoint files, oldest first.
+pub fn list(run_dir: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir(run_dir))
+        .map(|rd| {
+            rd.flatten()
+                .map(|e| e.path())
+                .filter(|p| {
+                    p.file_name().is_some_and(|n| {
+                        let n = n.to_string_lossy();
+                        n.starts_with("iter-") && n.ends_with(".json")
+                    })
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+/// The newest usable checkpoint. Corrupt files are reported (warnings) and skipped; a file of
+/// another format version is an error.
+pub fn newest(run_dir: &Path) -> anyhow::Result<(PathBuf, Checkpoint)> {
+    let files = list(run_dir);
+    if files.is_empty() {
+        return Err(UserError(format!("{} holds no checkpoint (is it a run directory?)", run_dir.display())).into());
+    }
+    for path in files.iter().rev() {
+        let text = match std::fs::read_to_string(path) {
+            Ok(t) => t,
+            Err(e) => {
+                tracing::warn!(checkpoint = %path.display(), error = %e, "unreadable checkpoint skipped");
+                continue;
+            }
+        };
+        match serde_json::from_str::<Probe>(&text) {
+            Ok(p) if p.format != CHECKPOINT_FORMAT => {
+                tracing::warn!(checkpoint = %path.display(), format = %p.format, "not a checkpoint; skipped");
+                continue;
+            }
+            Ok(p) if p.version != CHECKPOINT_VERSION => {
+                return Err(UserError(format!(
+                    "checkpoint {} has format version {}, this build reads version {CHECKPOINT_VERSION}; \
+                     resume it with the hdca-farm version that wrote it",
+                    path.display(),
+                    p.version
+                ))
+                .into());
+            }
+            Ok(_) => {}
+            Err(e) => {
+                tracing::warn!(checkpoint = %path.display(), error = %e, "corrupt or truncated checkpoint; using an older one");
+                continue;
+            }
+        }
+        match serde_json::from_str::<Checkpoint>(&text) {
+            Ok(c) => return Ok((path.clone(), c)),
+            Err(e) => {
+                tracing::warn!(checkpoint = %path.display(), error = %e, "corrupt checkpoint; using an older one");
+            }
+        }
+    }
+    Err(UserError(format!("no usable checkpoint in {}", dir(run_dir).display())).into())
+}
+
+/// An exclusive lock on a run directory, held while a supervisor owns it. The kernel releases it
+/// when the process dies, so a crash never leaves it stuck.
+pub struct RunLock {
+    _lock: Flock<File>,
+}
+
+impl RunLock {
+    /// Take the lock or fail naming the directory.
+    pub fn acquire(run_dir: &Path) -> anyhow::Result<RunLock> {
+        std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+        let f = File::options().create(true).truncate(false).write(true).open(run_dir.join("lock"))?;
+        match Flock::lock(f, FlockArg::LockExclusiveNonblock) {
+            Ok(l) => Ok(RunLock { _lock: l }),
+            Err((_, _)) => Err(UserError(format!(
+                "{} is in use by another live hdca-farm supervisor (see `hdca-farm status {}`)",
+                run_dir.display(),
+                run_dir.display()
+            ))
+            .into()),
+        }
+    }
+
+    /// Whether some live process holds the lock.
+    pub fn is_held(run_dir: &Path) -> bool {
+        let Ok(f) = File::options().write(true).open(run_dir.join("lock")) else { return false };
+        Flock::lock(f, FlockArg::LockExclusiveNonblock).is_err()
+    }
+}

@@ -1,0 +1,92 @@
+//! `hdca-farm status RUN_DIR`: where a run is, from its files alone (safe while it runs).
+
+use std::path::Path;
+
+use serde_json::{Value, json};
+
+use crate::UserError;
+use crate::checkpoint::RunLock;
+
+fn read_json(path: &Path) -> Option<Value> {
+    serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()
+}
+
+/// Print the status of `run_dir`.
+pub fn run(run_dir: &Path, as_json: bool) -> anyhow::Result<()> {
+    if !run_dir.join("config.toml").is_file() {
+        return Err(UserError(format!("{} is not a run directory (no config.toml)", run_dir.display())).into());
+    }
+    let metrics: Vec<Value> = std::fs::read_to_string(run_dir.join("metrics.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect();
+    let last = metrics.last();
+    let best = metrics
+        .iter()
+        .filter_map(|m| m["mean_minus_std"].as_f64().map(|s| (s, m)))
+        .max_by(|a, b| a.0.partial_cmp(&b.0).unwrap_or(std::cmp::Ordering::Equal));
+    let live = RunLock::is_held(run_dir);
+    let live_doc = read_json(&run_dir.join("live.json"));
+    let workers_alive = if live {
+        live_doc
+            .as_ref()
+            .and_then(|d| d["worker_pids"].as_array().cloned())
+            .unwrap_or_default()
+            .iter()
+            .filter_map(|p| p.as_u64())
+            .filter(|p| Path::new(&format!("/proc/{p}")).exists())
+            .count()
+    } else {
+        0
+    };
+    let status = read_json(&run_dir.join("status.json"));
+    let doc = json!({
+        "run_dir": run_dir.display().to_string(),
+        "live": live,
+        "supervisor_pid": if live { live_doc.as_ref().map(|d| d["supervisor_pid"].clone()) } else { None },
+        "workers_alive": workers_alive,
+        "state": if live { json!("running") } else { status.as_ref().map_or(json!("stopped"), |s| s["state"].clone()) },
+        "iterations_done": metrics.len(),
+        "current_mean": last.map(|m| m["mean"].clone()),
+        "current_std": last.map(|m| m["std"].clone()),
+        "best_mean_minus_std": best.map(|b| b.0),
+        "best_iteration": best.map(|b| b.1["iteration"].clone()),
+        "env_steps": last.map(|m| m["env_steps"].clone()),
+        "worker_restarts": last.map(|m| m["worker_restarts"].clone()),
+        "jobs_requeued": last.map(|m| m["jobs_requeued"].clone()),
+        "elapsed_s": last.map(|m| m["elapsed_s"].clone()),
+        "stop": status.as_ref().map(|s| s["stop"].clone()),
+    });
+    if as_json {
+        println!("{doc}");
+        return Ok(());
+    }
+    let f = |k: &str| match &doc[k] {
+        Value::Null => "-".to_string(),
+        Value::Number(n) => {
+            n.as_f64().map_or(n.to_string(), |x| if x.fract() == 0.0 { format!("{x:.0}") } else { format!("{x:.3}") })
+        }
+        v => v.as_str().map_or(v.to_string(), str::to_string),
+    };
+    println!("run         {}", run_dir.display());
+    println!(
+        "state       {}{}",
+        f("state"),
+        if live {
+            format!(" (supervisor pid {}, {} workers alive)", f("supervisor_pid"), workers_alive)
+        } else {
+            String::new()
+        }
+    );
+    println!("iterations  {}", f("iterations_done"));
+    println!("current     {} ± {}", f("current_mean"), f("current_std"));
+    println!("best        mean - std {} at iteration {}", f("best_mean_minus_std"), f("best_iteration"));
+    println!("env steps   {}", f("env_steps"));
+    println!("restarts    {} worker restarts, {} jobs re-queued", f("worker_restarts"), f("jobs_requeued"));
+    println!("elapsed     {} s", f("elapsed_s"));
+    if status.is_some() && !live {
+        println!("stopped     {}", doc["stop"].as_str().unwrap_or("-"));
+    }
+    Ok(())
+}

@@ -1,0 +1,242 @@
+//! Crash isolation and checkpoint/resume, with real worker processes and injected faults
+//! (HDCA_FARM_FAULT, see crates/hdca-farm/src/worker.rs). The reference for every check is the
+//! fault-free run of the same seed: faults may cost time, never change a policy byte.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+const ITERS: &str = "4";
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_hdca-farm"))
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("hdca-faults-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn start(dir: &Path, fault: Option<&str>, iters: &str) -> Output {
+    let mut c = bin();
+    c.args(["--log-level", "warn", "start", "--env", "Hopper", "--workers", "2", "--candidates", "6"])
+        .args(["--max-iterations", iters])
+        .arg("--run-dir")
+        .arg(dir);
+    if let Some(f) = fault {
+        c.env("HDCA_FARM_FAULT", f).env("HDCA_FARM_JOB_DEADLINE", "2");
+    }
+    c.output().unwrap()
+}
+
+/// Policy bytes of the fault-free run (computed once).
+fn reference() -> &'static (Vec<u8>, Vec<u8>) {
+    static R: OnceLock<(Vec<u8>, Vec<u8>)> = OnceLock::new();
+    R.get_or_init(|| {
+        let dir = tmp("reference");
+        let o = start(&dir, None, ITERS);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        (std::fs::read(dir.join("policy.json")).unwrap(), std::fs::read(dir.join("best.json")).unwrap())
+    })
+}
+
+fn last_metrics(dir: &Path) -> serde_json::Value {
+    let m = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+    serde_json::from_str(m.lines().last().unwrap()).unwrap()
+}
+
+fn assert_same_as_reference(dir: &Path) {
+    let (p, b) = reference();
+    assert!(std::fs::read(dir.join("policy.json")).unwrap() == *p, "policy.json differs from the fault-free run");
+    assert!(std::fs::read(dir.join("best.json")).unwrap() == *b, "best.json differs from the fault-free run");
+    let iterations: Vec<u64> = std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["iteration"].as_u64().unwrap())
+        .collect();
+    assert_eq!(iterations, (0..ITERS.parse().unwrap()).collect::<Vec<u64>>(), "metrics.jsonl iterations");
+}
+
+fn check_fault(name: &str, fault: &str, restarts: u64) {
+    let dir = tmp(name);
+    let o = start(&dir, Some(fault), ITERS);
+    assert!(o.status.success(), "{name}: {}", String::from_utf8_lossy(&o.stderr));
+    assert_same_as_reference(&dir);
+    let m = last_metrics(&dir);
+    assert_eq!(m["worker_restarts"].as_u64(), Some(restarts), "{name}: restarts");
+    assert!(m["jobs_requeued"].as_u64().unwrap() >= restarts, "{name}: requeued {}", m["jobs_requeued"]);
+}
+
+#[test]
+fn crashing_workers_change_nothing() {
+    // SIGSEGV, abort and SIGKILL inside workers, on three different jobs.
+    check_fault("crash", "segv@job=3,abort@job=11,kill@job=20", 3);
+}
+
+#[test]
+fn a_hung_worker_is_killed_and_its_jobs_requeued() {
+    check_fault("hang", "hang@job=5", 1);
+}
+
+#[test]
+fn malformed_results_are_refused_and_redone() {
+    // A NaN return and an answer for a job the worker does not hold.
+    check_fault("bad", "nan@job=4,wrongjob@job=9", 2);
+}
+
+#[test]
+fn a_poisoned_request_stops_the_run_with_a_clear_error() {
+    let dir = tmp("poison");
+    let o = start(&dir, Some("segv@iter=1:req=2"), ITERS);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(e.contains("request 2 failed on 3 workers"), "{e}");
+    let status: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("status.json")).unwrap()).unwrap();
+    assert_eq!(status["state"], "failed");
+    assert_eq!(status["iteration"], 1);
+}
+
+#[test]
+fn a_crash_loop_stops_the_run() {
+    let dir = tmp("loop");
+    let o = start(&dir, Some("exit@start"), ITERS);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(e.contains("crash loop"), "{e}");
+}
+
+fn kill9(pid: u32) {
+    let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), nix::sys::signal::Signal::SIGKILL);
+}
+
+#[test]
+fn killed_and_resumed_runs_end_with_identical_policies() {
+    let dir = tmp("resume");
+    // Kill the supervisor with SIGKILL at spread-out moments (mid-iteration, mid-write), resume.
+    let delays = [700u64, 1100, 450, 1600, 900, 1300];
+    let mut kills = 0;
+    let mut first = true;
+    for (round, &ms) in delays.iter().cycle().enumerate() {
+        assert!(round < 40, "the run never finished");
+        let mut c = bin();
+        c.args(["--log-level", "warn"]);
+        if first {
+            c.args(["start", "--env", "Hopper", "--workers", "2", "--candidates", "6", "--max-iterations", ITERS])
+                .arg("--run-dir")
+                .arg(&dir);
+        } else {
+            c.arg("resume").arg(&dir).args(["--workers", "2"]);
+        }
+        let mut child = c.stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+        let t = Instant::now();
+        let finished = loop {
+            if let Some(st) = child.try_wait().unwrap() {
+                assert!(st.success(), "round {round} exited with {st}");
+                break true;
+            }
+            if t.elapsed() > Duration::from_millis(ms) {
+                kill9(child.id());
+                let _ = child.wait();
+                kills += 1;
+                break false;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        };
+        // Only a run that wrote its first checkpoint can be resumed; otherwise start again.
+        first = !dir.join("checkpoints").exists() || std::fs::read_dir(dir.join("checkpoints")).unwrap().count() == 0;
+        if first {
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+        if finished {
+            break;
+        }
+    }
+    assert!(kills >= 1, "no kill happened; the test proved nothing");
+    assert_same_as_reference(&dir);
+    let status: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("status.json")).unwrap()).unwrap();
+    assert_eq!(status["state"], "finished");
+}
+
+#[test]
+fn a_corrupt_newest_checkpoint_is_named_and_the_previous_used() {
+    let dir = tmp("corrupt");
+    let o = start(&dir, None, "2");
+    assert!(o.status.success());
+    let mut ckpts: Vec<PathBuf> =
+        std::fs::read_dir(dir.join("checkpoints")).unwrap().flatten().map(|e| e.path()).collect();
+    ckpts.sort();
+    let newest = ckpts.last().unwrap().clone();
+    let text = std::fs::read(&newest).unwrap();
+    std::fs::write(&newest, &text[..text.len() / 2]).unwrap();
+    let o = bin().args(["resume"]).arg(&dir).args(["--workers", "2", "--max-iterations", ITERS]).output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{e}");
+    assert!(e.contains(&newest.file_name().unwrap().to_string_lossy().to_string()), "newest checkpoint not named: {e}");
+    assert_same_as_reference(&dir);
+}
+
+#[test]
+fn incompatible_checkpoints_and_edited_configs_are_refused() {
+    let dir = tmp("refuse");
+    assert!(start(&dir, None, "1").status.success());
+    // An edited config is refused unless forced.
+    let cfg = dir.join("config.toml");
+    let orig = std::fs::read_to_string(&cfg).unwrap();
+    std::fs::write(&cfg, orig.replace("candidates = 6", "candidates = 7")).unwrap();
+    let o = bin().arg("resume").arg(&dir).args(["--max-iterations", "2"]).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--force-config"));
+    let o = bin().arg("resume").arg(&dir).args(["--max-iterations", "2", "--force-config"]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // A checkpoint of another format version is refused, naming the file.
+    let mut ckpts: Vec<PathBuf> =
+        std::fs::read_dir(dir.join("checkpoints")).unwrap().flatten().map(|e| e.path()).collect();
+    ckpts.sort();
+    let newest = ckpts.last().unwrap();
+    let doc = std::fs::read_to_string(newest).unwrap().replacen("\"version\":1", "\"version\":99", 1);
+    std::fs::write(newest, doc).unwrap();
+    let o = bin().arg("resume").arg(&dir).args(["--max-iterations", "3", "--force-config"]).output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert!(e.contains("format version 99"), "{e}");
+}
+
+#[test]
+fn a_second_supervisor_is_refused_and_status_sees_the_live_one() {
+    let dir = tmp("lock");
+    let mut child = bin()
+        .args(["--log-level", "warn", "start", "--env", "HalfCheetah", "--workers", "2", "--max-iterations", "100"])
+        .arg("--run-dir")
+        .arg(&dir)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t = Instant::now();
+    while std::fs::read_to_string(dir.join("metrics.jsonl")).map_or(true, |m| m.is_empty()) {
+        assert!(t.elapsed() < Duration::from_secs(120));
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let o = bin().arg("resume").arg(&dir).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("in use by another live"));
+    let o = bin().args(["status", "--json"]).arg(&dir).output().unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["live"], true);
+    assert_eq!(v["workers_alive"], 2);
+    kill9(child.id());
+    let _ = child.wait();
+    // The kernel released the lock with the process: status says so and resume would be allowed.
+    let o = bin().args(["status", "--json"]).arg(&dir).output().unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["live"], false);
+    let out = dir.join("exported.json");
+    let o = bin().arg("export").arg(&dir).arg("--out").arg(&out).output().unwrap();
+    assert!(o.status.success());
+    let o = bin().args(["eval", "--episodes", "2", "--json"]).arg(&dir).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
