@@ -261,6 +261,8 @@ pub fn run(
             "env_steps_per_s": report.iteration_env_steps as f64 / eval_secs.max(1e-9),
             "worker_restarts": s.restarts_before + restarts,
             "jobs_requeued": s.requeued_before + requeued,
+            "failed_evaluations": report.failed_evaluations,
+            "sim_warnings": report.sim_warnings,
             "stop": report.stop.as_ref().map(|r| r.to_string()),
         });
         writeln!(metrics, "{line}")?;

@@ -87,16 +87,25 @@ fn malformed_results_are_refused_and_redone() {
 }
 
 #[test]
-fn a_poisoned_request_stops_the_run_with_a_clear_error() {
+fn a_poisoned_request_is_recorded_as_failed_and_the_run_goes_on() {
+    // Request 2 of iteration 1 crashes every worker that runs it.
     let dir = tmp("poison");
     let o = start(&dir, Some("segv@iter=1:req=2"), ITERS);
     let e = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(1), "{e}");
-    assert!(e.contains("request 2 failed on 3 workers"), "{e}");
+    assert!(o.status.success(), "{e}");
+    assert!(e.contains("recorded as a failed evaluation"), "{e}");
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 4, "the run went on to its iteration limit");
+    assert_eq!(lines[1]["failed_evaluations"], 1);
+    assert_ne!(lines[1]["best_candidate"], 2, "a failed candidate must never be chosen");
+    assert_eq!(lines[1]["worker_restarts"], 3);
     let status: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("status.json")).unwrap()).unwrap();
-    assert_eq!(status["state"], "failed");
-    assert_eq!(status["iteration"], 1);
+    assert_eq!(status["state"], "finished");
 }
 
 #[test]

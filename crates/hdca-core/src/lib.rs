@@ -21,7 +21,7 @@
 //!         EvalResult {
 //!             returns: req.seeds.iter().map(|s| f + (*s % 100) as f64 * 1e-3).collect(),
 //!             steps: vec![1; req.seeds.len()],
-//!             obs_stats: None,
+//!             ..Default::default()
 //!         }
 //!     }).collect();
 //!     let report = opt.tell(&results).unwrap();

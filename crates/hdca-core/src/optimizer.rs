@@ -191,7 +191,7 @@ pub struct Proposal {
 }
 
 /// The outcome of one [`EvalRequest`].
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct EvalResult {
     /// Return of each rollout, in seed order.
     pub returns: Vec<f64>,
@@ -199,6 +199,21 @@ pub struct EvalResult {
     pub steps: Vec<u64>,
     /// Observation statistics of these rollouts merged in seed order (when normalising).
     pub obs_stats: Option<RunningStats>,
+    /// The evaluation could not be done (e.g. it killed every worker that tried it). A failed
+    /// candidate is never accepted and never the best; a failed current-policy evaluation means
+    /// the iteration makes no update. Its returns and steps are empty.
+    #[serde(default)]
+    pub failed: bool,
+    /// Simulator instability warnings raised during these rollouts (MuJoCo's own recovery).
+    #[serde(default)]
+    pub sim_warnings: u64,
+}
+
+impl EvalResult {
+    /// A failed evaluation.
+    pub fn failed() -> Self {
+        Self { failed: true, ..Default::default() }
+    }
 }
 
 /// What happened in one iteration.
@@ -224,6 +239,10 @@ pub struct IterationReport {
     pub rollouts: u64,
     /// Set when this iteration ended the run.
     pub stop: Option<StopReason>,
+    /// Evaluations of this iteration recorded as failed.
+    pub failed_evaluations: u32,
+    /// Simulator instability warnings raised in this iteration's rollouts.
+    pub sim_warnings: u64,
 }
 
 /// Everything needed to continue a run exactly: parameters, counters, observation statistics.
@@ -375,6 +394,9 @@ impl Hdca {
         }
         let m = self.state.config.rollouts;
         for (req, res) in proposal.evals.iter().zip(results) {
+            if res.failed {
+                continue;
+            }
             if res.returns.len() != m || res.steps.len() != m {
                 return bad(format!(
                     "evaluation {} has {} returns and {} step counts, expected {m} of each",
@@ -430,17 +452,24 @@ impl Optimizer for Hdca {
         st.rollouts += (results.len() * cfg.rollouts) as u64;
         // Merge in proposal order, never arrival order: the floats must not depend on scheduling.
         if let Some(own) = st.obs_stats.as_mut() {
-            for r in results {
+            for r in results.iter().filter(|r| !r.failed) {
                 own.merge(r.obs_stats.as_ref().expect("validated"));
             }
         }
+        let failed_evaluations = results.iter().filter(|r| r.failed).count() as u32;
+        let sim_warnings = results.iter().map(|r| r.sim_warnings).sum();
 
         let (current_returns, cand_results) = if proposal.evals[0].index == 0 {
             (results[0].returns.clone(), &results[1..])
         } else {
             (st.carried_returns.clone().expect("carried returns exist when not re-evaluating"), results)
         };
-        let current = SampleStats::of(&current_returns);
+        let current_failed = proposal.evals[0].index == 0 && results[0].failed;
+        let current = if current_failed {
+            SampleStats { n: 0, mean: f64::NAN, var: f64::NAN }
+        } else {
+            SampleStats::of(&current_returns)
+        };
         let mut report = IterationReport {
             iteration: proposal.iteration,
             current,
@@ -452,9 +481,11 @@ impl Optimizer for Hdca {
             env_steps: st.env_steps,
             rollouts: st.rollouts,
             stop: None,
+            failed_evaluations,
+            sim_warnings,
         };
 
-        if let Some(target) = cfg.termination.target {
+        if let Some(target) = cfg.termination.target.filter(|_| !current_failed) {
             let score = current.mean - current.std();
             if score >= target {
                 let reason = StopReason::TargetReached { mean_minus_std: score };
@@ -466,7 +497,8 @@ impl Optimizer for Hdca {
 
         // argmax over (margin, mean); ties keep the lowest candidate index.
         let mut best: Option<(usize, f64, SampleStats)> = None;
-        for (k, r) in cand_results.iter().enumerate() {
+        // Without a measurement of the current policy there is nothing to test against.
+        for (k, r) in cand_results.iter().enumerate().filter(|(_, r)| !r.failed && !current_failed) {
             let cs = SampleStats::of(&r.returns);
             let margin = match cfg.algorithm {
                 Algorithm::Hdca => welch_test(&cs, &current, cfg.alpha).margin,
@@ -480,25 +512,26 @@ impl Optimizer for Hdca {
                 best = Some((k, margin, cs));
             }
         }
-        let (k, margin, cs) = best.expect("at least one candidate");
-        let req = &proposal.evals[proposal.evals.len() - cand_results.len() + k];
-        report.best_candidate = Some(req.index);
-        report.best_mean = cs.mean;
-        report.best_margin = margin;
-        report.accepted = match cfg.algorithm {
-            Algorithm::Hdca => margin > 0.0,
-            Algorithm::Abca => true,
-        };
-        if report.accepted {
-            for (&b, &d) in proposal.block.iter().zip(&req.deltas) {
-                st.params[b as usize] += d;
+        if let Some((k, margin, cs)) = best {
+            let req = &proposal.evals[proposal.evals.len() - cand_results.len() + k];
+            report.best_candidate = Some(req.index);
+            report.best_mean = cs.mean;
+            report.best_margin = margin;
+            report.accepted = match cfg.algorithm {
+                Algorithm::Hdca => margin > 0.0,
+                Algorithm::Abca => true,
+            };
+            if report.accepted {
+                for (&b, &d) in proposal.block.iter().zip(&req.deltas) {
+                    st.params[b as usize] += d;
+                }
+                st.accepted += 1;
+                if !cfg.reevaluate_current {
+                    st.carried_returns = Some(cand_results[k].returns.clone());
+                }
+            } else if !cfg.reevaluate_current && !current_failed {
+                st.carried_returns = Some(current_returns);
             }
-            st.accepted += 1;
-            if !cfg.reevaluate_current {
-                st.carried_returns = Some(cand_results[k].returns.clone());
-            }
-        } else if !cfg.reevaluate_current {
-            st.carried_returns = Some(current_returns);
         }
         st.iteration += 1;
 

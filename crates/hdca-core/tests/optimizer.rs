@@ -30,7 +30,7 @@ fn evaluate(opt: &Hdca, proposal: &Proposal, noise: f64) -> Vec<EvalResult> {
             EvalResult {
                 returns: req.seeds.iter().map(|&s| f + noise * Stream::from_key(s).normal()).collect(),
                 steps: vec![10; req.seeds.len()],
-                obs_stats: None,
+                ..Default::default()
             }
         })
         .collect()
@@ -234,4 +234,31 @@ fn raising_the_iteration_limit_lifts_the_stop() {
     let mut straight = Hdca::new(cfg, vec![0.0; 6], None).unwrap();
     run(&mut straight, 0.1);
     assert_eq!(straight.params(), opt.params());
+}
+
+#[test]
+fn failed_evaluations_are_never_accepted() {
+    // Make the one candidate that would be the best fail: the update must not pick it.
+    let mut opt = Hdca::new(config(Algorithm::Hdca, 1), vec![0.0; 6], None).unwrap();
+    let p = opt.ask().unwrap();
+    let mut results = evaluate(&opt, &p, 0.01);
+    let best = (1..results.len())
+        .max_by(|&a, &b| {
+            let m = |i: usize| results[i].returns.iter().sum::<f64>();
+            m(a).partial_cmp(&m(b)).unwrap()
+        })
+        .unwrap();
+    results[best] = EvalResult::failed();
+    let r = opt.tell(&results).unwrap();
+    assert_eq!(r.failed_evaluations, 1);
+    assert_ne!(r.best_candidate, Some(p.evals[best].index));
+    // A failed current-policy evaluation makes no update at all, and the run goes on.
+    let before = opt.params().to_vec();
+    let p = opt.ask().unwrap();
+    let mut results = evaluate(&opt, &p, 0.01);
+    results[0] = EvalResult::failed();
+    let r = opt.tell(&results).unwrap();
+    assert!(!r.accepted && r.best_candidate.is_none());
+    assert_eq!(opt.params(), &before[..]);
+    assert!(opt.ask().is_ok());
 }

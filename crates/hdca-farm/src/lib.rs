@@ -70,18 +70,6 @@ pub enum FarmError {
         /// The last failure.
         last: String,
     },
-    /// A request made every worker that took it fail.
-    #[error(
-        "request {request} failed on {attempts} workers in a row (last: {last}); stopping rather than guessing its result"
-    )]
-    Poisoned {
-        /// Request index within the iteration.
-        request: usize,
-        /// Attempts made.
-        attempts: u32,
-        /// The last failure.
-        last: String,
-    },
     /// SIGINT/SIGTERM.
     #[error("interrupted")]
     Interrupted,

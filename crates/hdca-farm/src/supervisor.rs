@@ -81,13 +81,15 @@ pub struct Farm {
     pub worker_restarts: u64,
     /// Jobs handed to another worker because theirs failed.
     pub jobs_requeued: u64,
+    /// Requests recorded as failed evaluations (poisoned).
+    pub failed_evaluations: u64,
     /// Attempts per request of the current proposal.
     attempts: Vec<u32>,
     /// Iteration of the proposal being evaluated.
     current_iteration: u64,
 }
 
-/// Failed attempts after which a request is declared poisoned and the run stops.
+/// Attempts (workers lost while running it) after which a request is a failed evaluation.
 pub const MAX_ATTEMPTS: u32 = 3;
 /// Replacements dying before their handshake, in a row, that make a crash loop.
 pub const MAX_EARLY_DEATHS: u32 = 3;
@@ -173,6 +175,7 @@ impl Farm {
             policies_sent: 0,
             worker_restarts: 0,
             jobs_requeued: 0,
+            failed_evaluations: 0,
             attempts: Vec::new(),
             current_iteration: 0,
         };
@@ -324,7 +327,7 @@ impl Farm {
     }
 
     /// Find dead or hung workers, replace them, and return the requests they held.
-    fn check_children(&mut self, rollouts: usize) -> Result<Vec<usize>, FarmError> {
+    fn check_children(&mut self, rollouts: usize) -> Result<Vec<(usize, bool)>, FarmError> {
         let mut faults = Vec::new();
         for (i, s) in self.ports.as_mut().expect("ports").slots.iter_mut().enumerate() {
             if let Ok(Some(status)) = s.child.try_wait() {
@@ -342,7 +345,7 @@ impl Farm {
 
     /// Kill (if needed) and reap worker `i`, clean its iceoryx2 resources, start a replacement in
     /// the same slot, and return the requests it held.
-    fn replace_worker(&mut self, i: usize, fault: Fault) -> Result<Vec<usize>, FarmError> {
+    fn replace_worker(&mut self, i: usize, fault: Fault) -> Result<Vec<(usize, bool)>, FarmError> {
         let ports = self.ports.as_mut().expect("ports");
         let slot = &mut ports.slots[i];
         let pid = slot.child.id();
@@ -361,7 +364,8 @@ impl Farm {
                 return Err(FarmError::CrashLoop { slot: slot.id, deaths: slot.early_deaths, last: why });
             }
         }
-        let held: Vec<usize> = slot.in_flight.drain(..).map(|(_, r)| r).collect();
+        // The first job is the one the worker was running; the rest were only queued behind it.
+        let held: Vec<(usize, bool)> = slot.in_flight.drain(..).enumerate().map(|(k, (_, r))| (r, k == 0)).collect();
         tracing::warn!(
             slot = slot.id,
             pid,
@@ -381,14 +385,6 @@ impl Farm {
         slot.last_progress = Instant::now();
         self.worker_restarts += 1;
         self.jobs_requeued += held.len() as u64;
-        for &r in &held {
-            if let Some(a) = self.attempts.get_mut(r) {
-                *a += 1;
-                if *a >= MAX_ATTEMPTS {
-                    return Err(FarmError::Poisoned { request: r, attempts: *a, last: why });
-                }
-            }
-        }
         Ok(held)
     }
 
@@ -397,7 +393,7 @@ impl Farm {
         &mut self,
         timeout: Duration,
         on_result: &mut dyn FnMut(&mut Slot, usize, JobResult) -> Result<(), String>,
-    ) -> Result<Vec<usize>, FarmError> {
+    ) -> Result<Vec<(usize, bool)>, FarmError> {
         let mut bad: Vec<(usize, String)> = Vec::new();
         let current_iteration = self.current_iteration;
         let (expected_task, obs_dim, act_dim, n_params) = (
@@ -574,7 +570,13 @@ impl Farm {
                     (false, None) => None,
                     _ => return Err("wrong observation statistics".into()),
                 };
-                results[req] = Some(EvalResult { returns: r.returns, steps: r.steps, obs_stats });
+                results[req] = Some(EvalResult {
+                    returns: r.returns,
+                    steps: r.steps,
+                    obs_stats,
+                    sim_warnings: r.sim_warnings,
+                    failed: false,
+                });
                 remaining -= 1;
                 Ok(())
             })?;
@@ -585,8 +587,26 @@ impl Farm {
                 last_check = Instant::now();
             }
             again.sort_unstable();
-            for r in again.into_iter().rev() {
-                if results[r].is_none() {
+            for (r, was_running) in again.into_iter().rev() {
+                if results[r].is_some() {
+                    continue;
+                }
+                if was_running {
+                    self.attempts[r] += 1;
+                }
+                if self.attempts[r] >= MAX_ATTEMPTS {
+                    // The documented rule: a request that took down MAX_ATTEMPTS workers is a
+                    // failed evaluation; the optimizer never accepts it, and the run goes on.
+                    tracing::error!(
+                        request = r,
+                        attempts = self.attempts[r],
+                        iteration = proposal.iteration,
+                        "request failed on every worker that ran it; recorded as a failed evaluation"
+                    );
+                    results[r] = Some(EvalResult::failed());
+                    remaining -= 1;
+                    self.failed_evaluations += 1;
+                } else {
                     queue.push_front(r);
                 }
             }

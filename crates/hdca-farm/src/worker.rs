@@ -223,6 +223,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), FarmError> {
                         iteration: h.iteration,
                         version: h.version,
                         obs_dim: if stats.is_some() { info.obs_dim as u32 } else { 0 },
+                        sim_warnings: r.sim_warnings.min(u32::MAX as u64) as u32,
                         ..base_header
                     };
                     send(out, &words)?;

@@ -101,8 +101,8 @@ pub struct OutHeader {
     pub task: u32,
     /// Process id (hello).
     pub pid: u32,
-    /// Unused, zero.
-    pub reserved: u32,
+    /// Simulator instability warnings during the job's rollouts (result).
+    pub sim_warnings: u32,
 }
 
 /// A stable 32-bit code for a task name (FNV-1a), compared in the handshake.
@@ -226,6 +226,8 @@ pub struct JobResult {
     pub steps: Vec<u64>,
     /// (count, mean, m2) of observations, if gathered.
     pub stats: Option<(u64, Vec<f64>, Vec<f64>)>,
+    /// Simulator instability warnings during the job.
+    pub sim_warnings: u64,
 }
 
 /// Decode a result message.
@@ -241,7 +243,12 @@ pub fn decode_result(h: &OutHeader, words: &[u64]) -> Result<JobResult, DecodeEr
     }
     let f = |s: &[u64]| s.iter().map(|&x| f64::from_bits(x)).collect::<Vec<_>>();
     let stats = (o > 0).then(|| (words[2 * m], f(&words[2 * m + 1..2 * m + 1 + o]), f(&words[2 * m + 1 + o..])));
-    Ok(JobResult { returns: f(&words[..m]), steps: words[m..2 * m].to_vec(), stats })
+    Ok(JobResult {
+        returns: f(&words[..m]),
+        steps: words[m..2 * m].to_vec(),
+        stats,
+        sim_warnings: h.sim_warnings as u64,
+    })
 }
 
 /// Words carrying a UTF-8 message.

@@ -12,6 +12,8 @@ pub struct RolloutOutcome {
     pub steps: u32,
     /// Whether the task's own termination ended it (rather than the step limit).
     pub terminated: bool,
+    /// MuJoCo instability warnings during the episode (see [`MujocoTask::sim_warnings`]).
+    pub sim_warnings: u64,
 }
 
 /// Run one episode of `params` from `seed`'s initial state. Every observation the policy sees
@@ -36,7 +38,12 @@ pub fn rollout(
         let out = task.step(&action);
         ret += out.reward;
         if out.terminated || out.truncated {
-            return RolloutOutcome { ret, steps: task.steps(), terminated: out.terminated };
+            return RolloutOutcome {
+                ret,
+                steps: task.steps(),
+                terminated: out.terminated,
+                sim_warnings: task.sim_warnings(),
+            };
         }
     }
 }
@@ -75,6 +82,7 @@ impl Runner {
         }
         let dim = self.spec.obs_dim;
         let mut stats = self.track_stats.then(|| RunningStats::new(dim));
+        let mut sim_warnings = 0;
         let mut returns = Vec::with_capacity(req.seeds.len());
         let mut steps = Vec::with_capacity(req.seeds.len());
         for &seed in &req.seeds {
@@ -86,11 +94,12 @@ impl Runner {
             }
             returns.push(out.ret);
             steps.push(out.steps as u64);
+            sim_warnings += out.sim_warnings;
         }
         for (&b, &v) in block.iter().zip(&saved) {
             base[b as usize] = v;
         }
-        EvalResult { returns, steps, obs_stats: stats }
+        EvalResult { returns, steps, obs_stats: stats, sim_warnings, ..Default::default() }
     }
 
     /// Evaluate every request of `proposal` against base parameters `base`, in order.

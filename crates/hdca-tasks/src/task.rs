@@ -146,7 +146,15 @@ pub struct MujocoTask {
     steps: u32,
     act_low: Vec<f64>,
     act_high: Vec<f64>,
+    /// Sum of MuJoCo's bad-qpos/qvel/qacc warning counters after the last step.
+    warn_seen: i64,
+    /// Instability warnings in the current episode.
+    sim_warnings: u64,
 }
+
+/// MuJoCo warnings that mean the simulation blew up (it then resets mjData itself).
+const INSTABILITY: [MjtWarning; 3] =
+    [MjtWarning::mjWARN_BADQPOS, MjtWarning::mjWARN_BADQVEL, MjtWarning::mjWARN_BADQACC];
 
 impl MujocoTask {
     fn load(id: TaskId, models: &Path) -> Result<Self, TaskError> {
@@ -167,7 +175,20 @@ impl MujocoTask {
         assert_eq!(nu, info.act_dim, "{} model has {nu} actuators", info.name);
         assert_eq!(init_qpos.len(), nq);
         assert_eq!(init_qvel.len(), nv);
-        let mut task = Self { id, info, data, init_qpos, init_qvel, dt, obs: Vec::new(), steps: 0, act_low, act_high };
+        let mut task = Self {
+            id,
+            info,
+            data,
+            init_qpos,
+            init_qvel,
+            dt,
+            obs: Vec::new(),
+            steps: 0,
+            act_low,
+            act_high,
+            warn_seen: 0,
+            sim_warnings: 0,
+        };
         task.obs = vec![0.0; task.info.obs_dim];
         task.write_obs();
         Ok(task)
@@ -244,6 +265,8 @@ impl MujocoTask {
         self.data.qvel_mut().copy_from_slice(qvel);
         self.data.forward();
         self.steps = 0;
+        self.sim_warnings = 0;
+        self.warn_seen = self.instability_count();
         self.write_obs();
         Ok(&self.obs)
     }
@@ -259,6 +282,15 @@ impl MujocoTask {
         }
         self.data.rne_post_constraint();
         self.steps += 1;
+        // MuJoCo zeroes the counters when it auto-resets and then counts the event, so a drop
+        // followed by a positive value is a new event too.
+        let now = self.instability_count();
+        if now > self.warn_seen {
+            self.sim_warnings += (now - self.warn_seen) as u64;
+        } else if now < self.warn_seen && now > 0 {
+            self.sim_warnings += now as u64;
+        }
+        self.warn_seen = now;
         let qpos = self.data.qpos();
         let x_velocity = (qpos[0] - x_before) / self.dt;
         // Swimmer computes the xy velocity as a vector; only x enters the reward.
@@ -276,6 +308,20 @@ impl MujocoTask {
         };
         self.write_obs();
         StepOutcome { reward, terminated, truncated: self.steps >= self.info.max_steps }
+    }
+
+    /// Instability warnings (MuJoCo's bad qpos/qvel/qacc) raised in the current episode.
+    ///
+    /// The rule, the same as Gymnasium's: MuJoCo's own recovery stands (it resets mjData and the
+    /// episode goes on from there), so returns stay comparable with Gymnasium's; the events are
+    /// counted and reported per job and per iteration (`sim_warnings` in metrics.jsonl).
+    pub fn sim_warnings(&self) -> u64 {
+        self.sim_warnings
+    }
+
+    fn instability_count(&self) -> i64 {
+        let w = self.data.warning();
+        INSTABILITY.iter().map(|&k| w[k as usize].number as i64).sum()
     }
 
     fn is_healthy(&self) -> bool {

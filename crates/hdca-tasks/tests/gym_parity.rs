@@ -97,3 +97,20 @@ fn half_cheetah_matches_gymnasium() {
 fn walker2d_matches_gymnasium() {
     check(TaskId::Walker2d, 6);
 }
+
+#[test]
+fn a_blown_up_simulation_is_counted_and_recovered_like_gymnasium() {
+    // An absurd initial velocity makes MuJoCo's accelerations non-finite; MuJoCo resets mjData
+    // itself (as it does under Gymnasium) and the episode continues with finite values.
+    let mut task = TaskId::Hopper.load(&models_dir()).unwrap();
+    let qpos = [0.0, 1.25, 0.0, 0.0, 0.0, 0.0];
+    let qvel = [1e300, 0.0, 1e300, -1e300, 0.0, 0.0];
+    task.reset_to(&qpos, &qvel).unwrap();
+    let out = task.step(&[0.0, 0.0, 0.0]);
+    assert!(task.sim_warnings() >= 1, "no instability warning counted");
+    assert!(task.obs().iter().all(|x| x.is_finite()), "{:?}", task.obs());
+    assert!(out.reward.is_finite());
+    // A new episode starts with a clean count.
+    task.reset(1);
+    assert_eq!(task.sim_warnings(), 0);
+}
