@@ -391,6 +391,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
+/// The executable workers are started from: this very binary image. /proc/self/exe stays valid
+/// even if the file is replaced or deleted during a long run (a rebuild, an upgrade), so
+/// replacement workers always speak the supervisor's protocol.
+fn worker_exe() -> PathBuf {
+    let proc_exe = PathBuf::from("/proc/self/exe");
+    if proc_exe.exists() { proc_exe } else { std::env::current_exe().unwrap_or(proc_exe) }
+}
+
 fn spec_of(settings: &Settings) -> anyhow::Result<hdca_policy::PolicySpec> {
     let task = settings.task.load(&models_dir())?;
     Ok(train::policy_spec(settings, &task))
@@ -418,7 +426,7 @@ fn run_session(
             task: settings.task,
             spec: spec.clone(),
             normalize: settings.normalize,
-            exe: std::env::current_exe()?,
+            exe: worker_exe(),
             worker_command: vec!["worker".into()],
             worker_args,
             depth: 2,
@@ -453,6 +461,7 @@ fn main() -> ExitCode {
         eprintln!("error: {e}");
         return ExitCode::from(2);
     }
+    hdca_tasks::route_mujoco_logs();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

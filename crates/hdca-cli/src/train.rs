@@ -39,6 +39,8 @@ pub trait Evaluator {
     fn worker_pids(&self) -> Vec<u32> {
         Vec::new()
     }
+    /// Report (done, total) evaluations while an iteration runs.
+    fn set_progress(&mut self, _progress: Box<dyn FnMut(usize, usize)>) {}
 }
 
 /// Evaluation in this process, one rollout after another.
@@ -83,6 +85,9 @@ impl Evaluator for OnFarm {
     }
     fn worker_pids(&self) -> Vec<u32> {
         self.0.worker_pids()
+    }
+    fn set_progress(&mut self, progress: Box<dyn FnMut(usize, usize)>) {
+        self.0.progress = Some(progress);
     }
 }
 
@@ -202,6 +207,26 @@ pub fn run(
     let mut metrics = std::fs::OpenOptions::new().append(true).create(true).open(run_dir.join("metrics.jsonl"))?;
     write_checkpoint(settings, run_dir, &s, s.elapsed_before, evaluator)?;
     let mut last = None;
+    // A live progress bar when a person watches; plain per-iteration lines otherwise.
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    if tty {
+        let first = s.opt.iteration();
+        let iteration = std::rc::Rc::new(std::cell::Cell::new(first));
+        let it = iteration.clone();
+        evaluator.set_progress(Box::new(move |done, total| {
+            let width = 30;
+            let filled = done * width / total.max(1);
+            eprint!(
+                "\r\x1b[2K  iter {:>4} [{}{}] {done}/{total} evaluations",
+                it.get(),
+                "#".repeat(filled),
+                "-".repeat(width - filled)
+            );
+            if done == total {
+                it.set(it.get() + 1);
+            }
+        }));
+    }
     tracing::info!(task = %task_name, algo = %settings.hdca.algorithm, params = spec.num_params(),
                    iteration = s.opt.iteration(), run_dir = %run_dir.display(), "training");
     write_live(run_dir, evaluator);
@@ -269,6 +294,9 @@ pub fn run(
         metrics.flush()?;
         write_checkpoint(settings, run_dir, &s, total_elapsed, evaluator)?;
         write_live(run_dir, evaluator);
+        if tty {
+            eprint!("\r\x1b[2K");
+        }
         let _ = writeln!(
             crate::Tee,
             "iter {:>4} | return {:>9.2} ± {:<8.2} | {} | margin {:>+8.3} | {:>6.2}M steps | {:>7.0} rollouts/s | {}",

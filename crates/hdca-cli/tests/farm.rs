@@ -146,3 +146,26 @@ fn an_idle_farm_uses_no_cpu() {
         assert!(*u < 0.2, "an idle worker used {u:.2} CPU-seconds in 2 s: {used:?}");
     }
 }
+
+#[test]
+fn stale_namespaces_of_dead_runs_are_removed_at_start() {
+    // Fake the leftovers of a crashed run: a namespace folder owned by a dead process and a
+    // shared-memory file with its prefix.
+    let run_id = format!("dead{:04x}", std::process::id() & 0xffff);
+    let ns = PathBuf::from(hdca_proto::IOX_ROOT).join(&run_id);
+    std::fs::create_dir_all(&ns).unwrap();
+    // PID 0x7ffffff0 is above Linux's pid_max, so it is never alive.
+    std::fs::write(ns.join("owner.pid"), "2147483632").unwrap();
+    let shm = PathBuf::from("/dev/shm").join(format!("{}leftover", hdca_proto::shm_prefix(&run_id)));
+    std::fs::write(&shm, b"stale").unwrap();
+    let dir = tmp("stale");
+    let o = bin()
+        .args(["start", "--env", "Swimmer", "--workers", "1", "--max-iterations", "1", "--candidates", "2"])
+        .arg("--run-dir")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(!shm.exists(), "stale shared memory survived");
+    assert!(!ns.exists(), "stale namespace folder survived");
+}

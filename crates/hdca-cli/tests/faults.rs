@@ -82,8 +82,9 @@ fn a_hung_worker_is_killed_and_its_jobs_requeued() {
 
 #[test]
 fn malformed_results_are_refused_and_redone() {
-    // A NaN return and an answer for a job the worker does not hold.
-    check_fault("bad", "nan@job=4,wrongjob@job=9", 2);
+    // A NaN return, an answer for a job the worker does not hold, a result with a rollout
+    // missing, and a result claiming another protocol version.
+    check_fault("bad", "nan@job=4,wrongjob@job=9,short@job=15,protocol@job=22", 4);
 }
 
 #[test]
@@ -121,50 +122,71 @@ fn kill9(pid: u32) {
     let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), nix::sys::signal::Signal::SIGKILL);
 }
 
+fn metrics_lines(dir: &Path) -> usize {
+    std::fs::read_to_string(dir.join("metrics.jsonl")).map_or(0, |m| m.lines().count())
+}
+
 #[test]
 fn killed_and_resumed_runs_end_with_identical_policies() {
+    const N: &str = "10";
+    let reference = tmp("resume-ref");
+    assert!(start(&reference, None, N).status.success());
     let dir = tmp("resume");
-    // Kill the supervisor with SIGKILL at spread-out moments (mid-iteration, mid-write), resume.
-    let delays = [700u64, 1100, 450, 1600, 900, 1300];
+    // Each round runs until it has finished at least one more iteration, then is SIGKILLed after
+    // a spread-out delay (landing mid-iteration, mid-checkpoint or mid-metrics write), and the
+    // next round resumes. Progress-based, so the number of kills does not depend on machine speed.
+    let delays_ms = [0u64, 7, 23, 3, 41, 13, 1, 30, 17, 5];
     let mut kills = 0;
-    let mut first = true;
-    for (round, &ms) in delays.iter().cycle().enumerate() {
+    for round in 0.. {
         assert!(round < 40, "the run never finished");
         let mut c = bin();
         c.args(["--log-level", "warn"]);
-        if first {
-            c.args(["start", "--env", "Hopper", "--workers", "2", "--candidates", "6", "--max-iterations", ITERS])
+        if round == 0 {
+            c.args(["start", "--env", "Hopper", "--workers", "2", "--candidates", "6", "--max-iterations", N])
                 .arg("--run-dir")
                 .arg(&dir);
         } else {
             c.arg("resume").arg(&dir).args(["--workers", "2"]);
         }
-        let mut child = c.stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+        let before = metrics_lines(&dir);
+        let mut child = c.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
         let t = Instant::now();
+        let mut progressed_at: Option<Instant> = None;
         let finished = loop {
             if let Some(st) = child.try_wait().unwrap() {
-                assert!(st.success(), "round {round} exited with {st}");
+                let out = child.wait_with_output().unwrap();
+                assert!(st.success(), "round {round} exited with {st}: {}", String::from_utf8_lossy(&out.stderr));
                 break true;
             }
-            if t.elapsed() > Duration::from_millis(ms) {
+            assert!(t.elapsed() < Duration::from_secs(120), "round {round} made no progress");
+            if progressed_at.is_none() && metrics_lines(&dir) > before {
+                progressed_at = Some(Instant::now());
+            }
+            if progressed_at.is_some_and(|p| p.elapsed() >= Duration::from_millis(delays_ms[round % delays_ms.len()])) {
                 kill9(child.id());
                 let _ = child.wait();
                 kills += 1;
                 break false;
             }
-            std::thread::sleep(Duration::from_millis(5));
+            std::thread::sleep(Duration::from_millis(1));
         };
-        // Only a run that wrote its first checkpoint can be resumed; otherwise start again.
-        first = !dir.join("checkpoints").exists() || std::fs::read_dir(dir.join("checkpoints")).unwrap().count() == 0;
-        if first {
-            let _ = std::fs::remove_dir_all(&dir);
-        }
         if finished {
             break;
         }
     }
-    assert!(kills >= 1, "no kill happened; the test proved nothing");
-    assert_same_as_reference(&dir);
+    assert!(kills >= 3, "only {kills} kills happened; the test proved too little");
+    for f in ["policy.json", "best.json"] {
+        assert!(
+            std::fs::read(dir.join(f)).unwrap() == std::fs::read(reference.join(f)).unwrap(),
+            "{f} differs after {kills} kills"
+        );
+    }
+    let iterations: Vec<u64> = std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["iteration"].as_u64().unwrap())
+        .collect();
+    assert_eq!(iterations, (0..10).collect::<Vec<u64>>(), "metrics.jsonl after resumes");
     let status: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("status.json")).unwrap()).unwrap();
     assert_eq!(status["state"], "finished");
@@ -248,4 +270,20 @@ fn a_second_supervisor_is_refused_and_status_sees_the_live_one() {
     assert!(o.status.success());
     let o = bin().args(["eval", "--episodes", "2", "--json"]).arg(&dir).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
+fn a_version_1_checkpoint_still_resumes() {
+    // tests/data/run-v1 was written by the first release of the checkpoint format (Swimmer,
+    // one iteration); this build must keep reading it.
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/data/run-v1");
+    let dir = tmp("v1");
+    std::fs::create_dir_all(dir.join("checkpoints")).unwrap();
+    for f in ["config.toml", "metrics.jsonl", "checkpoints/iter-00000001.json"] {
+        std::fs::copy(src.join(f), dir.join(f)).unwrap();
+    }
+    let o = bin().arg("resume").arg(&dir).args(["--workers", "0", "--max-iterations", "2"]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let lines = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap().lines().count();
+    assert_eq!(lines, 2);
 }

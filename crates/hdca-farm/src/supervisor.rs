@@ -87,6 +87,8 @@ pub struct Farm {
     attempts: Vec<u32>,
     /// Iteration of the proposal being evaluated.
     current_iteration: u64,
+    /// Called with (results in, requests) as an iteration's results arrive.
+    pub progress: Option<Box<dyn FnMut(usize, usize)>>,
 }
 
 /// Attempts (workers lost while running it) after which a request is a failed evaluation.
@@ -178,6 +180,7 @@ impl Farm {
             failed_evaluations: 0,
             attempts: Vec::new(),
             current_iteration: 0,
+            progress: None,
         };
         farm.ports = Some(farm.create_ports()?);
         farm.await_hellos(Duration::from_secs(60))?;
@@ -580,6 +583,9 @@ impl Farm {
                 remaining -= 1;
                 Ok(())
             })?;
+            if let Some(p) = self.progress.as_mut() {
+                p(proposal.evals.len() - remaining, proposal.evals.len());
+            }
             // Requeued requests go first, in request order; a result never depends on who ran it.
             let mut again = requeue;
             if last_check.elapsed() > Duration::from_millis(100) {

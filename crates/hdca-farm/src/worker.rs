@@ -30,7 +30,8 @@ pub struct WorkerArgs {
 
 /// A fault the worker injects on purpose (tests only), from `HDCA_FARM_FAULT`:
 /// comma-separated `KIND@SELECTOR` rules. Kinds: `segv`, `abort`, `kill` (SIGKILL itself),
-/// `hang`, `nan` (a NaN return), `wrongjob` (answer with another job id), `exit` (exit 3).
+/// `hang`, `nan` (a NaN return), `wrongjob` (answer with another job id), `short` (one
+/// rollout fewer than asked), `protocol` (a result claiming another protocol version), `exit`.
 /// Selectors: `job=N` (the run's N-th job, once: a re-queued job gets a new id),
 /// `iter=I:req=R` (request R of iteration I, on every attempt: a poisoned request), and
 /// `start` (before the handshake: a crash loop).
@@ -209,15 +210,22 @@ pub fn run(args: &WorkerArgs) -> Result<(), FarmError> {
                     let req = EvalRequest { index: 0, deltas: job.deltas, seeds: job.seeds };
                     let mut r = runner.evaluate_request(&mut params, &job.block, &req, norm.as_ref());
                     let mut job_id = h.job_id;
+                    let mut protocol = PROTOCOL_VERSION;
                     match fault.map(|f| f.kind.as_str()) {
                         Some("nan") if !r.returns.is_empty() => r.returns[0] = f64::NAN,
                         Some("wrongjob") => job_id += 1_000_000,
+                        Some("short") => {
+                            r.returns.pop();
+                            r.steps.pop();
+                        }
+                        Some("protocol") => protocol = PROTOCOL_VERSION + 1,
                         _ => {}
                     }
                     let stats = r.obs_stats.as_ref().map(|s| (s.count, s.mean.as_slice(), s.m2.as_slice()));
                     let words = encode_result(&r.returns, &r.steps, stats);
                     let out = OutHeader {
                         kind: MSG_RESULT,
+                        protocol,
                         n_rollouts: r.returns.len() as u32,
                         job_id,
                         iteration: h.iteration,

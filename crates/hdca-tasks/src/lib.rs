@@ -17,3 +17,23 @@ mod task;
 
 pub use rollout::{RolloutOutcome, Runner, rollout};
 pub use task::{MujocoTask, StepOutcome, TaskError, TaskId, TaskInfo, models_dir};
+
+/// Send MuJoCo's own messages to `tracing` (target `mujoco`) instead of raw stderr. Warnings go
+/// to debug level: the ones a run meets are the model's deprecated `settotalmass` attribute
+/// (present in Gymnasium's half_cheetah.xml, harmless) and instability warnings, which are
+/// counted and reported per iteration anyway ([`MujocoTask::sim_warnings`]). Errors stay errors.
+///
+/// Call once at process start, before any other thread uses MuJoCo.
+pub fn route_mujoco_logs() {
+    use mujoco_rs::prelude::{MjLogMessage, set_log_handler};
+    fn handler(m: &MjLogMessage) {
+        let subject = m.subject();
+        let body = m.body().unwrap_or("");
+        match m.level() {
+            mujoco_rs::mujoco_c::mjtLogLevel::mjLOG_ERROR => tracing::error!(target: "mujoco", "{subject} {body}"),
+            _ => tracing::debug!(target: "mujoco", "{subject} {body}"),
+        }
+    }
+    // SAFETY: called at start-up, before any other thread uses MuJoCo.
+    unsafe { set_log_handler(handler) };
+}
