@@ -101,7 +101,7 @@ fn farm_steps_per_s(farm: &mut Farm, params: &[f64], seconds: f64, jobs_per_batc
                 seeds: (0..ROLLOUTS_PER_JOB as u64).map(|m| derive(99, &[kind::ROLLOUT, iteration, j, m])).collect(),
             })
             .collect();
-        let p = Proposal { iteration, block: vec![], evals };
+        let p = Proposal { iteration, block: vec![], evals, confirmation: false };
         for r in farm.evaluate(&p, params, None)? {
             steps += r.steps.iter().sum::<u64>();
         }
@@ -134,6 +134,7 @@ fn latency(exe: &Path, hidden: usize, jobs: usize) -> anyhow::Result<serde_json:
         iteration,
         block: block.clone(),
         evals: vec![EvalRequest { index: 1, deltas: vec![0.01; 10], seeds: vec![] }],
+        confirmation: false,
     };
     // The first job of a version carries the base policy to the worker once.
     let t = Instant::now();

@@ -80,6 +80,12 @@ pub struct HdcaSection {
     pub alpha: Option<f64>,
     /// Fresh evaluation of the current policy every iteration.
     pub reevaluate_current: Option<bool>,
+    /// none | bonferroni.
+    pub correction: Option<hdca_core::Correction>,
+    /// Common random numbers with a paired test.
+    pub common_random_numbers: Option<bool>,
+    /// Re-evaluate the winner with fresh rollouts before accepting.
+    pub confirm: Option<bool>,
 }
 
 /// `[stop]`.
@@ -120,7 +126,19 @@ impl ConfigFile {
         }
         if let Some(h) = &other.hdca {
             let mine = self.hdca.get_or_insert_with(Default::default);
-            overlay!(mine, h, search_range, candidates, block_size, rollouts, alpha, reevaluate_current);
+            overlay!(
+                mine,
+                h,
+                search_range,
+                candidates,
+                block_size,
+                rollouts,
+                alpha,
+                reevaluate_current,
+                correction,
+                common_random_numbers,
+                confirm
+            );
         }
         if let Some(s) = &other.stop {
             let mine = self.stop.get_or_insert_with(Default::default);
@@ -225,6 +243,9 @@ impl Settings {
                 max_iterations: s.max_iterations,
                 max_env_steps: s.max_env_steps,
             },
+            correction: h.correction.unwrap_or_default(),
+            common_random_numbers: h.common_random_numbers.unwrap_or(false),
+            confirm: h.confirm.unwrap_or(false),
         };
         let settings = Settings { task, hdca, arch, normalize: p.normalize.unwrap_or(false), resolved: cfg };
         let spec = settings.policy_spec_unbounded();

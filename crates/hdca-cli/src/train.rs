@@ -255,6 +255,11 @@ pub fn run(
         };
         let eval_secs = t0.elapsed().as_secs_f64();
         let report = s.opt.tell(&results).context("optimizer rejected the results")?;
+        if report.awaiting_confirmation {
+            // Same iteration, one more round: the winner on fresh rollouts. Nothing is recorded
+            // until the iteration ends (a resume re-runs both rounds identically).
+            continue;
+        }
         let total_elapsed = s.elapsed_before + elapsed(&started);
         let score = report.current.mean - report.current.std();
         // θ^i (the policy just measured) is what the score belongs to.
@@ -288,6 +293,7 @@ pub fn run(
             "jobs_requeued": s.requeued_before + requeued,
             "failed_evaluations": report.failed_evaluations,
             "sim_warnings": report.sim_warnings,
+            "confirmation_failed": report.confirmation_failed,
             "stop": report.stop.as_ref().map(|r| r.to_string()),
         });
         writeln!(metrics, "{line}")?;

@@ -169,3 +169,35 @@ fn stale_namespaces_of_dead_runs_are_removed_at_start() {
     assert!(!shm.exists(), "stale shared memory survived");
     assert!(!ns.exists(), "stale namespace folder survived");
 }
+
+#[test]
+fn corrected_variants_run_on_the_farm_with_identical_bytes() {
+    // Bonferroni, common random numbers (paired test) and the confirmation round, through real
+    // workers: the confirmation round is a second proposal of the same iteration.
+    let cfg_dir = tmp("variants-cfg");
+    std::fs::create_dir_all(&cfg_dir).unwrap();
+    let cfg = cfg_dir.join("variants.toml");
+    std::fs::write(
+        &cfg,
+        "[hdca]\ncorrection = \"bonferroni\"\ncommon-random-numbers = true\nconfirm = true\nalpha = 0.2\n",
+    )
+    .unwrap();
+    let run = |cmd: &[&str], name: &str| -> Vec<u8> {
+        let dir = tmp(name);
+        let o = bin()
+            .args(["--log-level", "warn"])
+            .args(cmd)
+            .args(["--env", "Swimmer", "--max-iterations", "4", "--candidates", "8", "--config"])
+            .arg(&cfg)
+            .arg("--run-dir")
+            .arg(&dir)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{name}: {}", String::from_utf8_lossy(&o.stderr));
+        std::fs::read(dir.join("policy.json")).unwrap()
+    };
+    let one = run(&["start", "--workers", "1"], "variants-w1");
+    let two = run(&["start", "--workers", "2"], "variants-w2");
+    let inproc = run(&["train"], "variants-inproc");
+    assert!(one == two && two == inproc, "variant runs differ between worker counts");
+}

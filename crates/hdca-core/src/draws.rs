@@ -41,6 +41,8 @@ pub mod kind {
     pub const INIT: u64 = 4;
     /// Episodes of the `eval` command.
     pub const EVAL: u64 = 5;
+    /// Fresh rollouts of an iteration's confirmation round.
+    pub const CONFIRM: u64 = 6;
 }
 
 /// A deterministic random stream (ChaCha8 keyed by [`derive()`]).

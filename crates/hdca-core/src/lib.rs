@@ -11,6 +11,7 @@
 //!     algorithm: Algorithm::Hdca, search_range: 0.5, candidates: 4, block_size: 2,
 //!     rollouts: 3, alpha: 0.05, seed: 7, reevaluate_current: true,
 //!     termination: Termination { max_iterations: Some(2), ..Default::default() },
+//!     correction: Default::default(), common_random_numbers: false, confirm: false,
 //! };
 //! let mut opt = Hdca::new(config, vec![0.0; 5], None).unwrap();
 //! while let Ok(proposal) = opt.ask() {
@@ -32,11 +33,12 @@
 pub mod draws;
 pub mod optimizer;
 pub mod running;
+pub mod synthetic;
 pub mod welch;
 
 pub use optimizer::{
-    Algorithm, CoreError, EvalRequest, EvalResult, Hdca, HdcaConfig, IterationReport, Optimizer, OptimizerState,
-    Proposal, STATE_VERSION, StopReason, Termination, candidate_params,
+    Algorithm, CoreError, Correction, EvalRequest, EvalResult, Hdca, HdcaConfig, IterationReport, Optimizer,
+    OptimizerState, Proposal, STATE_VERSION, StopReason, Termination, candidate_params,
 };
 pub use running::RunningStats;
-pub use welch::{SampleStats, WelchOutcome, t_quantile, welch_df, welch_test};
+pub use welch::{SampleStats, WelchOutcome, paired_test, t_quantile, welch_df, welch_test};

@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::draws::{Stream, derive, kind};
 use crate::running::RunningStats;
-use crate::welch::{SampleStats, welch_test};
+use crate::welch::{SampleStats, paired_test, welch_test};
 
 /// Version of [`OptimizerState`]'s serialised layout; bump on any incompatible change.
 pub const STATE_VERSION: u32 = 1;
@@ -72,6 +72,30 @@ pub struct HdcaConfig {
     pub reevaluate_current: bool,
     /// Stopping rule.
     pub termination: Termination,
+    /// Multiple-comparison correction across the n tests of an iteration (HDCA only).
+    #[serde(default)]
+    pub correction: Correction,
+    /// Common random numbers: every candidate and the current policy use the iteration's same
+    /// rollout seeds, and HDCA compares them with a paired test.
+    #[serde(default)]
+    pub common_random_numbers: bool,
+    /// Confirmation: before accepting, re-evaluate the winner with fresh rollouts and accept
+    /// only if that fresh sample is also significantly better (one test at α).
+    #[serde(default)]
+    pub confirm: bool,
+}
+
+/// Multiple-comparison correction.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Correction {
+    /// None: each of the n candidates is tested at α (the paper's HDCA).
+    #[default]
+    None,
+    /// Bonferroni: each test at α / n, so the chance of accepting any candidate that is not
+    /// better is at most α per iteration (family-wise). Holm's step-down would reject the same
+    /// smallest p-value first, so for "is any candidate significant" it decides identically.
+    Bonferroni,
 }
 
 impl HdcaConfig {
@@ -101,6 +125,12 @@ impl HdcaConfig {
         }
         if !(self.alpha > 0.0 && self.alpha < 1.0) {
             return bad("alpha", format!("must lie strictly between 0 and 1, got {}", self.alpha));
+        }
+        if self.common_random_numbers && !self.reevaluate_current {
+            return bad(
+                "common-random-numbers",
+                "needs reevaluate-current = true (the paired test compares each candidate with the current policy on the same seeds)".into(),
+            );
         }
         if let Some(t) = self.termination.target
             && !t.is_finite()
@@ -188,6 +218,9 @@ pub struct Proposal {
     pub block: Vec<u32>,
     /// Evaluations in a fixed order: the current policy first (when measured), then candidates.
     pub evals: Vec<EvalRequest>,
+    /// This is the confirmation round of the iteration (a fresh evaluation of its winner).
+    #[serde(default)]
+    pub confirmation: bool,
 }
 
 /// The outcome of one [`EvalRequest`].
@@ -243,6 +276,22 @@ pub struct IterationReport {
     pub failed_evaluations: u32,
     /// Simulator instability warnings raised in this iteration's rollouts.
     pub sim_warnings: u64,
+    /// The iteration is not over: a confirmation round is outstanding (call `ask` again).
+    #[serde(default)]
+    pub awaiting_confirmation: bool,
+    /// The winner failed its confirmation round.
+    #[serde(default)]
+    pub confirmation_failed: bool,
+}
+
+/// The first round's verdict, kept while the confirmation round runs.
+#[derive(Clone, Debug)]
+struct PendingConfirmation {
+    round1: Proposal,
+    winner: usize,
+    current_returns: Vec<f64>,
+    report: IterationReport,
+    round1_stats: Option<RunningStats>,
 }
 
 /// Everything needed to continue a run exactly: parameters, counters, observation statistics.
@@ -291,6 +340,7 @@ pub trait Optimizer {
 pub struct Hdca {
     state: OptimizerState,
     pending: Option<Proposal>,
+    confirming: Option<PendingConfirmation>,
 }
 
 impl Hdca {
@@ -314,6 +364,7 @@ impl Hdca {
                 stopped: None,
             },
             pending: None,
+            confirming: None,
         })
     }
 
@@ -326,7 +377,7 @@ impl Hdca {
             )));
         }
         state.config.validate(state.params.len())?;
-        Ok(Self { state, pending: None })
+        Ok(Self { state, pending: None, confirming: None })
     }
 
     /// Replace the stopping rule (e.g. `resume --max-iterations K`). A stop caused by a limit the
@@ -372,7 +423,13 @@ impl Hdca {
         let cfg = &self.state.config;
         let i = self.state.iteration;
         let block = Stream::new(cfg.seed, &[kind::BLOCK, i]).choose_distinct(self.state.params.len(), cfg.block_size);
-        let seeds = |j: u64| (0..cfg.rollouts as u64).map(|m| derive(cfg.seed, &[kind::ROLLOUT, i, j, m])).collect();
+        // Common random numbers: every evaluation of the iteration uses candidate 0's seeds.
+        let crn = cfg.common_random_numbers;
+        let seeds = |j: u64| {
+            (0..cfg.rollouts as u64)
+                .map(|m| derive(cfg.seed, &[kind::ROLLOUT, i, if crn { 0 } else { j }, m]))
+                .collect()
+        };
         let mut evals = Vec::with_capacity(cfg.candidates + 1);
         if cfg.reevaluate_current || self.state.carried_returns.is_none() {
             evals.push(EvalRequest { index: 0, deltas: Vec::new(), seeds: seeds(0) });
@@ -384,7 +441,42 @@ impl Hdca {
             let deltas = (0..cfg.block_size).map(|_| rng.uniform(-s, s)).collect();
             evals.push(EvalRequest { index: j as u32, deltas, seeds: seeds(j) });
         }
-        Proposal { iteration: i, block, evals }
+        Proposal { iteration: i, block, evals, confirmation: false }
+    }
+
+    /// The confirmation round: the winner (and, with common random numbers, the current policy
+    /// too, so the pair shares seeds) on fresh seeds no first-round evaluation used.
+    fn propose_confirmation(&self, round1: &Proposal, winner: usize) -> Proposal {
+        let cfg = &self.state.config;
+        let i = round1.iteration;
+        let fresh = |j: u64| -> Vec<u64> {
+            (0..cfg.rollouts as u64).map(|m| derive(cfg.seed, &[kind::CONFIRM, i, j, m])).collect()
+        };
+        let w = &round1.evals[winner];
+        let key = if cfg.common_random_numbers { 0 } else { w.index as u64 };
+        let mut evals = Vec::new();
+        if cfg.common_random_numbers {
+            evals.push(EvalRequest { index: 0, deltas: Vec::new(), seeds: fresh(0) });
+        }
+        evals.push(EvalRequest { index: w.index, deltas: w.deltas.clone(), seeds: fresh(key) });
+        Proposal { iteration: i, block: round1.block.clone(), evals, confirmation: true }
+    }
+
+    /// Count the iteration and apply the iteration and step limits.
+    fn finish_iteration(&mut self, mut report: IterationReport) -> IterationReport {
+        let st = &mut self.state;
+        st.iteration += 1;
+        let t = &st.config.termination;
+        let stop = if t.max_iterations.is_some_and(|m| st.iteration >= m) {
+            Some(StopReason::MaxIterations)
+        } else if t.max_env_steps.is_some_and(|m| st.env_steps >= m) {
+            Some(StopReason::MaxEnvSteps)
+        } else {
+            None
+        };
+        st.stopped = stop.clone();
+        report.stop = stop;
+        report
     }
 
     fn validate_results(&self, proposal: &Proposal, results: &[EvalResult]) -> Result<(), CoreError> {
@@ -451,13 +543,54 @@ impl Optimizer for Hdca {
         st.env_steps += iteration_env_steps;
         st.rollouts += (results.len() * cfg.rollouts) as u64;
         // Merge in proposal order, never arrival order: the floats must not depend on scheduling.
-        if let Some(own) = st.obs_stats.as_mut() {
+        // The iteration's statistics are applied when it ends, so a confirmation round runs with
+        // the same normalisation as the first round.
+        let round_stats = st.obs_stats.as_ref().map(|own| {
+            let mut acc = RunningStats::new(own.dim());
             for r in results.iter().filter(|r| !r.failed) {
-                own.merge(r.obs_stats.as_ref().expect("validated"));
+                acc.merge(r.obs_stats.as_ref().expect("validated"));
             }
-        }
+            acc
+        });
         let failed_evaluations = results.iter().filter(|r| r.failed).count() as u32;
-        let sim_warnings = results.iter().map(|r| r.sim_warnings).sum();
+        let sim_warnings: u64 = results.iter().map(|r| r.sim_warnings).sum();
+
+        if proposal.confirmation {
+            let conf = self.confirming.take().expect("a confirmation round follows a first round");
+            if let (Some(own), Some(a), Some(b)) = (st.obs_stats.as_mut(), &conf.round1_stats, &round_stats) {
+                own.merge(a);
+                own.merge(b);
+            }
+            let mut report = conf.report;
+            report.iteration_env_steps += iteration_env_steps;
+            report.env_steps = st.env_steps;
+            report.rollouts = st.rollouts;
+            report.failed_evaluations += failed_evaluations;
+            report.sim_warnings += sim_warnings;
+            report.awaiting_confirmation = false;
+            let fresh = results.last().expect("the winner's evaluation");
+            let passed = !fresh.failed
+                && match (cfg.common_random_numbers, results.first()) {
+                    (true, Some(cur)) if !cur.failed => {
+                        paired_test(&fresh.returns, &cur.returns, cfg.alpha).margin > 0.0
+                    }
+                    (true, _) => false,
+                    (false, _) => {
+                        let cur = SampleStats::of(&conf.current_returns);
+                        welch_test(&SampleStats::of(&fresh.returns), &cur, cfg.alpha).margin > 0.0
+                    }
+                };
+            report.accepted = passed;
+            report.confirmation_failed = !passed;
+            if passed {
+                let req = &conf.round1.evals[conf.winner];
+                for (&b, &d) in conf.round1.block.iter().zip(&req.deltas) {
+                    st.params[b as usize] += d;
+                }
+                st.accepted += 1;
+            }
+            return Ok(self.finish_iteration(report));
+        }
 
         let (current_returns, cand_results) = if proposal.evals[0].index == 0 {
             (results[0].returns.clone(), &results[1..])
@@ -483,11 +616,16 @@ impl Optimizer for Hdca {
             stop: None,
             failed_evaluations,
             sim_warnings,
+            awaiting_confirmation: false,
+            confirmation_failed: false,
         };
 
         if let Some(target) = cfg.termination.target.filter(|_| !current_failed) {
             let score = current.mean - current.std();
             if score >= target {
+                if let (Some(own), Some(r)) = (st.obs_stats.as_mut(), &round_stats) {
+                    own.merge(r);
+                }
                 let reason = StopReason::TargetReached { mean_minus_std: score };
                 st.stopped = Some(reason.clone());
                 report.stop = Some(reason);
@@ -495,14 +633,25 @@ impl Optimizer for Hdca {
             }
         }
 
+        // Without a measurement of the current policy there is nothing to test against.
+        let tested: Vec<usize> = if current_failed {
+            Vec::new()
+        } else {
+            (0..cand_results.len()).filter(|&k| !cand_results[k].failed).collect()
+        };
+        let alpha = match cfg.correction {
+            Correction::None => cfg.alpha,
+            Correction::Bonferroni => cfg.alpha / tested.len().max(1) as f64,
+        };
         // argmax over (margin, mean); ties keep the lowest candidate index.
         let mut best: Option<(usize, f64, SampleStats)> = None;
-        // Without a measurement of the current policy there is nothing to test against.
-        for (k, r) in cand_results.iter().enumerate().filter(|(_, r)| !r.failed && !current_failed) {
+        for &k in &tested {
+            let r = &cand_results[k];
             let cs = SampleStats::of(&r.returns);
-            let margin = match cfg.algorithm {
-                Algorithm::Hdca => welch_test(&cs, &current, cfg.alpha).margin,
-                Algorithm::Abca => cs.mean - current.mean,
+            let margin = match (cfg.algorithm, cfg.common_random_numbers) {
+                (Algorithm::Hdca, false) => welch_test(&cs, &current, alpha).margin,
+                (Algorithm::Hdca, true) => paired_test(&r.returns, &current_returns, alpha).margin,
+                (Algorithm::Abca, _) => cs.mean - current.mean,
             };
             let better = match &best {
                 None => true,
@@ -513,7 +662,8 @@ impl Optimizer for Hdca {
             }
         }
         if let Some((k, margin, cs)) = best {
-            let req = &proposal.evals[proposal.evals.len() - cand_results.len() + k];
+            let winner = proposal.evals.len() - cand_results.len() + k;
+            let req = &proposal.evals[winner];
             report.best_candidate = Some(req.index);
             report.best_mean = cs.mean;
             report.best_margin = margin;
@@ -521,6 +671,21 @@ impl Optimizer for Hdca {
                 Algorithm::Hdca => margin > 0.0,
                 Algorithm::Abca => true,
             };
+            if report.accepted && cfg.confirm && cfg.algorithm == Algorithm::Hdca {
+                // Not yet: the winner must pass again on fresh rollouts.
+                report.accepted = false;
+                report.awaiting_confirmation = true;
+                let next = self.propose_confirmation(&proposal, winner);
+                self.confirming = Some(PendingConfirmation {
+                    round1: proposal,
+                    winner,
+                    current_returns,
+                    report: report.clone(),
+                    round1_stats: round_stats,
+                });
+                self.pending = Some(next);
+                return Ok(report);
+            }
             if report.accepted {
                 for (&b, &d) in proposal.block.iter().zip(&req.deltas) {
                     st.params[b as usize] += d;
@@ -533,19 +698,10 @@ impl Optimizer for Hdca {
                 st.carried_returns = Some(current_returns);
             }
         }
-        st.iteration += 1;
-
-        let t = &cfg.termination;
-        let stop = if t.max_iterations.is_some_and(|m| st.iteration >= m) {
-            Some(StopReason::MaxIterations)
-        } else if t.max_env_steps.is_some_and(|m| st.env_steps >= m) {
-            Some(StopReason::MaxEnvSteps)
-        } else {
-            None
-        };
-        st.stopped = stop.clone();
-        report.stop = stop;
-        Ok(report)
+        if let (Some(own), Some(r)) = (st.obs_stats.as_mut(), &round_stats) {
+            own.merge(r);
+        }
+        Ok(self.finish_iteration(report))
     }
 
     fn params(&self) -> &[f64] {

@@ -125,3 +125,35 @@ mod tests {
         assert!((lo - hi).abs() < 1e-10, "{lo} vs {hi}");
     }
 }
+
+/// One-sided paired t-test of "candidate > current" on returns from the same rollout seeds
+/// (common random numbers): a one-sample t-test of the differences, df = M − 1. Zero variance of
+/// the differences makes the comparison exact, as in [`welch_test`].
+pub fn paired_test(candidate: &[f64], current: &[f64], alpha: f64) -> WelchOutcome {
+    assert_eq!(candidate.len(), current.len(), "paired samples must have equal length");
+    let d: Vec<f64> = candidate.iter().zip(current).map(|(c, u)| c - u).collect();
+    let s = SampleStats::of(&d);
+    let se2 = s.var / s.n as f64;
+    if se2 == 0.0 {
+        let t = if s.mean > 0.0 { f64::INFINITY } else { f64::NEG_INFINITY };
+        return WelchOutcome { t, df: f64::NAN, critical: f64::NAN, margin: t };
+    }
+    let t = s.mean / se2.sqrt();
+    let df = (s.n - 1) as f64;
+    let critical = t_quantile(1.0 - alpha, df);
+    WelchOutcome { t, df, critical, margin: t - critical }
+}
+
+#[cfg(test)]
+mod paired_tests {
+    use super::*;
+
+    #[test]
+    fn paired_matches_a_hand_computation() {
+        // d = [1, 2, 3]: mean 2, sd 1, t = 2 / (1 / sqrt 3) = 3.4641; t(0.95, 2) = 2.919986
+        let out = paired_test(&[2.0, 4.0, 6.0], &[1.0, 2.0, 3.0], 0.05);
+        assert!((out.t - 2.0 * 3f64.sqrt()).abs() < 1e-12);
+        assert!((out.critical - 2.919_985_580_353_724).abs() < 1e-9);
+        assert!(out.margin > 0.0);
+    }
+}

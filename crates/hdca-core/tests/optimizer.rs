@@ -16,6 +16,9 @@ fn config(algorithm: Algorithm, seed: u64) -> HdcaConfig {
         seed,
         reevaluate_current: true,
         termination: Termination { max_iterations: Some(30), ..Default::default() },
+        correction: Default::default(),
+        common_random_numbers: false,
+        confirm: false,
     }
 }
 

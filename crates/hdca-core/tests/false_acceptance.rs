@@ -1,0 +1,105 @@
+//! How often each HDCA variant accepts a candidate that is truly worse than the current policy,
+//! on the synthetic task started at its optimum (where every candidate is worse), over many
+//! seeded single iterations. The paper's uncorrected test with n = 20 candidates accepts far more
+//! often than α; the corrected variants must stay at or below α.
+
+use hdca_core::synthetic::NoisyQuadratic;
+use hdca_core::{Algorithm, Correction, Hdca, HdcaConfig, Optimizer, Termination};
+
+const TRIALS: u64 = 3000;
+const ALPHA: f64 = 0.05;
+
+fn config(seed: u64, correction: Correction, crn: bool, confirm: bool) -> HdcaConfig {
+    HdcaConfig {
+        algorithm: Algorithm::Hdca,
+        // Tiny perturbations: candidates are worse, but by far less than the noise — the
+        // hardest case for a test, right at the edge of its null hypothesis.
+        search_range: 1e-3,
+        candidates: 20,
+        block_size: 2,
+        rollouts: 5,
+        alpha: ALPHA,
+        seed,
+        reevaluate_current: true,
+        termination: Termination { max_iterations: Some(1), ..Default::default() },
+        correction,
+        common_random_numbers: crn,
+        confirm,
+    }
+}
+
+/// Fraction of trials whose single iteration accepted a truly worse candidate.
+fn false_acceptance_rate(correction: Correction, crn: bool, confirm: bool) -> f64 {
+    let task = NoisyQuadratic { optimum: vec![0.5; 6], noise: 1.0, shared: 0.7 };
+    let mut false_accepts = 0u64;
+    for seed in 0..TRIALS {
+        let mut opt = Hdca::new(config(seed, correction, crn, confirm), task.optimum.clone(), None).unwrap();
+        let before = task.value(opt.params());
+        loop {
+            let p = opt.ask().unwrap();
+            let results = task.evaluate(opt.params(), &p);
+            let r = opt.tell(&results).unwrap();
+            if !r.awaiting_confirmation {
+                if r.accepted && task.value(opt.params()) < before {
+                    false_accepts += 1;
+                }
+                break;
+            }
+        }
+    }
+    false_accepts as f64 / TRIALS as f64
+}
+
+/// α plus three binomial standard errors: a correct test exceeds this by chance ~0.1% of the time.
+fn bound() -> f64 {
+    ALPHA + 3.0 * (ALPHA * (1.0 - ALPHA) / TRIALS as f64).sqrt()
+}
+
+#[test]
+fn uncorrected_hdca_accepts_worse_candidates_far_more_often_than_alpha() {
+    let rate = false_acceptance_rate(Correction::None, false, false);
+    eprintln!("uncorrected: false-acceptance rate {rate:.4}");
+    assert!(rate > 3.0 * ALPHA, "rate {rate}: the multiple-comparison problem should show");
+}
+
+#[test]
+fn bonferroni_keeps_false_acceptance_at_or_below_alpha() {
+    let rate = false_acceptance_rate(Correction::Bonferroni, false, false);
+    eprintln!("bonferroni: false-acceptance rate {rate:.4}");
+    assert!(rate <= bound(), "rate {rate} > {}", bound());
+}
+
+#[test]
+fn confirmation_keeps_false_acceptance_at_or_below_alpha() {
+    let rate = false_acceptance_rate(Correction::None, false, true);
+    eprintln!("confirmation: false-acceptance rate {rate:.4}");
+    assert!(rate <= bound(), "rate {rate} > {}", bound());
+}
+
+#[test]
+fn paired_common_random_numbers_with_bonferroni_keep_it_at_or_below_alpha() {
+    let rate = false_acceptance_rate(Correction::Bonferroni, true, false);
+    eprintln!("crn + paired + bonferroni: false-acceptance rate {rate:.4}");
+    assert!(rate <= bound(), "rate {rate} > {}", bound());
+}
+
+#[test]
+fn common_random_numbers_find_real_improvements_more_often() {
+    // Away from the optimum the paired test should detect true improvements at least as often.
+    let task = NoisyQuadratic { optimum: vec![0.5; 6], noise: 1.0, shared: 0.9 };
+    let accepted = |crn: bool| -> u64 {
+        (0..400)
+            .map(|seed| {
+                let mut cfg = config(seed, Correction::Bonferroni, crn, false);
+                cfg.search_range = 0.3;
+                let mut opt = Hdca::new(cfg, vec![0.0; 6], None).unwrap();
+                let p = opt.ask().unwrap();
+                let results = task.evaluate(opt.params(), &p);
+                opt.tell(&results).unwrap().accepted as u64
+            })
+            .sum()
+    };
+    let (plain, crn) = (accepted(false), accepted(true));
+    eprintln!("true improvements accepted in 400 iterations: independent seeds {plain}, CRN {crn}");
+    assert!(crn > plain, "CRN {crn} vs independent {plain}");
+}
