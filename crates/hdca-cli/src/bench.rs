@@ -41,7 +41,12 @@ pub fn run_loop(task_id: TaskId, seconds: f64, offset: u64) -> anyhow::Result<()
     let start = Instant::now();
     while start.elapsed().as_secs_f64() < seconds {
         let seeds = (0..ROLLOUTS_PER_JOB as u64).map(|m| derive(offset, &[kind::ROLLOUT, job, m])).collect();
-        let r = runner.evaluate_request(&mut params, &[], &EvalRequest { index: 0, deltas: vec![], seeds }, None);
+        let r = runner.evaluate_request(
+            &mut params,
+            &[],
+            &EvalRequest { index: 0, deltas: vec![], seeds, noise: None },
+            None,
+        );
         steps += r.steps.iter().sum::<u64>();
         job += 1;
     }
@@ -99,6 +104,7 @@ fn farm_steps_per_s(farm: &mut Farm, params: &[f64], seconds: f64, jobs_per_batc
                 index: j as u32,
                 deltas: vec![],
                 seeds: (0..ROLLOUTS_PER_JOB as u64).map(|m| derive(99, &[kind::ROLLOUT, iteration, j, m])).collect(),
+                noise: None,
             })
             .collect();
         let p = Proposal { iteration, block: vec![], evals, confirmation: false };
@@ -133,7 +139,7 @@ fn latency(exe: &Path, hidden: usize, jobs: usize) -> anyhow::Result<serde_json:
     let one = |iteration: u64| Proposal {
         iteration,
         block: block.clone(),
-        evals: vec![EvalRequest { index: 1, deltas: vec![0.01; 10], seeds: vec![] }],
+        evals: vec![EvalRequest { index: 1, deltas: vec![0.01; 10], seeds: vec![], noise: None }],
         confirmation: false,
     };
     // The first job of a version carries the base policy to the worker once.

@@ -71,7 +71,7 @@ struct RunArgs {
     /// Rollouts per evaluation (M >= 2).
     #[arg(long)]
     rollouts: Option<usize>,
-    /// Update rule.
+    /// Method: hdca, abca, or the baselines ars, es, gld.
     #[arg(long, value_parser = parse_algo)]
     algo: Option<Algorithm>,
 }
@@ -186,7 +186,10 @@ fn parse_algo(s: &str) -> Result<Algorithm, String> {
     match s.to_ascii_lowercase().as_str() {
         "hdca" => Ok(Algorithm::Hdca),
         "abca" => Ok(Algorithm::Abca),
-        _ => Err(format!("unknown algorithm {s:?}; expected hdca or abca")),
+        "ars" => Ok(Algorithm::Ars),
+        "es" => Ok(Algorithm::Es),
+        "gld" => Ok(Algorithm::Gld),
+        _ => Err(format!("unknown algorithm {s:?}; expected hdca, abca, ars, es or gld")),
     }
 }
 

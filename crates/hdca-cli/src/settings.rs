@@ -38,6 +38,52 @@ pub struct ConfigFile {
     pub hdca: Option<HdcaSection>,
     /// Termination section.
     pub stop: Option<StopSection>,
+    /// ARS baseline section.
+    pub ars: Option<ArsSection>,
+    /// ES baseline section.
+    pub es: Option<EsSection>,
+    /// GLD baseline section.
+    pub gld: Option<GldSection>,
+}
+
+/// `[ars]`: Augmented Random Search (Mania et al. 2018).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct ArsSection {
+    /// Step size α.
+    pub step_size: Option<f64>,
+    /// Exploration noise ν.
+    pub noise: Option<f64>,
+    /// Directions N.
+    pub directions: Option<usize>,
+    /// Top directions b.
+    pub top: Option<usize>,
+    /// Reward shift per step.
+    pub reward_shift: Option<f64>,
+}
+
+/// `[es]`: evolution strategies (Salimans et al. 2017).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct EsSection {
+    /// Noise σ.
+    pub sigma: Option<f64>,
+    /// Antithetic pairs P.
+    pub pairs: Option<usize>,
+    /// Adam learning rate.
+    pub learning_rate: Option<f64>,
+    /// L2 weight decay.
+    pub weight_decay: Option<f64>,
+}
+
+/// `[gld]`: gradientless descent with ball sampling (Golovin et al. 2019).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct GldSection {
+    /// Largest radius R.
+    pub max_radius: Option<f64>,
+    /// Number of radii K.
+    pub radii: Option<usize>,
 }
 
 /// `[policy]`.
@@ -144,6 +190,18 @@ impl ConfigFile {
             let mine = self.stop.get_or_insert_with(Default::default);
             overlay!(mine, s, target, max_iterations, max_env_steps);
         }
+        if let Some(a) = &other.ars {
+            let mine = self.ars.get_or_insert_with(Default::default);
+            overlay!(mine, a, step_size, noise, directions, top, reward_shift);
+        }
+        if let Some(e) = &other.es {
+            let mine = self.es.get_or_insert_with(Default::default);
+            overlay!(mine, e, sigma, pairs, learning_rate, weight_decay);
+        }
+        if let Some(g) = &other.gld {
+            let mine = self.gld.get_or_insert_with(Default::default);
+            overlay!(mine, g, max_radius, radii);
+        }
     }
 }
 
@@ -212,6 +270,7 @@ impl Settings {
                 max_iterations: o.max_iterations,
                 max_env_steps: o.max_env_steps,
             }),
+            ..Default::default()
         };
         cfg.overlay(&flags);
         Self::from_complete(task, cfg)
@@ -246,6 +305,27 @@ impl Settings {
             correction: h.correction.unwrap_or_default(),
             common_random_numbers: h.common_random_numbers.unwrap_or(false),
             confirm: h.confirm.unwrap_or(false),
+            baseline: {
+                let (a, e, g) = (
+                    cfg.ars.clone().unwrap_or_default(),
+                    cfg.es.clone().unwrap_or_default(),
+                    cfg.gld.clone().unwrap_or_default(),
+                );
+                let d = hdca_core::baselines::BaselineConfig::default();
+                hdca_core::baselines::BaselineConfig {
+                    ars_step_size: a.step_size.unwrap_or(d.ars_step_size),
+                    ars_noise: a.noise.unwrap_or(d.ars_noise),
+                    ars_directions: a.directions.unwrap_or(d.ars_directions),
+                    ars_top: a.top.unwrap_or(d.ars_top),
+                    ars_reward_shift: a.reward_shift.unwrap_or(d.ars_reward_shift),
+                    es_sigma: e.sigma.unwrap_or(d.es_sigma),
+                    es_pairs: e.pairs.unwrap_or(d.es_pairs),
+                    es_learning_rate: e.learning_rate.unwrap_or(d.es_learning_rate),
+                    es_weight_decay: e.weight_decay.unwrap_or(d.es_weight_decay),
+                    gld_max_radius: g.max_radius.unwrap_or(d.gld_max_radius),
+                    gld_radii: g.radii.unwrap_or(d.gld_radii),
+                }
+            },
         };
         let settings = Settings { task, hdca, arch, normalize: p.normalize.unwrap_or(false), resolved: cfg };
         let spec = settings.policy_spec_unbounded();

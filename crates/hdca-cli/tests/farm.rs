@@ -201,3 +201,25 @@ fn corrected_variants_run_on_the_farm_with_identical_bytes() {
     let inproc = run(&["train"], "variants-inproc");
     assert!(one == two && two == inproc, "variant runs differ between worker counts");
 }
+
+#[test]
+fn dense_baseline_jobs_give_identical_bytes_on_the_farm() {
+    // ES and GLD send dense perturbations as (seed, scale): the workers regenerate them.
+    for algo in ["es", "gld"] {
+        let mut out = Vec::new();
+        for (cmd, name) in [(vec!["start", "--workers", "2"], "w2"), (vec!["train"], "inproc")] {
+            let dir = tmp(&format!("dense-{algo}-{name}"));
+            let o = bin()
+                .args(["--log-level", "warn"])
+                .args(&cmd)
+                .args(["--env", "Hopper", "--algo", algo, "--max-iterations", "2", "--candidates", "6"])
+                .arg("--run-dir")
+                .arg(&dir)
+                .output()
+                .unwrap();
+            assert!(o.status.success(), "{algo} {name}: {}", String::from_utf8_lossy(&o.stderr));
+            out.push(std::fs::read(dir.join("policy.json")).unwrap());
+        }
+        assert!(out[0] == out[1], "{algo}: farm and in-process policies differ");
+    }
+}

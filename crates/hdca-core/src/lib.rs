@@ -12,6 +12,7 @@
 //!     rollouts: 3, alpha: 0.05, seed: 7, reevaluate_current: true,
 //!     termination: Termination { max_iterations: Some(2), ..Default::default() },
 //!     correction: Default::default(), common_random_numbers: false, confirm: false,
+//!     baseline: Default::default(),
 //! };
 //! let mut opt = Hdca::new(config, vec![0.0; 5], None).unwrap();
 //! while let Ok(proposal) = opt.ask() {
@@ -30,6 +31,7 @@
 //! }
 //! ```
 
+pub mod baselines;
 pub mod draws;
 pub mod optimizer;
 pub mod running;

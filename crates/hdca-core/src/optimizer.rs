@@ -11,6 +11,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::baselines::{AdamState, BaselineConfig, DenseNoise};
 use crate::draws::{Stream, derive, kind};
 use crate::running::RunningStats;
 use crate::welch::{SampleStats, paired_test, welch_test};
@@ -27,6 +28,19 @@ pub enum Algorithm {
     Hdca,
     /// Approximate Block Coordinate Ascent: move to the candidate of highest mean (Algorithm 2).
     Abca,
+    /// Augmented Random Search (baseline).
+    Ars,
+    /// OpenAI evolution strategies (baseline).
+    Es,
+    /// Gradientless descent with ball sampling (baseline).
+    Gld,
+}
+
+impl Algorithm {
+    /// One of the comparison methods rather than HDCA/ABCA.
+    pub fn is_baseline(self) -> bool {
+        matches!(self, Algorithm::Ars | Algorithm::Es | Algorithm::Gld)
+    }
 }
 
 impl std::fmt::Display for Algorithm {
@@ -34,6 +48,9 @@ impl std::fmt::Display for Algorithm {
         f.write_str(match self {
             Algorithm::Hdca => "hdca",
             Algorithm::Abca => "abca",
+            Algorithm::Ars => "ars",
+            Algorithm::Es => "es",
+            Algorithm::Gld => "gld",
         })
     }
 }
@@ -83,6 +100,9 @@ pub struct HdcaConfig {
     /// only if that fresh sample is also significantly better (one test at α).
     #[serde(default)]
     pub confirm: bool,
+    /// Hyperparameters of the baselines (ARS, ES, GLD).
+    #[serde(default)]
+    pub baseline: BaselineConfig,
 }
 
 /// Multiple-comparison correction.
@@ -114,7 +134,7 @@ impl HdcaConfig {
         if dim == 0 {
             return bad("policy", "has no parameters".into());
         }
-        if self.block_size == 0 || self.block_size > dim {
+        if !self.algorithm.is_baseline() && (self.block_size == 0 || self.block_size > dim) {
             return bad(
                 "block-size",
                 format!("must be in 1..={dim} (the policy's parameter count), got {}", self.block_size),
@@ -125,6 +145,20 @@ impl HdcaConfig {
         }
         if !(self.alpha > 0.0 && self.alpha < 1.0) {
             return bad("alpha", format!("must lie strictly between 0 and 1, got {}", self.alpha));
+        }
+        let b = &self.baseline;
+        if self.algorithm == Algorithm::Ars && (b.ars_directions == 0 || b.ars_top == 0 || b.ars_top > b.ars_directions)
+        {
+            return bad(
+                "ars.top",
+                format!("needs 1 <= top <= directions, got top {} of {}", b.ars_top, b.ars_directions),
+            );
+        }
+        if self.algorithm == Algorithm::Es && (b.es_pairs == 0 || b.es_sigma <= 0.0) {
+            return bad("es.pairs", "ES needs at least one pair and sigma > 0".into());
+        }
+        if self.algorithm == Algorithm::Gld && (b.gld_radii == 0 || b.gld_max_radius <= 0.0) {
+            return bad("gld.radii", "GLD needs at least one radius and max-radius > 0".into());
         }
         if self.common_random_numbers && !self.reevaluate_current {
             return bad(
@@ -207,6 +241,9 @@ pub struct EvalRequest {
     pub deltas: Vec<f64>,
     /// One seed per rollout; derived from (run seed, iteration, index, rollout) only.
     pub seeds: Vec<u64>,
+    /// A dense perturbation of all parameters, regenerated from its seed (baselines).
+    #[serde(default)]
+    pub noise: Option<DenseNoise>,
 }
 
 /// What one iteration needs evaluated.
@@ -319,6 +356,9 @@ pub struct OptimizerState {
     pub carried_returns: Option<Vec<f64>>,
     /// Set once the run has stopped.
     pub stopped: Option<StopReason>,
+    /// ES's Adam moments.
+    #[serde(default)]
+    pub adam: Option<AdamState>,
 }
 
 /// The two-step optimizer interface shared by HDCA, ABCA and (later) the baselines.
@@ -362,6 +402,7 @@ impl Hdca {
                 obs_stats: obs_dim.map(RunningStats::new),
                 carried_returns: None,
                 stopped: None,
+                adam: None,
             },
             pending: None,
             confirming: None,
@@ -420,6 +461,9 @@ impl Hdca {
     }
 
     fn propose(&self) -> Proposal {
+        if self.state.config.algorithm.is_baseline() {
+            return crate::baselines::propose(&self.state);
+        }
         let cfg = &self.state.config;
         let i = self.state.iteration;
         let block = Stream::new(cfg.seed, &[kind::BLOCK, i]).choose_distinct(self.state.params.len(), cfg.block_size);
@@ -432,14 +476,14 @@ impl Hdca {
         };
         let mut evals = Vec::with_capacity(cfg.candidates + 1);
         if cfg.reevaluate_current || self.state.carried_returns.is_none() {
-            evals.push(EvalRequest { index: 0, deltas: Vec::new(), seeds: seeds(0) });
+            evals.push(EvalRequest { index: 0, deltas: Vec::new(), seeds: seeds(0), noise: None });
         }
         let s = cfg.search_range;
         for j in 1..=cfg.candidates as u64 {
             // One stream per candidate: candidate j's perturbation does not depend on n.
             let mut rng = Stream::new(cfg.seed, &[kind::PERTURB, i, j]);
             let deltas = (0..cfg.block_size).map(|_| rng.uniform(-s, s)).collect();
-            evals.push(EvalRequest { index: j as u32, deltas, seeds: seeds(j) });
+            evals.push(EvalRequest { index: j as u32, deltas, seeds: seeds(j), noise: None });
         }
         Proposal { iteration: i, block, evals, confirmation: false }
     }
@@ -456,9 +500,9 @@ impl Hdca {
         let key = if cfg.common_random_numbers { 0 } else { w.index as u64 };
         let mut evals = Vec::new();
         if cfg.common_random_numbers {
-            evals.push(EvalRequest { index: 0, deltas: Vec::new(), seeds: fresh(0) });
+            evals.push(EvalRequest { index: 0, deltas: Vec::new(), seeds: fresh(0), noise: None });
         }
-        evals.push(EvalRequest { index: w.index, deltas: w.deltas.clone(), seeds: fresh(key) });
+        evals.push(EvalRequest { index: w.index, deltas: w.deltas.clone(), seeds: fresh(key), noise: None });
         Proposal { iteration: i, block: round1.block.clone(), evals, confirmation: true }
     }
 
@@ -484,11 +528,11 @@ impl Hdca {
         if results.len() != proposal.evals.len() {
             return bad(format!("expected {} evaluations, got {}", proposal.evals.len(), results.len()));
         }
-        let m = self.state.config.rollouts;
         for (req, res) in proposal.evals.iter().zip(results) {
             if res.failed {
                 continue;
             }
+            let m = req.seeds.len();
             if res.returns.len() != m || res.steps.len() != m {
                 return bad(format!(
                     "evaluation {} has {} returns and {} step counts, expected {m} of each",
@@ -541,14 +585,19 @@ impl Optimizer for Hdca {
 
         let iteration_env_steps: u64 = results.iter().flat_map(|r| &r.steps).sum();
         st.env_steps += iteration_env_steps;
-        st.rollouts += (results.len() * cfg.rollouts) as u64;
+        st.rollouts += proposal.evals.iter().map(|e| e.seeds.len() as u64).sum::<u64>();
         // Merge in proposal order, never arrival order: the floats must not depend on scheduling.
         // The iteration's statistics are applied when it ends, so a confirmation round runs with
         // the same normalisation as the first round.
         let round_stats = st.obs_stats.as_ref().map(|own| {
             let mut acc = RunningStats::new(own.dim());
-            for r in results.iter().filter(|r| !r.failed) {
-                acc.merge(r.obs_stats.as_ref().expect("validated"));
+            // ARS V2 (and ES) gather statistics from training rollouts only, not the evaluation
+            // of the current policy.
+            let skip_current = cfg.algorithm.is_baseline();
+            for (r, req) in results.iter().zip(&proposal.evals) {
+                if !(r.failed || (skip_current && req.index == 0)) {
+                    acc.merge(r.obs_stats.as_ref().expect("validated"));
+                }
             }
             acc
         });
@@ -633,6 +682,16 @@ impl Optimizer for Hdca {
             }
         }
 
+        if cfg.algorithm.is_baseline() {
+            if !current_failed {
+                crate::baselines::update(st, &proposal, results, &mut report);
+            }
+            if let (Some(own), Some(r)) = (st.obs_stats.as_mut(), &round_stats) {
+                own.merge(r);
+            }
+            return Ok(self.finish_iteration(report));
+        }
+
         // Without a measurement of the current policy there is nothing to test against.
         let tested: Vec<usize> = if current_failed {
             Vec::new()
@@ -652,6 +711,7 @@ impl Optimizer for Hdca {
                 (Algorithm::Hdca, false) => welch_test(&cs, &current, alpha).margin,
                 (Algorithm::Hdca, true) => paired_test(&r.returns, &current_returns, alpha).margin,
                 (Algorithm::Abca, _) => cs.mean - current.mean,
+                (a, _) => unreachable!("{a} is handled above"),
             };
             let better = match &best {
                 None => true,
@@ -669,7 +729,7 @@ impl Optimizer for Hdca {
             report.best_margin = margin;
             report.accepted = match cfg.algorithm {
                 Algorithm::Hdca => margin > 0.0,
-                Algorithm::Abca => true,
+                _ => true,
             };
             if report.accepted && cfg.confirm && cfg.algorithm == Algorithm::Hdca {
                 // Not yet: the winner must pass again on fresh rollouts.
@@ -723,6 +783,10 @@ pub fn candidate_params(params: &[f64], proposal: &Proposal, req: &EvalRequest) 
     let mut p = params.to_vec();
     for (&b, &d) in proposal.block.iter().zip(&req.deltas) {
         p[b as usize] += d;
+    }
+    if let Some(noise) = &req.noise {
+        let delta = crate::baselines::dense_noise(noise, p.len());
+        p.iter_mut().zip(&delta).for_each(|(x, dv)| *x += dv);
     }
     p
 }

@@ -25,6 +25,7 @@ fn config(seed: u64, correction: Correction, crn: bool, confirm: bool) -> HdcaCo
         correction,
         common_random_numbers: crn,
         confirm,
+        baseline: Default::default(),
     }
 }
 

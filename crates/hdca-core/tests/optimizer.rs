@@ -19,6 +19,7 @@ fn config(algorithm: Algorithm, seed: u64) -> HdcaConfig {
         correction: Default::default(),
         common_random_numbers: false,
         confirm: false,
+        baseline: Default::default(),
     }
 }
 

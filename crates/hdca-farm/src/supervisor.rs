@@ -540,6 +540,12 @@ impl Farm {
                     let block: &[u32] = if e.deltas.is_empty() { &[] } else { &proposal.block };
                     let job_id = self.next_job;
                     self.next_job += 1;
+                    let (dense, words) = match &e.noise {
+                        Some(n) => {
+                            (if n.ball { JOB_BALL } else { JOB_GAUSSIAN }, encode_dense_job(n.seed, n.scale, &e.seeds))
+                        }
+                        None => (JOB_SPARSE, encode_job(block, &e.deltas, &e.seeds)),
+                    };
                     let h = InHeader {
                         protocol: PROTOCOL_VERSION,
                         kind: MSG_JOB,
@@ -548,20 +554,21 @@ impl Farm {
                         iteration: proposal.iteration,
                         n_params: params.len() as u32,
                         obs_dim: normalize as u32,
-                        n_block: block.len() as u32,
+                        n_block: if e.noise.is_some() { 0 } else { block.len() as u32 },
                         n_seeds: e.seeds.len() as u32,
                         request: req as u32,
-                        reserved: 0,
+                        dense,
                     };
-                    send_words(&slot.publisher, h, &encode_job(block, &e.deltas, &e.seeds))?;
+                    send_words(&slot.publisher, h, &words)?;
                     slot.in_flight.push((job_id, req));
                     self.jobs_sent += 1;
                 }
                 slot.notifier.notify().map_err(ipc_err)?;
             }
             let requeue = self.pump(Duration::from_millis(100), &mut |_slot, req, r| {
-                if r.returns.len() != m || r.steps.len() != m {
-                    return Err(format!("{} rollouts for a job of {m}", r.returns.len()));
+                let want = proposal.evals[req].seeds.len();
+                if r.returns.len() != want || r.steps.len() != want {
+                    return Err(format!("{} rollouts for a job of {want}", r.returns.len()));
                 }
                 if results[req].is_some() {
                     return Err(format!("a second result for request {req}"));

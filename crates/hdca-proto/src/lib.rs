@@ -15,7 +15,8 @@
 //! Payloads are `u64` words so every field is aligned: f64 values travel as their bit patterns
 //! (`f64::to_bits`), which also makes results bit-exact. Layouts:
 //! - policy: `n_params` parameters, then (if `obs_dim > 0`) `obs_dim` means and `obs_dim` divisors;
-//! - job: `n_block` coordinate indices, `n_block` deltas, `n_seeds` rollout seeds;
+//! - job: `n_block` coordinate indices, `n_block` deltas, `n_seeds` rollout seeds; a dense job
+//!   (`dense` ≠ 0, `n_block` = 0) has instead the noise seed and the scale's bits, then the seeds;
 //! - result: `n_rollouts` returns, `n_rollouts` step counts, then (if `obs_dim > 0`) the
 //!   observation statistics: count, `obs_dim` means, `obs_dim` M2 sums;
 //! - error: `n_rollouts` holds the byte length of a UTF-8 message packed little-endian in the words.
@@ -68,9 +69,16 @@ pub struct InHeader {
     pub n_seeds: u32,
     /// Index of the request within its iteration's proposal (job; 0 = current policy).
     pub request: u32,
-    /// Unused, zero.
-    pub reserved: u32,
+    /// Job perturbation form: [`JOB_SPARSE`], [`JOB_GAUSSIAN`] or [`JOB_BALL`].
+    pub dense: u32,
 }
+
+/// A job perturbing a block of coordinates by the listed deltas.
+pub const JOB_SPARSE: u32 = 0;
+/// A job perturbing every coordinate by `scale · N(0, I)` regenerated from a seed.
+pub const JOB_GAUSSIAN: u32 = 1;
+/// A job perturbing every coordinate by `scale · (uniform point in the unit ball)` from a seed.
+pub const JOB_BALL: u32 = 2;
 
 /// Header of worker → supervisor messages.
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -185,11 +193,37 @@ pub struct Job {
     pub deltas: Vec<f64>,
     /// Rollout seeds.
     pub seeds: Vec<u64>,
+    /// A dense perturbation: (noise seed, scale, ball).
+    pub dense: Option<(u64, f64, bool)>,
+}
+
+/// Words of a dense job message.
+pub fn encode_dense_job(noise_seed: u64, scale: f64, seeds: &[u64]) -> Vec<u64> {
+    [noise_seed, scale.to_bits()].into_iter().chain(seeds.iter().copied()).collect()
 }
 
 /// Decode a job message, checking indices against `n_params`.
 pub fn decode_job(h: &InHeader, words: &[u64], n_params: usize) -> Result<Job, DecodeError> {
     let (b, s) = (h.n_block as usize, h.n_seeds as usize);
+    if h.dense != JOB_SPARSE {
+        if h.dense != JOB_GAUSSIAN && h.dense != JOB_BALL {
+            return Err(DecodeError(format!("job {} has unknown perturbation form {}", h.job_id, h.dense)));
+        }
+        if b != 0 || words.len() != 2 + s {
+            return Err(DecodeError(format!(
+                "dense job {} has {} words, header says {}",
+                h.job_id,
+                words.len(),
+                2 + s
+            )));
+        }
+        return Ok(Job {
+            block: vec![],
+            deltas: vec![],
+            seeds: words[2..].to_vec(),
+            dense: Some((words[0], f64::from_bits(words[1]), h.dense == JOB_BALL)),
+        });
+    }
     if words.len() != 2 * b + s {
         return Err(DecodeError(format!("job {} has {} words, header says {}", h.job_id, words.len(), 2 * b + s)));
     }
@@ -204,6 +238,7 @@ pub fn decode_job(h: &InHeader, words: &[u64], n_params: usize) -> Result<Job, D
         block,
         deltas: words[b..2 * b].iter().map(|&x| f64::from_bits(x)).collect(),
         seeds: words[2 * b..].to_vec(),
+        dense: None,
     })
 }
 
@@ -280,7 +315,11 @@ mod tests {
         let words = encode_job(&[3, 1], &[0.25, -1e-300], &[7, u64::MAX]);
         let h = InHeader { n_block: 2, n_seeds: 2, ..Default::default() };
         let j = decode_job(&h, &words, 4).unwrap();
-        assert_eq!(j, Job { block: vec![3, 1], deltas: vec![0.25, -1e-300], seeds: vec![7, u64::MAX] });
+        assert_eq!(j, Job { block: vec![3, 1], deltas: vec![0.25, -1e-300], seeds: vec![7, u64::MAX], dense: None });
+        let dh = InHeader { n_seeds: 1, dense: JOB_BALL, ..Default::default() };
+        let dj = decode_job(&dh, &encode_dense_job(42, -0.5, &[9]), 4).unwrap();
+        assert_eq!(dj.dense, Some((42, -0.5, true)));
+        assert_eq!(dj.seeds, vec![9]);
         assert!(decode_job(&h, &words, 3).is_err(), "index 3 of a 3-parameter policy");
         let words = encode_result(&[1.5, f64::MIN_POSITIVE], &[10, 20], Some((5, &[0.1], &[0.2])));
         let oh = OutHeader { n_rollouts: 2, obs_dim: 1, ..Default::default() };

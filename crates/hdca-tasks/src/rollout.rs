@@ -1,3 +1,4 @@
+use hdca_core::baselines::dense_noise;
 use hdca_core::{EvalRequest, EvalResult, Proposal, RunningStats};
 use hdca_policy::{Normalizer, PolicySpec, Workspace};
 
@@ -80,6 +81,16 @@ impl Runner {
         for (&b, &d) in block.iter().zip(&req.deltas) {
             base[b as usize] += d;
         }
+        // A dense perturbation (baselines) is regenerated from its seed into a scratch vector:
+        // O(d) work per job, but nothing dense ever travels.
+        let dense: Option<Vec<f64>> = req.noise.as_ref().map(|n| {
+            let delta = dense_noise(n, base.len());
+            base.iter().zip(&delta).map(|(b, d)| b + d).collect()
+        });
+        let params: &[f64] = match &dense {
+            Some(v) => v,
+            None => base,
+        };
         let dim = self.spec.obs_dim;
         let mut stats = self.track_stats.then(|| RunningStats::new(dim));
         let mut sim_warnings = 0;
@@ -88,7 +99,7 @@ impl Runner {
         for &seed in &req.seeds {
             // Per-rollout statistics merged in seed order: the same floats however rollouts are batched.
             let mut one = self.track_stats.then(|| RunningStats::new(dim));
-            let out = rollout(&mut self.task, &self.spec, base, norm, seed, one.as_mut(), &mut self.ws);
+            let out = rollout(&mut self.task, &self.spec, params, norm, seed, one.as_mut(), &mut self.ws);
             if let (Some(all), Some(one)) = (stats.as_mut(), one.as_ref()) {
                 all.merge(one);
             }
