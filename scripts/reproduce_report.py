@@ -1,0 +1,122 @@
+"""Aggregate the runs of scripts/reproduce into docs/reproduction.md and docs/curve-<task>.png.
+
+    python scripts/reproduce_report.py RUNS_DIR DOCS_DIR
+
+A run reached its task's threshold when its metrics.jsonl has an iteration whose current-policy
+mean - std >= threshold (the run stops there); the number of training iterations is that line's
+`iteration` (updates made before the threshold was met, the paper's count).
+"""
+
+import datetime
+import json
+import pathlib
+import platform
+import statistics
+import sys
+import tomllib
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+THRESHOLD = {"Swimmer": 325.0, "Hopper": 3120.0, "HalfCheetah": 3430.0}
+PAPER = {  # average training iterations (paper Table 2); None = not in the paper
+    "Swimmer": {"hdca": "2.2 ± 0.75", "ars": "25.6 ± 2.65", "gld": "2.2 ± 0.4", "es": None},
+    "Hopper": {"hdca": "80.8 ± 30.9", "ars": "121 ± 34.9", "gld": "393 ± 245", "es": None},
+    "HalfCheetah": {"hdca": "116 ± 72.8", "ars": "93.6 ± 11.3", "gld": "did not converge at 500", "es": None},
+}
+ORDER = ["hdca", "abca", "ars", "es", "gld"]
+
+
+def load(run):
+    cfg = tomllib.loads((run / "config.toml").read_text())
+    lines = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines() if l.strip()]
+    status = json.loads((run / "status.json").read_text()) if (run / "status.json").exists() else {}
+    return cfg, lines, status
+
+
+def main(runs_dir, docs_dir):
+    runs = {}
+    for run in sorted(pathlib.Path(runs_dir).iterdir()):
+        if not (run / "metrics.jsonl").exists():
+            continue
+        cfg, lines, status = load(run)
+        if not lines:
+            continue
+        runs.setdefault(cfg["task"], {}).setdefault(cfg["algo"], []).append((cfg, lines, status))
+    out = []
+    out.append("# Reproduction of the paper's Table 2 on this machine\n")
+    out.append(
+        "Command: `scripts/reproduce` (defaults: Swimmer 3 seeds with a 2M env-step budget, Hopper 2 "
+        "seeds with 3M, HalfCheetah 1 seed with 3M; every method on the farm with 2 workers). "
+        "Report: `scripts/reproduce_report.py`. Generated "
+        f"{datetime.date.today().isoformat()} on {platform.node() or 'this machine'} "
+        "(2-core shared VM). Each run stops when mean − std of the current policy's fresh returns "
+        "reaches the threshold (the paper's rule) or when its env-step budget is spent.\n"
+    )
+    out.append(
+        "Settings: each method's per-task default config (`configs/<task>.toml`). The HDCA values of "
+        "s, n, c, M and α are our untuned guesses (the paper does not give them, except n = 500 for "
+        "HalfCheetah); ARS uses the published settings (NOTES.md §4); ES and GLD use generic values. "
+        "The budgets are far below what the paper's Hopper and HalfCheetah figures need: those rows "
+        "report how far each method got, not a converged comparison.\n"
+    )
+    for task in ["Swimmer", "Hopper", "HalfCheetah"]:
+        if task not in runs:
+            continue
+        thr = THRESHOLD[task]
+        out.append(f"\n## {task} (threshold {thr:g})\n")
+        out.append("| method | reached / runs | training iterations (ours) | paper | env steps per run | wall time per run | best mean − std reached |")
+        out.append("|---|---|---|---|---|---|---|")
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for algo in sorted(runs[task], key=lambda a: ORDER.index(a) if a in ORDER else 99):
+            rs = runs[task][algo]
+            reached, steps, walls, bests = [], [], [], []
+            for cfg, lines, status in rs:
+                hit = next((l for l in lines if l["mean_minus_std"] >= thr), None)
+                if hit is not None:
+                    reached.append(hit["iteration"])
+                steps.append(lines[-1]["env_steps"])
+                walls.append(lines[-1]["elapsed_s"])
+                bests.append(max(l["mean_minus_std"] for l in lines))
+            if reached:
+                its = f"{statistics.mean(reached):.1f} ± {statistics.pstdev(reached):.1f}" if len(reached) > 1 else f"{reached[0]}"
+            else:
+                its = "not reached"
+            paper = PAPER.get(task, {}).get(algo) or "–"
+            out.append(
+                f"| {algo.upper()} | {len(reached)} / {len(rs)} | {its} | {paper} | "
+                f"{statistics.mean(steps) / 1e6:.2f} M | {statistics.mean(walls):.0f} s | {max(bests):.1f} |"
+            )
+            # Learning curve: min / mean / max over seeds of the current policy's mean return.
+            n = max(len(lines) for _, lines, _ in rs)
+            xs, lo, mid, hi = [], [], [], []
+            for i in range(n):
+                vals = [lines[i]["mean"] for _, lines, _ in rs if i < len(lines)]
+                xs.append(i)
+                lo.append(min(vals))
+                mid.append(statistics.mean(vals))
+                hi.append(max(vals))
+            line, = ax.plot(xs, mid, label=f"{algo.upper()} ({len(rs)} seeds)")
+            ax.fill_between(xs, lo, hi, alpha=0.2, color=line.get_color())
+        ax.axhline(thr, color="grey", linestyle="--", linewidth=1, label=f"threshold {thr:g}")
+        ax.set_xlabel("iteration")
+        ax.set_ylabel("mean return of the current policy")
+        ax.set_title(f"{task}-v5: mean and min-max over seeds")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        png = pathlib.Path(docs_dir) / f"curve-{task.lower()}.png"
+        fig.savefig(png, dpi=110)
+        plt.close(fig)
+        out.append(f"\n![{task} learning curves](curve-{task.lower()}.png)\n")
+    out.append(
+        "\n## Not run\n\nLunarLanderContinuous (threshold 200; paper: HDCA-10 4.4 ± 0.80, ARS 20.8, "
+        "ES 18.4 iterations) needs the external Python workers, which are not implemented yet.\n"
+    )
+    (pathlib.Path(docs_dir) / "reproduction.md").write_text("\n".join(out) + "\n")
+    print("\n".join(out))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1], sys.argv[2])
