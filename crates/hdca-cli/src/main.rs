@@ -283,23 +283,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if workers == 0 {
                 return Err(UserError("--workers must be at least 1 (or use `train` for in-process)".into()).into());
             }
-            let settings = Settings::resolve(&args.overrides())?;
-            let dir = args.run_dir(&settings);
-            let _lock = checkpoint::RunLock::acquire(&dir)?;
-            log_to_run_dir(&dir)?;
-            let spec = spec_of(&settings)?;
-            let session = train::fresh_session(&settings, &spec, &dir)?;
-            run_session(&settings, &spec, &dir, session, workers)
+            fresh_run(&args, workers)
         }
-        Command::Train(args) => {
-            let settings = Settings::resolve(&args.overrides())?;
-            let dir = args.run_dir(&settings);
-            let _lock = checkpoint::RunLock::acquire(&dir)?;
-            log_to_run_dir(&dir)?;
-            let spec = spec_of(&settings)?;
-            let session = train::fresh_session(&settings, &spec, &dir)?;
-            run_session(&settings, &spec, &dir, session, 0)
-        }
+        Command::Train(args) => fresh_run(&args, 0),
         Command::Resume { run_dir, workers, max_iterations, max_env_steps, force_config } => {
             let _lock = checkpoint::RunLock::acquire(&run_dir)?;
             log_to_run_dir(&run_dir)?;
@@ -400,6 +386,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
 fn worker_exe() -> PathBuf {
     let proc_exe = PathBuf::from("/proc/self/exe");
     if proc_exe.exists() { proc_exe } else { std::env::current_exe().unwrap_or(proc_exe) }
+}
+
+/// A new run (`start`, or `train` with `workers == 0`): settings, lock, log, first state.
+fn fresh_run(args: &RunArgs, workers: usize) -> anyhow::Result<()> {
+    let settings = Settings::resolve(&args.overrides())?;
+    let dir = args.run_dir(&settings);
+    let _lock = checkpoint::RunLock::acquire(&dir)?;
+    log_to_run_dir(&dir)?;
+    let spec = spec_of(&settings)?;
+    let session = train::fresh_session(&settings, &spec, &dir)?;
+    run_session(&settings, &spec, &dir, session, workers)
 }
 
 fn spec_of(settings: &Settings) -> anyhow::Result<hdca_policy::PolicySpec> {

@@ -95,12 +95,17 @@ fn normal_quantile(p: f64) -> f64 {
 pub fn welch_test(candidate: &SampleStats, current: &SampleStats, alpha: f64) -> WelchOutcome {
     let diff = candidate.mean - current.mean;
     let se2 = candidate.var / candidate.n as f64 + current.var / current.n as f64;
+    one_sided(diff, se2, || welch_df(candidate, current), alpha)
+}
+
+/// T = diff / √se², its critical value and margin; zero se² is the exact-comparison rule.
+fn one_sided(diff: f64, se2: f64, df: impl FnOnce() -> f64, alpha: f64) -> WelchOutcome {
     if se2 == 0.0 {
         let t = if diff > 0.0 { f64::INFINITY } else { f64::NEG_INFINITY };
         return WelchOutcome { t, df: f64::NAN, critical: f64::NAN, margin: t };
     }
     let t = diff / se2.sqrt();
-    let df = welch_df(candidate, current);
+    let df = df();
     let critical = t_quantile(1.0 - alpha, df);
     WelchOutcome { t, df, critical, margin: t - critical }
 }
@@ -133,15 +138,7 @@ pub fn paired_test(candidate: &[f64], current: &[f64], alpha: f64) -> WelchOutco
     assert_eq!(candidate.len(), current.len(), "paired samples must have equal length");
     let d: Vec<f64> = candidate.iter().zip(current).map(|(c, u)| c - u).collect();
     let s = SampleStats::of(&d);
-    let se2 = s.var / s.n as f64;
-    if se2 == 0.0 {
-        let t = if s.mean > 0.0 { f64::INFINITY } else { f64::NEG_INFINITY };
-        return WelchOutcome { t, df: f64::NAN, critical: f64::NAN, margin: t };
-    }
-    let t = s.mean / se2.sqrt();
-    let df = (s.n - 1) as f64;
-    let critical = t_quantile(1.0 - alpha, df);
-    WelchOutcome { t, df, critical, margin: t - critical }
+    one_sided(s.mean, s.var / s.n as f64, || (s.n - 1) as f64, alpha)
 }
 
 #[cfg(test)]
