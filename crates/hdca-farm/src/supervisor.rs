@@ -136,6 +136,17 @@ pub fn sweep_stale_namespaces() -> usize {
         if owner.is_some_and(pid_alive) {
             continue;
         }
+        // A folder without an owner yet may belong to a farm starting right now (it creates the
+        // folder, then writes owner.pid): leave young ones alone.
+        let young = e
+            .metadata()
+            .and_then(|m| m.modified())
+            .ok()
+            .and_then(|t| t.elapsed().ok())
+            .is_some_and(|age| age < Duration::from_secs(60));
+        if owner.is_none() && young {
+            continue;
+        }
         remove_namespace(&run_id);
         removed += 1;
     }
