@@ -60,20 +60,23 @@ def main(runs_dir, docs_dir):
         "s, n, c, M and α are our untuned guesses (the paper does not give them, except n = 500 for "
         "HalfCheetah); ARS uses the published settings (NOTES.md §4); ES and GLD use generic values. "
         "The budgets are far below what the paper's Hopper and HalfCheetah figures need: those rows "
-        "report how far each method got, not a converged comparison.\n"
+        "report how far each method got, not a converged comparison. HDCA and GLD evaluate n = 500 "
+        "candidates per iteration on HalfCheetah (about 1M env steps each), so a 3M budget buys them "
+        "3 iterations.\n"
     )
     for task in ["Swimmer", "Hopper", "HalfCheetah"]:
         if task not in runs:
             continue
         thr = THRESHOLD[task]
         out.append(f"\n## {task} (threshold {thr:g})\n")
-        out.append("| method | reached / runs | training iterations (ours) | paper | env steps per run | wall time per run | best mean − std reached |")
-        out.append("|---|---|---|---|---|---|---|")
+        out.append("| method | reached / runs | training iterations (ours) | paper | iterations run | env steps per run | wall time per run | best mean − std reached |")
+        out.append("|---|---|---|---|---|---|---|---|")
         fig, ax = plt.subplots(figsize=(7, 4))
         for algo in sorted(runs[task], key=lambda a: ORDER.index(a) if a in ORDER else 99):
             rs = runs[task][algo]
-            reached, steps, walls, bests = [], [], [], []
+            reached, steps, walls, bests, ran = [], [], [], [], []
             for cfg, lines, status in rs:
+                ran.append(len(lines))
                 hit = next((l for l in lines if l["mean_minus_std"] >= thr), None)
                 if hit is not None:
                     reached.append(hit["iteration"])
@@ -86,7 +89,7 @@ def main(runs_dir, docs_dir):
                 its = "not reached"
             paper = PAPER.get(task, {}).get(algo) or "–"
             out.append(
-                f"| {algo.upper()} | {len(reached)} / {len(rs)} | {its} | {paper} | "
+                f"| {algo.upper()} | {len(reached)} / {len(rs)} | {its} | {paper} | {min(ran)}–{max(ran)} | "
                 f"{statistics.mean(steps) / 1e6:.2f} M | {statistics.mean(walls):.0f} s | {max(bests):.1f} |"
             )
             # Learning curve: min / mean / max over seeds of the current policy's mean return.
@@ -110,6 +113,7 @@ def main(runs_dir, docs_dir):
         fig.savefig(png, dpi=110)
         plt.close(fig)
         out.append(f"\n![{task} learning curves](curve-{task.lower()}.png)\n")
+        out.append("Curves: mean return of the current policy per iteration; the line is the mean and the band the min–max over the seeds still running at that iteration (a run stops at the threshold or its budget).\n")
     out.append(
         "\n## Not run\n\nLunarLanderContinuous (threshold 200; paper: HDCA-10 4.4 ± 0.80, ARS 20.8, "
         "ES 18.4 iterations) needs the external Python workers, which are not implemented yet.\n"
