@@ -200,10 +200,6 @@ pub fn run(
 ) -> anyhow::Result<Summary> {
     let task_name = settings.task.to_string();
     let started = Instant::now();
-    let elapsed = |t: &Instant| s_elapsed(t);
-    fn s_elapsed(t: &Instant) -> f64 {
-        t.elapsed().as_secs_f64()
-    }
     let mut metrics = std::fs::OpenOptions::new().append(true).create(true).open(run_dir.join("metrics.jsonl"))?;
     write_checkpoint(settings, run_dir, &s, s.elapsed_before, evaluator)?;
     let mut last = None;
@@ -247,7 +243,7 @@ pub fn run(
                     "iteration": s.opt.iteration(),
                     "note": "stopped during this iteration; `hdca-farm resume` continues from the last checkpoint",
                     "error": format!("{e:#}"),
-                    "elapsed_s": s.elapsed_before + elapsed(&started),
+                    "elapsed_s": s.elapsed_before + started.elapsed().as_secs_f64(),
                 });
                 write_atomic(&run_dir.join("status.json"), format!("{status:#}\n").as_bytes())?;
                 return Err(e);
@@ -260,7 +256,7 @@ pub fn run(
             // until the iteration ends (a resume re-runs both rounds identically).
             continue;
         }
-        let total_elapsed = s.elapsed_before + elapsed(&started);
+        let total_elapsed = s.elapsed_before + started.elapsed().as_secs_f64();
         let score = report.current.mean - report.current.std();
         // θ^i (the policy just measured) is what the score belongs to.
         if s.best_score.is_none_or(|b| score > b) {
@@ -326,7 +322,7 @@ pub fn run(
         "state": "finished",
         "iteration": s.opt.iteration(),
         "stop": s.opt.stopped().map(|r| r.to_string()),
-        "elapsed_s": s.elapsed_before + elapsed(&started),
+        "elapsed_s": s.elapsed_before + started.elapsed().as_secs_f64(),
     });
     write_atomic(&run_dir.join("status.json"), format!("{status:#}\n").as_bytes())?;
     Ok(Summary { iterations: s.opt.iteration(), last, run_dir: run_dir.to_path_buf() })

@@ -18,6 +18,8 @@ pub mod worker;
 pub use supervisor::{Farm, FarmOptions, MAX_ATTEMPTS, MAX_EARLY_DEATHS, sweep_stale_namespaces};
 pub use worker::WorkerArgs;
 
+use iceoryx2::prelude::*;
+
 /// Farm failures.
 #[derive(Debug, thiserror::Error)]
 pub enum FarmError {
@@ -33,25 +35,6 @@ pub enum FarmError {
     /// A worker's handshake did not match the run.
     #[error("worker handshake refused: {0}")]
     Handshake(String),
-    /// A worker process exited.
-    #[error("worker {slot} died ({status})")]
-    WorkerDied {
-        /// Its slot.
-        slot: u32,
-        /// Exit status or signal.
-        status: String,
-    },
-    /// A worker reported an error.
-    #[error("worker {slot} failed: {message}")]
-    Worker {
-        /// Its slot.
-        slot: u32,
-        /// What it said.
-        message: String,
-    },
-    /// A malformed or unexpected result.
-    #[error("bad result: {0}")]
-    BadResult(String),
     /// A malformed message to a worker.
     #[error("protocol error: {0}")]
     Protocol(String),
@@ -73,4 +56,20 @@ pub enum FarmError {
     /// SIGINT/SIGTERM.
     #[error("interrupted")]
     Interrupted,
+}
+
+/// Loan a slice, fill it with `words`, send. Shared by worker and supervisor.
+pub(crate) fn send_words<H: std::fmt::Debug + ZeroCopySend + Default + Copy>(
+    publisher: &iceoryx2::port::publisher::Publisher<ipc::Service, [u64], H>,
+    header: H,
+    words: &[u64],
+) -> Result<(), FarmError> {
+    let mut sample = publisher.loan_slice_uninit(words.len()).map_err(|e| FarmError::Ipc(format!("loan: {e:?}")))?;
+    *sample.user_header_mut() = header;
+    let sample = sample.write_from_slice(words);
+    let delivered = sample.send().map_err(|e| FarmError::Ipc(format!("send: {e:?}")))?;
+    if delivered == 0 {
+        return Err(FarmError::Ipc("message reached no subscriber".into()));
+    }
+    Ok(())
 }

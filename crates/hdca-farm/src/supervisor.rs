@@ -19,8 +19,7 @@ use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 
-use crate::FarmError;
-use crate::worker::send_words;
+use crate::{FarmError, send_words};
 
 /// How to build a farm.
 #[derive(Clone, Debug)]
@@ -533,6 +532,7 @@ impl Farm {
             let ready = ports.slots.iter().filter(|s| s.ready).count();
             for slot in ports.slots.iter_mut().filter(|s| s.ready) {
                 let depth = if queue.len() > ready { self.opts.depth } else { 1 };
+                let mut sent = false;
                 if slot.in_flight.is_empty() && !queue.is_empty() {
                     slot.last_progress = Instant::now();
                 }
@@ -573,8 +573,12 @@ impl Farm {
                     send_words(&slot.publisher, h, &words)?;
                     slot.in_flight.push((job_id, req));
                     self.jobs_sent += 1;
+                    sent = true;
                 }
-                slot.notifier.notify().map_err(ipc_err)?;
+                // Wake only a worker that got something: a result must not wake the whole farm.
+                if sent {
+                    slot.notifier.notify().map_err(ipc_err)?;
+                }
             }
             let requeue = self.pump(Duration::from_millis(100), &mut |_slot, req, r| {
                 let want = proposal.evals[req].seeds.len();

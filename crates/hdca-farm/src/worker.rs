@@ -8,11 +8,10 @@ use hdca_core::baselines::DenseNoise;
 use hdca_policy::{Architecture, Normalizer, PolicySpec};
 use hdca_proto::*;
 use hdca_tasks::{Runner, TaskId, models_dir};
-use iceoryx2::port::publisher::Publisher;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 
-use crate::FarmError;
+use crate::{FarmError, send_words};
 
 /// What a worker is started with (from the hidden `worker` subcommand's flags).
 #[derive(Clone, Debug)]
@@ -267,20 +266,4 @@ pub fn run(args: &WorkerArgs) -> Result<(), FarmError> {
             Err(e) => return Err(FarmError::Ipc(format!("worker wait failed: {e:?}"))),
         }
     }
-}
-
-/// Loan a slice, fill it with `words`, send. Shared by worker and supervisor.
-pub(crate) fn send_words<H: std::fmt::Debug + ZeroCopySend + Default + Copy>(
-    publisher: &Publisher<ipc::Service, [u64], H>,
-    header: H,
-    words: &[u64],
-) -> Result<(), FarmError> {
-    let mut sample = publisher.loan_slice_uninit(words.len()).map_err(|e| FarmError::Ipc(format!("loan: {e:?}")))?;
-    *sample.user_header_mut() = header;
-    let sample = sample.write_from_slice(words);
-    let delivered = sample.send().map_err(|e| FarmError::Ipc(format!("send: {e:?}")))?;
-    if delivered == 0 {
-        return Err(FarmError::Ipc("message reached no subscriber".into()));
-    }
-    Ok(())
 }

@@ -275,7 +275,6 @@ impl MujocoTask {
     pub fn step(&mut self, action: &[f64]) -> StepOutcome {
         debug_assert_eq!(action.len(), self.info.act_dim);
         let x_before = self.data.qpos()[0];
-        let y_before = self.data.qpos()[1];
         self.data.ctrl_mut().copy_from_slice(action);
         for _ in 0..self.info.frame_skip {
             self.data.step();
@@ -293,8 +292,7 @@ impl MujocoTask {
         self.warn_seen = now;
         let qpos = self.data.qpos();
         let x_velocity = (qpos[0] - x_before) / self.dt;
-        // Swimmer computes the xy velocity as a vector; only x enters the reward.
-        let _ = y_before;
+        // Swimmer computes an xy velocity, but only x enters the reward.
         // np.sum(np.square(action)) over < 8 elements is a left-to-right loop.
         let sq: f64 = action.iter().fold(0.0, |acc, a| acc + a * a);
         let (reward, terminated) = match self.id {
