@@ -287,6 +287,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Train(args) => fresh_run(&args, 0),
         Command::Resume { run_dir, workers, max_iterations, max_env_steps, force_config } => {
+            // Check before locking: the lock file must not create a directory for a typo.
+            if !run_dir.join("config.toml").is_file() {
+                return Err(UserError(format!("{} is not a run directory (no config.toml)", run_dir.display())).into());
+            }
             let _lock = checkpoint::RunLock::acquire(&run_dir)?;
             log_to_run_dir(&run_dir)?;
             let cfg_path = run_dir.join("config.toml");

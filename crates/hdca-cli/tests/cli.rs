@@ -137,3 +137,12 @@ fn every_method_improves_swimmer_from_zero_in_a_test_sized_run() {
         assert!(last > first + 20.0, "{algo}: Swimmer went from {first} to {last}");
     }
 }
+
+#[test]
+fn resume_of_a_missing_run_directory_is_refused_without_creating_it() {
+    // Regression: the run lock used to create the directory before the error.
+    let dir = std::env::temp_dir().join(format!("hdca-cli-no-such-run-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    assert_user_error(&run(bin().arg("resume").arg(&dir)), &["is not a run directory", "hdca-cli-no-such-run"]);
+    assert!(!dir.exists(), "resume created {}", dir.display());
+}
