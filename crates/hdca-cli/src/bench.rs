@@ -6,6 +6,10 @@
 //! IPC at all. The farm: K workers doing exactly that work, fed by the supervisor over iceoryx2.
 //! Both count environment steps per wall-clock second over the same duration; repetitions
 //! alternate the two and the median ratio is reported.
+//!
+//! For a Python-only task (`--env gym:ID`) the same comparison is made with Python: K plain
+//! single-process Gymnasium loops (`python -m hdca_farm.bench_loop`, the worker's own episode
+//! loop and forward pass) against a farm of K Python workers.
 
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -15,7 +19,7 @@ use hdca_core::draws::{Stream, derive, kind};
 use hdca_core::{EvalRequest, Proposal};
 use hdca_farm::{Farm, FarmOptions};
 use hdca_policy::{Architecture, PolicySpec};
-use hdca_tasks::{Runner, TaskId, models_dir};
+use hdca_tasks::{Runner, TaskId, TaskRef, models_dir, python_exe};
 use serde_json::json;
 
 const ROLLOUTS_PER_JOB: usize = 4;
@@ -85,7 +89,9 @@ fn limit_steps_per_s(exe: &Path, task: TaskId, k: usize, seconds: f64) -> anyhow
 fn farm_options(exe: &Path, task: TaskId, spec: PolicySpec, workers: usize, arch: &str) -> FarmOptions {
     FarmOptions {
         workers,
-        task,
+        external: 0,
+        python: python_exe(),
+        task: TaskRef::Native(task),
         spec,
         normalize: false,
         exe: exe.to_path_buf(),
@@ -219,5 +225,93 @@ pub fn run(task: TaskId, workers: &[usize], seconds: f64, reps: usize) -> anyhow
                "supervisor_peak_rss_kib": sup_hwm, "nproc": std::thread::available_parallelism().map_or(0, |n| n.get())})
     );
     let _ = Duration::ZERO;
+    Ok(())
+}
+
+/// K plain Gymnasium loops side by side (no IPC), summed steps per second.
+fn python_limit_steps_per_s(env: &str, policy: &Path, k: usize, seconds: f64) -> anyhow::Result<f64> {
+    let children: Vec<_> = (0..k)
+        .map(|i| {
+            Command::new(python_exe())
+                .args(["-m", "hdca_farm.bench_loop", "--env", env, "--seconds", &seconds.to_string()])
+                .arg("--policy")
+                .arg(policy)
+                .args(["--offset", &i.to_string()])
+                .stdout(Stdio::piped())
+                .spawn()
+        })
+        .collect::<Result<_, _>>()?;
+    let mut total = 0.0;
+    for c in children {
+        let out = c.wait_with_output()?;
+        anyhow::ensure!(out.status.success(), "hdca_farm.bench_loop failed");
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout)?;
+        total += v["steps"].as_f64().unwrap_or(0.0) / v["secs"].as_f64().unwrap_or(1.0);
+    }
+    Ok(total)
+}
+
+/// The Python-worker benchmark: a farm of K Python workers against K plain Gymnasium loops,
+/// with the paper's LunarLander policy shape (MLP, 100 tanh units) at fixed random weights.
+pub fn run_python(task: &TaskRef, workers: &[usize], seconds: f64, reps: usize) -> anyhow::Result<()> {
+    let TaskRef::Gym(g) = task else { anyhow::bail!("run_python needs a gym: task") };
+    let spec =
+        PolicySpec::new(Architecture::Mlp { hidden: 100 }, g.obs_dim, g.act_dim, g.act_low.clone(), g.act_high.clone());
+    let mut rng = Stream::new(12345, &[kind::INIT]);
+    let params: Vec<f64> = (0..spec.num_params()).map(|_| rng.uniform(-0.3, 0.3)).collect();
+    let dir = std::env::temp_dir().join(format!("hdca-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let policy_path = dir.join("policy.json");
+    hdca_policy::PolicyFile::from_params(&task.name(), &spec, &params, None).write(&policy_path)?;
+    let mut throughput = Vec::new();
+    for &k in workers {
+        let opts = FarmOptions {
+            workers: k,
+            external: 0,
+            python: python_exe(),
+            task: task.clone(),
+            spec: spec.clone(),
+            normalize: false,
+            exe: std::env::current_exe()?,
+            worker_command: vec![],
+            worker_args: vec![],
+            depth: 2,
+        };
+        let mut farm = Farm::start(opts)?;
+        let (mut limits, mut farms, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
+        for rep in 0..reps {
+            let (l, f) = if rep % 2 == 0 {
+                let l = python_limit_steps_per_s(&g.env, &policy_path, k, seconds)?;
+                (l, farm_steps_per_s(&mut farm, &params, seconds, 8 * k)?)
+            } else {
+                let f = farm_steps_per_s(&mut farm, &params, seconds, 8 * k)?;
+                (python_limit_steps_per_s(&g.env, &policy_path, k, seconds)?, f)
+            };
+            eprintln!(
+                "  {task} workers={k} rep {rep}: plain loops {l:>8.0} steps/s  farm {f:>8.0} steps/s  ratio {:.3}",
+                f / l
+            );
+            limits.push(l);
+            farms.push(f);
+            ratios.push(f / l);
+        }
+        let worker_hwm = farm.worker_pids().first().and_then(|&pid| vm_hwm_kib(pid));
+        drop(farm);
+        let r = json!({"workers": k, "seconds_per_side": seconds, "reps": reps,
+            "plain_loops_steps_per_s_median": median(&mut limits), "farm_steps_per_s_median": median(&mut farms),
+            "ratio_median": median(&mut ratios.clone()), "ratios": ratios, "worker_peak_rss_kib": worker_hwm});
+        eprintln!(
+            "{task} workers={k}: median plain loops {:.0} steps/s, Python-worker farm {:.0} steps/s, ratio {:.3} (target >= 0.9)",
+            r["plain_loops_steps_per_s_median"].as_f64().unwrap_or(0.0),
+            r["farm_steps_per_s_median"].as_f64().unwrap_or(0.0),
+            r["ratio_median"].as_f64().unwrap_or(0.0)
+        );
+        throughput.push(r);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    println!(
+        "{:#}",
+        json!({"task": task.name(), "policy": "mlp:100 (fixed random weights)", "throughput": throughput})
+    );
     Ok(())
 }

@@ -17,7 +17,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 use hdca_core::Algorithm;
 use hdca_policy::Architecture;
-use hdca_tasks::{TaskId, models_dir};
+use hdca_tasks::{TaskRef, models_dir};
 
 use settings::{Overrides, Settings};
 
@@ -44,7 +44,8 @@ struct Cli {
 
 #[derive(clap::Args, Clone)]
 struct RunArgs {
-    /// Task: Hopper, Swimmer, HalfCheetah or Walker2d (Gymnasium v5 semantics).
+    /// Task: Hopper, Swimmer, HalfCheetah or Walker2d (native, Gymnasium v5 semantics), or
+    /// gym:<Gymnasium id> / gym:module:Class (Python workers), e.g. gym:LunarLanderContinuous-v3.
     #[arg(long)]
     env: Option<String>,
     /// TOML config file; its values override the task's defaults (configs/TASK.toml).
@@ -82,9 +83,12 @@ enum Command {
     Start {
         #[command(flatten)]
         run: RunArgs,
-        /// Simulator processes to fork.
+        /// Simulator processes to fork (Rust workers; Python workers for gym: tasks).
         #[arg(long, default_value_t = 2)]
         workers: usize,
+        /// Slots kept for Python workers that attach themselves: `python -m hdca_farm.worker --run RUN_DIR`.
+        #[arg(long, default_value_t = 0)]
+        external: usize,
     },
     /// Benchmark the farm against the no-IPC limit (run through scripts/bench).
     #[command(hide = true)]
@@ -128,9 +132,12 @@ enum Command {
     Resume {
         /// The run directory.
         run_dir: PathBuf,
-        /// Simulator processes to fork (0 = train in this process).
+        /// Simulator processes to fork (0 with no --external = train in this process).
         #[arg(long, default_value_t = 2)]
         workers: usize,
+        /// Slots kept for Python workers that attach themselves.
+        #[arg(long, default_value_t = 0)]
+        external: usize,
         /// New iteration limit (counts all iterations of the run).
         #[arg(long)]
         max_iterations: Option<u64>,
@@ -279,14 +286,17 @@ fn parse_arch(s: &str) -> Result<Architecture, UserError> {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Start { run: args, workers } => {
-            if workers == 0 {
-                return Err(UserError("--workers must be at least 1 (or use `train` for in-process)".into()).into());
+        Command::Start { run: args, workers, external } => {
+            if workers + external == 0 {
+                return Err(UserError(
+                    "--workers must be at least 1, or --external at least 1 (or use `train` for in-process)".into(),
+                )
+                .into());
             }
-            fresh_run(&args, workers)
+            fresh_run(&args, workers, external)
         }
-        Command::Train(args) => fresh_run(&args, 0),
-        Command::Resume { run_dir, workers, max_iterations, max_env_steps, force_config } => {
+        Command::Train(args) => fresh_run(&args, 0, 0),
+        Command::Resume { run_dir, workers, external, max_iterations, max_env_steps, force_config } => {
             // Check before locking: the lock file must not create a directory for a typo.
             if !run_dir.join("config.toml").is_file() {
                 return Err(UserError(format!("{} is not a run directory (no config.toml)", run_dir.display())).into());
@@ -310,12 +320,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 tracing::warn!("continuing with the edited {}", cfg_path.display());
             }
             let cfg = if force_config { file_cfg } else { ckpt.config.clone() };
-            let task: TaskId = cfg
-                .task
-                .as_deref()
-                .unwrap_or_default()
-                .parse()
-                .map_err(|e: hdca_tasks::TaskError| UserError(e.to_string()))?;
+            let task = settings::resolve_task(cfg.task.as_deref().unwrap_or_default())?;
             let mut settings = Settings::from_complete(task, cfg)?;
             let mut termination = ckpt.optimizer.config.termination.clone();
             if max_iterations.is_some() {
@@ -344,7 +349,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             tracing::info!(checkpoint = %path.display(), iteration = ckpt.optimizer.iteration, "resuming");
             let mut session = train::resumed_session(&run_dir, ckpt)?;
             session.opt.set_termination(termination);
-            run_session(&settings, &spec, &run_dir, session, workers)
+            run_session(&settings, &spec, &run_dir, session, workers, external)
         }
         Command::Status { run_dir, json } => status::run(&run_dir, json),
         Command::Export { run_dir, out, best } => {
@@ -355,6 +360,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Bench { env, workers, seconds, reps } => {
+            if env.starts_with("gym:") {
+                return bench::run_python(&settings::resolve_task(&env)?, &workers, seconds, reps);
+            }
             let task = env.parse().map_err(|e: hdca_tasks::TaskError| UserError(e.to_string()))?;
             bench::run(task, &workers, seconds, reps)
         }
@@ -393,19 +401,24 @@ fn worker_exe() -> PathBuf {
 }
 
 /// A new run (`start`, or `train` with `workers == 0`): settings, lock, log, first state.
-fn fresh_run(args: &RunArgs, workers: usize) -> anyhow::Result<()> {
+fn fresh_run(args: &RunArgs, workers: usize, external: usize) -> anyhow::Result<()> {
     let settings = Settings::resolve(&args.overrides())?;
     let dir = args.run_dir(&settings);
     let _lock = checkpoint::RunLock::acquire(&dir)?;
     log_to_run_dir(&dir)?;
     let spec = spec_of(&settings)?;
     let session = train::fresh_session(&settings, &spec, &dir)?;
-    run_session(&settings, &spec, &dir, session, workers)
+    run_session(&settings, &spec, &dir, session, workers, external)
 }
 
+/// The run's policy shape with the task's action bounds (the MuJoCo model's, or the probed ones).
 fn spec_of(settings: &Settings) -> anyhow::Result<hdca_policy::PolicySpec> {
-    let task = settings.task.load(&models_dir())?;
-    Ok(train::policy_spec(settings, &task))
+    match &settings.task {
+        TaskRef::Native(t) => Ok(train::policy_spec(settings, &t.load(&models_dir())?)),
+        TaskRef::Gym(g) => {
+            Ok(hdca_policy::PolicySpec::new(settings.arch, g.obs_dim, g.act_dim, g.act_low.clone(), g.act_high.clone()))
+        }
+    }
 }
 
 /// Run a session in process (`workers == 0`) or on a farm, then print the summary.
@@ -415,9 +428,17 @@ fn run_session(
     dir: &std::path::Path,
     session: train::Session,
     workers: usize,
+    external: usize,
 ) -> anyhow::Result<()> {
-    let summary = if workers == 0 {
-        let task = settings.task.load(&models_dir())?;
+    let summary = if workers + external == 0 {
+        let Some(task) = settings.task.native() else {
+            return Err(UserError(format!(
+                "{} runs only on Python workers: use `start` (with --workers or --external), not in-process training",
+                settings.task
+            ))
+            .into());
+        };
+        let task = task.load(&models_dir())?;
         let mut evaluator = train::InProcess::new(task, spec.clone(), settings.normalize);
         train::run(settings, spec, dir, session, &mut evaluator)?
     } else {
@@ -427,7 +448,9 @@ fn run_session(
         }
         let farm = hdca_farm::Farm::start(hdca_farm::FarmOptions {
             workers,
-            task: settings.task,
+            external,
+            python: hdca_tasks::python_exe(),
+            task: settings.task.clone(),
             spec: spec.clone(),
             normalize: settings.normalize,
             exe: worker_exe(),

@@ -7,19 +7,26 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use hdca_core::{Algorithm, HdcaConfig, Termination};
 use hdca_policy::{Architecture, PolicySpec};
-use hdca_tasks::TaskId;
+use hdca_tasks::{TaskId, TaskRef};
 use serde::{Deserialize, Serialize};
 
 use crate::UserError;
 
 /// The per-task default configs; their values are the defaults.
-fn default_config_text(task: TaskId) -> &'static str {
+fn default_config_text(task: &TaskRef) -> &'static str {
     match task {
-        TaskId::Hopper => include_str!("../../../configs/hopper.toml"),
-        TaskId::Swimmer => include_str!("../../../configs/swimmer.toml"),
-        TaskId::HalfCheetah => include_str!("../../../configs/halfcheetah.toml"),
-        TaskId::Walker2d => include_str!("../../../configs/walker2d.toml"),
+        TaskRef::Native(TaskId::Hopper) => include_str!("../../../configs/hopper.toml"),
+        TaskRef::Native(TaskId::Swimmer) => include_str!("../../../configs/swimmer.toml"),
+        TaskRef::Native(TaskId::HalfCheetah) => include_str!("../../../configs/halfcheetah.toml"),
+        TaskRef::Native(TaskId::Walker2d) => include_str!("../../../configs/walker2d.toml"),
+        TaskRef::Gym(g) if g.env == "LunarLanderContinuous-v3" => include_str!("../../../configs/lunarlander.toml"),
+        TaskRef::Gym(_) => include_str!("../../../configs/gym.toml"),
     }
+}
+
+/// Resolve a task name (a `gym:` one is described by the provisioned Python), as a user error.
+pub fn resolve_task(name: &str) -> Result<TaskRef, UserError> {
+    TaskRef::resolve(name).map_err(|e| UserError(e.to_string()))
 }
 
 /// A config file; every key optional so that a user file may set only what it changes.
@@ -232,7 +239,7 @@ pub struct Overrides {
 #[derive(Clone, Debug, PartialEq)]
 pub struct Settings {
     /// The task.
-    pub task: TaskId,
+    pub task: TaskRef,
     /// Optimizer configuration (includes seed and termination).
     pub hdca: HdcaConfig,
     /// Policy architecture.
@@ -252,13 +259,19 @@ impl Settings {
             .clone()
             .or_else(|| user.as_ref().and_then(|u| u.task.clone()))
             .ok_or_else(|| UserError("no task given: pass --env TASK or set `task` in the config file".into()))?;
-        let task: TaskId = task_name.parse().map_err(|e: hdca_tasks::TaskError| UserError(e.to_string()))?;
-        let mut cfg = ConfigFile::parse(default_config_text(task), &format!("configs/{} (built in)", task))
+        let task = resolve_task(&task_name)?;
+        let mut cfg = ConfigFile::parse(default_config_text(&task), &format!("configs/{} (built in)", task))
             .context("built-in default config")?;
+        if let TaskRef::Gym(g) = &task
+            && let Some(t) = g.threshold
+            && cfg.stop.as_ref().is_none_or(|s| s.target.is_none())
+        {
+            cfg.stop.get_or_insert_with(Default::default).target = Some(t);
+        }
         if let Some(u) = &user {
             cfg.overlay(u);
         }
-        cfg.task = Some(task.to_string());
+        cfg.task = Some(task.name());
         let flags = ConfigFile {
             task: None,
             algo: o.algo,
@@ -277,7 +290,7 @@ impl Settings {
     }
 
     /// Build settings from a resolved config (as stored in a run directory).
-    pub fn from_complete(task: TaskId, cfg: ConfigFile) -> anyhow::Result<Settings> {
+    pub fn from_complete(task: TaskRef, cfg: ConfigFile) -> anyhow::Result<Settings> {
         let missing = |k: &str| UserError(format!("config lacks `{k}`"));
         let p = cfg.policy.clone().unwrap_or_default();
         let h = cfg.hdca.clone().unwrap_or_default();
@@ -327,6 +340,14 @@ impl Settings {
                 }
             },
         };
+        if task.native().is_none() && !matches!(hdca.algorithm, Algorithm::Hdca | Algorithm::Abca) {
+            return Err(UserError(format!(
+                "--algo {} is not available for {task}: its jobs carry dense noise regenerated from seeds, which the \
+                 Python worker does not implement (use hdca or abca)",
+                hdca.algorithm
+            ))
+            .into());
+        }
         let settings = Settings { task, hdca, arch, normalize: p.normalize.unwrap_or(false), resolved: cfg };
         let spec = settings.policy_spec_unbounded();
         settings.hdca.validate(spec.num_params()).map_err(|e| UserError(e.to_string()))?;
@@ -335,8 +356,8 @@ impl Settings {
 
     /// The policy spec without action bounds (those come from the loaded model).
     fn policy_spec_unbounded(&self) -> PolicySpec {
-        let info = self.task.info();
-        PolicySpec::new(self.arch, info.obs_dim, info.act_dim, vec![-1.0; info.act_dim], vec![1.0; info.act_dim])
+        let (o, a) = (self.task.obs_dim(), self.task.act_dim());
+        PolicySpec::new(self.arch, o, a, vec![-1.0; a], vec![1.0; a])
     }
 
     /// The resolved config as TOML text.
@@ -356,7 +377,7 @@ mod tests {
     fn every_default_config_resolves() {
         for task in TaskId::ALL {
             let s = Settings::resolve(&Overrides { env: Some(task.to_string()), ..Default::default() }).unwrap();
-            assert_eq!(s.task, task);
+            assert_eq!(s.task, TaskRef::Native(task));
             assert_eq!(s.hdca.termination.target, Some(task.info().threshold), "{task} target");
         }
     }

@@ -41,6 +41,14 @@ pub trait Evaluator {
     }
     /// Report (done, total) evaluations while an iteration runs.
     fn set_progress(&mut self, _progress: Box<dyn FnMut(usize, usize)>) {}
+    /// The farm's iceoryx2 namespace id (what attaching workers look for).
+    fn run_id(&self) -> Option<String> {
+        None
+    }
+    /// Workers (attached, left, refused, ready now) and jobs that failed on a worker, this session.
+    fn worker_events(&self) -> serde_json::Value {
+        serde_json::Value::Null
+    }
 }
 
 /// Evaluation in this process, one rollout after another.
@@ -88,6 +96,14 @@ impl Evaluator for OnFarm {
     }
     fn set_progress(&mut self, progress: Box<dyn FnMut(usize, usize)>) {
         self.0.progress = Some(progress);
+    }
+    fn run_id(&self) -> Option<String> {
+        Some(self.0.run_id().to_string())
+    }
+    fn worker_events(&self) -> serde_json::Value {
+        let f = &self.0;
+        json!({"attached": f.external_attached, "left": f.external_left, "refused": f.refused,
+               "ready": f.ready_workers(), "jobs_failed_on_worker": f.jobs_failed_on_worker})
     }
 }
 
@@ -288,6 +304,7 @@ pub fn run(
             "worker_restarts": s.restarts_before + restarts,
             "jobs_requeued": s.requeued_before + requeued,
             "failed_evaluations": report.failed_evaluations,
+            "workers": evaluator.worker_events(),
             "sim_warnings": report.sim_warnings,
             "confirmation_failed": report.confirmation_failed,
             "stop": report.stop.as_ref().map(|r| r.to_string()),
@@ -331,7 +348,7 @@ pub fn run(
 /// `live.json`: who runs this directory now (read by `status`).
 fn write_live(run_dir: &Path, ev: &dyn Evaluator) {
     let (r, q) = ev.fault_counters();
-    let doc = json!({"supervisor_pid": std::process::id(), "worker_pids": ev.worker_pids(),
+    let doc = json!({"supervisor_pid": std::process::id(), "run_id": ev.run_id(), "worker_pids": ev.worker_pids(),
                      "worker_restarts_this_session": r, "jobs_requeued_this_session": q});
     let _ = write_atomic(&run_dir.join("live.json"), format!("{doc:#}\n").as_bytes());
 }

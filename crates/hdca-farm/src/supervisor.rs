@@ -1,5 +1,7 @@
 //! The supervisor side of the farm: forks workers (fork + exec of this binary's hidden `worker`
-//! subcommand, iceoryx2 nodes created only after exec), hands out jobs, collects results.
+//! subcommand, or of the provisioned Python's `hdca_farm.worker` for Python-only tasks; iceoryx2
+//! nodes are created only after exec), reserves slots for workers that attach on their own,
+//! hands out jobs, collects results.
 
 use std::collections::VecDeque;
 use std::os::unix::process::CommandExt;
@@ -10,7 +12,7 @@ use std::time::{Duration, Instant};
 use hdca_core::{EvalResult, Proposal, RunningStats};
 use hdca_policy::{Normalizer, PolicySpec};
 use hdca_proto::*;
-use hdca_tasks::TaskId;
+use hdca_tasks::TaskRef;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -24,10 +26,14 @@ use crate::{FarmError, send_words};
 /// How to build a farm.
 #[derive(Clone, Debug)]
 pub struct FarmOptions {
-    /// Worker processes.
+    /// Worker processes the supervisor starts (Rust for native tasks, Python for `gym:` ones).
     pub workers: usize,
+    /// Slots kept for workers that attach on their own (`python -m hdca_farm.worker --run ...`).
+    pub external: usize,
     /// Task every worker loads.
-    pub task: TaskId,
+    pub task: TaskRef,
+    /// The Python interpreter that runs Python workers.
+    pub python: PathBuf,
     /// Policy shape (with the task's action bounds).
     pub spec: PolicySpec,
     /// Whether results carry observation statistics.
@@ -46,7 +52,10 @@ type InboxPublisher = Publisher<ipc::Service, [u64], InHeader>;
 
 struct Slot {
     id: u32,
-    child: Child,
+    /// The process, when the supervisor started it; None for a slot kept for attaching workers.
+    child: Option<Child>,
+    /// Process id of the worker in the slot (from its hello, for an attaching worker).
+    pid: Option<u32>,
     publisher: InboxPublisher,
     notifier: Notifier<ipc::Service>,
     version: Option<u64>,
@@ -82,6 +91,14 @@ pub struct Farm {
     pub jobs_requeued: u64,
     /// Requests recorded as failed evaluations (poisoned).
     pub failed_evaluations: u64,
+    /// Workers that attached to an external slot.
+    pub external_attached: u64,
+    /// Attached workers that left (exited, were killed, or were retired for a bad message).
+    pub external_left: u64,
+    /// Workers refused at the handshake (wrong task, sizes or protocol).
+    pub refused: u64,
+    /// Jobs a worker reported as failed (an exception in its environment) and that went elsewhere.
+    pub jobs_failed_on_worker: u64,
     /// Attempts per request of the current proposal.
     attempts: Vec<u32>,
     /// Iteration of the proposal being evaluated.
@@ -167,8 +184,8 @@ fn remove_namespace(run_id: &str) {
 impl Farm {
     /// Create the run's services, start the workers and wait for each one's handshake.
     pub fn start(opts: FarmOptions) -> Result<Farm, FarmError> {
-        if opts.workers == 0 {
-            return Err(FarmError::Config("--workers must be at least 1".into()));
+        if opts.workers + opts.external == 0 {
+            return Err(FarmError::Config("a farm needs --workers or --external slots".into()));
         }
         let swept = sweep_stale_namespaces();
         if swept > 0 {
@@ -188,13 +205,62 @@ impl Farm {
             worker_restarts: 0,
             jobs_requeued: 0,
             failed_evaluations: 0,
+            external_attached: 0,
+            external_left: 0,
+            refused: 0,
+            jobs_failed_on_worker: 0,
             attempts: Vec::new(),
             current_iteration: 0,
             progress: None,
         };
+        farm.write_farm_file()?;
         farm.ports = Some(farm.create_ports()?);
         farm.await_hellos(Duration::from_secs(60))?;
+        if farm.opts.external > 0 {
+            tracing::info!(
+                slots = farm.opts.external,
+                run_id = %farm.run_id,
+                "waiting for workers to attach: python -m hdca_farm.worker --run RUN_DIR (or --run {})",
+                farm.run_id
+            );
+        }
         Ok(farm)
+    }
+
+    /// Slots kept for attaching workers: after the spawned ones.
+    fn external_slots(&self) -> std::ops::Range<u32> {
+        self.opts.workers as u32..(self.opts.workers + self.opts.external) as u32
+    }
+
+    /// The run description an attaching worker reads ([`FARM_FILE`]).
+    fn write_farm_file(&self) -> Result<(), FarmError> {
+        let bound = |v: &[f64]| {
+            v.iter()
+                .map(|&x| if x.is_finite() { serde_json::json!(x) } else { serde_json::Value::Null })
+                .collect::<Vec<_>>()
+        };
+        let spec = &self.opts.spec;
+        let doc = serde_json::json!({
+            "format": "hdca-farm-farm",
+            "protocol": PROTOCOL_VERSION,
+            "run_id": self.run_id,
+            "task": self.opts.task.name(),
+            "env": self.opts.task.gym_id(),
+            "obs_dim": spec.obs_dim,
+            "act_dim": spec.act_dim,
+            "act_low": bound(&spec.act_low),
+            "act_high": bound(&spec.act_high),
+            "max_steps": self.opts.task.max_steps(),
+            "arch": spec.arch,
+            "normalize": self.opts.normalize,
+            "supervisor_pid": std::process::id(),
+            "external_slots": self.external_slots().collect::<Vec<_>>(),
+        });
+        let dir = format!("{IOX_ROOT}/{}", self.run_id);
+        let tmp = format!("{dir}/{FARM_FILE}.partial");
+        std::fs::write(&tmp, format!("{doc:#}\n"))
+            .and_then(|_| std::fs::rename(&tmp, format!("{dir}/{FARM_FILE}")))
+            .map_err(|e| FarmError::Ipc(format!("cannot write {dir}/{FARM_FILE}: {e}")))
     }
 
     /// The run's iceoryx2 namespace id.
@@ -202,13 +268,18 @@ impl Farm {
         &self.run_id
     }
 
-    /// Process ids of the live workers.
+    /// Process ids of the live workers (spawned and attached).
     pub fn worker_pids(&self) -> Vec<u32> {
-        self.ports.as_ref().map_or(vec![], |p| p.slots.iter().map(|s| s.child.id()).collect())
+        self.ports.as_ref().map_or(vec![], |p| p.slots.iter().filter_map(|s| s.pid).collect())
+    }
+
+    /// Workers ready for jobs now.
+    pub fn ready_workers(&self) -> usize {
+        self.ports.as_ref().map_or(0, |p| p.slots.iter().filter(|s| s.ready).count())
     }
 
     fn create_ports(&self) -> Result<Ports, FarmError> {
-        let n = self.opts.workers;
+        let n = self.opts.workers + self.opts.external;
         let cfg = run_config(&self.run_id);
         let node = NodeBuilder::new()
             .name(&NodeName::new("supervisor").map_err(ipc_err)?)
@@ -223,9 +294,10 @@ impl Farm {
             .service_builder(&results_name)
             .publish_subscribe::<[u64]>()
             .user_header::<OutHeader>()
-            .max_publishers(n + 1)
+            // Room for dead workers' ports until they are cleaned up, and for attach/leave churn.
+            .max_publishers(n + 4)
             .max_subscribers(1)
-            .max_nodes(n + 2)
+            .max_nodes(n + 6)
             .subscriber_max_buffer_size(buffer)
             .subscriber_max_borrowed_samples(2)
             .history_size(0)
@@ -235,9 +307,9 @@ impl Farm {
         let results_ev = node
             .service_builder(&results_name)
             .event()
-            .max_notifiers(n + 1)
+            .max_notifiers(n + 4)
             .max_listeners(1)
-            .max_nodes(n + 2)
+            .max_nodes(n + 6)
             .create()
             .map_err(ipc_err)?;
         let sub = results.subscriber_builder().buffer_size(buffer).create().map_err(ipc_err)?;
@@ -256,8 +328,9 @@ impl Farm {
             .publish_subscribe::<[u64]>()
             .user_header::<InHeader>()
             .max_publishers(1)
+            // One subscriber: claiming an external slot is creating its subscriber.
             .max_subscribers(1)
-            .max_nodes(3)
+            .max_nodes(4)
             // depth jobs + one policy + one shutdown, with room to spare.
             .subscriber_max_buffer_size(self.opts.depth + 4)
             .subscriber_max_borrowed_samples(2)
@@ -270,7 +343,7 @@ impl Farm {
             .event()
             .max_notifiers(1)
             .max_listeners(1)
-            .max_nodes(3)
+            .max_nodes(4)
             .create()
             .map_err(ipc_err)?;
         let n_words = self.opts.spec.num_params() + 2 * self.opts.spec.obs_dim + 16;
@@ -290,9 +363,10 @@ impl Farm {
             .create()
             .map_err(ipc_err)?;
         let notifier = inbox_ev.notifier_builder().default_event_id(EVENT_INBOX).create().map_err(ipc_err)?;
-        let child = self.spawn_worker(id)?;
+        let child = if self.external_slots().contains(&id) { None } else { Some(self.spawn_worker(id)?) };
         Ok(Slot {
             id,
+            pid: child.as_ref().map(|c| c.id()),
             child,
             publisher,
             notifier,
@@ -305,10 +379,21 @@ impl Farm {
     }
 
     fn spawn_worker(&self, slot: u32) -> Result<Child, FarmError> {
-        let mut cmd = Command::new(&self.opts.exe);
-        cmd.args(&self.opts.worker_command)
-            .args(["--run-id", &self.run_id, "--slot", &slot.to_string(), "--env", &self.opts.task.to_string()])
-            .args(&self.opts.worker_args);
+        let mut cmd = match &self.opts.task {
+            TaskRef::Native(task) => {
+                let mut cmd = Command::new(&self.opts.exe);
+                cmd.args(&self.opts.worker_command)
+                    .args(["--run-id", &self.run_id, "--slot", &slot.to_string(), "--env", &task.to_string()])
+                    .args(&self.opts.worker_args);
+                cmd
+            }
+            // A Python worker reads everything else from the run's farm file.
+            TaskRef::Gym(_) => {
+                let mut cmd = Command::new(&self.opts.python);
+                cmd.args(["-m", "hdca_farm.worker", "--run-id", &self.run_id, "--slot", &slot.to_string()]);
+                cmd
+            }
+        };
         let parent = std::process::id() as i32;
         // SAFETY: between fork and exec we only make async-signal-safe calls (prctl, getppid, _exit).
         unsafe {
@@ -321,14 +406,14 @@ impl Farm {
                 Ok(())
             });
         }
-        let child = cmd.spawn().map_err(|e| FarmError::Spawn(format!("{}: {e}", self.opts.exe.display())))?;
+        let child = cmd.spawn().map_err(|e| FarmError::Spawn(format!("{:?}: {e}", cmd.get_program())))?;
         tracing::debug!(slot, pid = child.id(), "worker started");
         Ok(child)
     }
 
     fn await_hellos(&mut self, timeout: Duration) -> Result<(), FarmError> {
         let deadline = Instant::now() + timeout;
-        while self.ports.as_ref().expect("ports").slots.iter().any(|s| !s.ready) {
+        while self.ports.as_ref().expect("ports").slots.iter().any(|s| s.child.is_some() && !s.ready) {
             if Instant::now() > deadline {
                 return Err(FarmError::Handshake("workers did not report ready within 60 s".into()));
             }
@@ -343,8 +428,13 @@ impl Farm {
     fn check_children(&mut self, rollouts: usize) -> Result<Vec<(usize, bool)>, FarmError> {
         let mut faults = Vec::new();
         for (i, s) in self.ports.as_mut().expect("ports").slots.iter_mut().enumerate() {
-            if let Ok(Some(status)) = s.child.try_wait() {
+            if let Some(Ok(Some(status))) = s.child.as_mut().map(|c| c.try_wait()) {
                 faults.push((i, Fault::Died(status.to_string())));
+            } else if s.child.is_none()
+                && let Some(pid) = s.pid
+                && !pid_alive(pid as i32)
+            {
+                faults.push((i, Fault::Died("the attached worker exited".into())));
             } else if !s.in_flight.is_empty() && s.last_progress.elapsed() > job_deadline(rollouts) {
                 faults.push((i, Fault::Hung));
             }
@@ -357,19 +447,54 @@ impl Farm {
     }
 
     /// Kill (if needed) and reap worker `i`, clean its iceoryx2 resources, start a replacement in
-    /// the same slot, and return the requests it held.
+    /// the same slot (or free an external slot for the next worker to attach), and return the
+    /// requests it held.
     fn replace_worker(&mut self, i: usize, fault: Fault) -> Result<Vec<(usize, bool)>, FarmError> {
         let ports = self.ports.as_mut().expect("ports");
         let slot = &mut ports.slots[i];
-        let pid = slot.child.id();
+        let pid = slot.pid;
         let why = match &fault {
             Fault::Died(status) => format!("died ({status})"),
             Fault::Hung => "exceeded its job deadline".to_string(),
             Fault::Bad(m) => format!("sent a bad message: {m}"),
         };
-        let _ = slot.child.kill();
-        let _ = slot.child.wait(); // reap: an unreaped zombie would keep its node looking alive
-        if slot.ready {
+        // The first job is the one the worker was running; the rest were only queued behind it.
+        let held: Vec<(usize, bool)> = slot.in_flight.drain(..).enumerate().map(|(k, (_, r))| (r, k == 0)).collect();
+        let was_ready = slot.ready;
+        slot.ready = false;
+        slot.version = None;
+        slot.last_progress = Instant::now();
+        self.jobs_requeued += held.len() as u64;
+        let Some(child) = slot.child.as_mut() else {
+            // An attached worker is not ours to restart: tell it why it is retired (a bad
+            // message), or kill it if it hangs (it holds the slot and cannot hear us), then
+            // leave the slot free for the next one.
+            match &fault {
+                Fault::Bad(m) => refuse(slot, &format!("retired by the supervisor: you sent a bad message: {m}")),
+                Fault::Hung => {
+                    if let Some(p) = pid {
+                        let _ = nix::sys::signal::kill(
+                            nix::unistd::Pid::from_raw(p as i32),
+                            nix::sys::signal::Signal::SIGKILL,
+                        );
+                    }
+                }
+                Fault::Died(_) => {}
+            }
+            slot.pid = None;
+            tracing::warn!(
+                slot = slot.id,
+                pid,
+                jobs = held.len(),
+                "attached worker {why}; re-queueing its jobs; the slot is free again"
+            );
+            let _ = ports.node.try_cleanup_dead_nodes();
+            self.external_left += 1;
+            return Ok(held);
+        };
+        let _ = child.kill();
+        let _ = child.wait(); // reap: an unreaped zombie would keep its node looking alive
+        if was_ready {
             slot.early_deaths = 0;
         } else {
             slot.early_deaths += 1;
@@ -377,8 +502,6 @@ impl Farm {
                 return Err(FarmError::CrashLoop { slot: slot.id, deaths: slot.early_deaths, last: why });
             }
         }
-        // The first job is the one the worker was running; the rest were only queued behind it.
-        let held: Vec<(usize, bool)> = slot.in_flight.drain(..).enumerate().map(|(k, (_, r))| (r, k == 0)).collect();
         tracing::warn!(
             slot = slot.id,
             pid,
@@ -387,17 +510,12 @@ impl Farm {
         );
         let cleaned = ports.node.try_cleanup_dead_nodes();
         tracing::debug!(cleanups = cleaned.cleanups, failed = cleaned.failed_cleanups, "dead iceoryx2 nodes removed");
-        // Drain whatever the dead worker still had queued for us: its inbox subscriber is gone,
-        // and a fresh subscriber starts empty.
         let id = slot.id;
         let child = self.spawn_worker(id)?;
         let slot = &mut self.ports.as_mut().expect("ports").slots[i];
-        slot.child = child;
-        slot.ready = false;
-        slot.version = None;
-        slot.last_progress = Instant::now();
+        slot.pid = Some(child.id());
+        slot.child = Some(child);
         self.worker_restarts += 1;
-        self.jobs_requeued += held.len() as u64;
         Ok(held)
     }
 
@@ -408,9 +526,10 @@ impl Farm {
         on_result: &mut dyn FnMut(&mut Slot, usize, JobResult) -> Result<(), String>,
     ) -> Result<Vec<(usize, bool)>, FarmError> {
         let mut bad: Vec<(usize, String)> = Vec::new();
+        let mut requeue: Vec<(usize, bool)> = Vec::new();
         let current_iteration = self.current_iteration;
         let (expected_task, obs_dim, act_dim, n_params) = (
-            task_code(self.opts.task.info().name),
+            task_code(&self.opts.task.name()),
             self.opts.spec.obs_dim as u32,
             self.opts.spec.act_dim as u32,
             self.opts.spec.num_params() as u32,
@@ -438,24 +557,55 @@ impl Farm {
                 continue; // already condemned; its later messages are not trusted either
             }
             let slot = &mut ports.slots[idx];
-            if h.protocol != PROTOCOL_VERSION {
-                bad.push((idx, format!("protocol version {} (the supervisor speaks {PROTOCOL_VERSION})", h.protocol)));
+            let attached = slot.child.is_none();
+            if attached && h.kind != MSG_HELLO && slot.pid != Some(h.pid) {
+                // From an earlier occupant of this slot (retired or gone): not trusted, not needed.
+                tracing::debug!(slot = slot.id, pid = h.pid, kind = h.kind, "message from a former worker ignored");
+                continue;
+            }
+            let problem = if h.protocol != PROTOCOL_VERSION {
+                Some(format!("protocol version {} (the supervisor speaks {PROTOCOL_VERSION})", h.protocol))
+            } else if h.kind == MSG_HELLO
+                && (h.task != expected_task || h.obs_dim != obs_dim || h.act_dim != act_dim || h.n_params != n_params)
+            {
+                Some(format!(
+                    "a handshake with task code {:#x}, obs {}, act {}, params {}; the run needs task {:#x} ({}), obs {obs_dim}, act {act_dim}, params {n_params}",
+                    h.task,
+                    h.obs_dim,
+                    h.act_dim,
+                    h.n_params,
+                    expected_task,
+                    self.opts.task.name()
+                ))
+            } else {
+                None
+            };
+            if let Some(why) = problem {
+                if attached && h.kind == MSG_HELLO {
+                    // A worker that does not fit this run is turned away; the run goes on.
+                    tracing::warn!(slot = slot.id, pid = h.pid, "refused a worker that attached with {why}");
+                    refuse(slot, &format!("refused by the supervisor of run {}: {why}", self.run_id));
+                    self.refused += 1;
+                } else {
+                    bad.push((idx, why));
+                }
                 continue;
             }
             match h.kind {
                 MSG_HELLO => {
-                    if h.task != expected_task || h.obs_dim != obs_dim || h.act_dim != act_dim || h.n_params != n_params
-                    {
-                        bad.push((
-                            idx,
-                            format!(
-                                "a handshake with task code {:#x}, obs {}, act {}, params {}; the run needs {expected_task:#x}, {obs_dim}, {act_dim}, {n_params}",
-                                h.task, h.obs_dim, h.act_dim, h.n_params
-                            ),
-                        ));
-                        continue;
+                    if attached {
+                        if slot.pid.is_some_and(|p| p != h.pid) {
+                            // The previous occupant left without our noticing; its jobs go back.
+                            requeue.extend(slot.in_flight.drain(..).enumerate().map(|(k, (_, r))| (r, k == 0)));
+                            self.external_left += 1;
+                        }
+                        slot.pid = Some(h.pid);
+                        self.external_attached += 1;
+                        tracing::info!(slot = slot.id, pid = h.pid, "worker attached");
                     }
                     slot.ready = true;
+                    slot.version = None;
+                    slot.last_progress = Instant::now();
                     slot.early_deaths = 0;
                 }
                 MSG_RESULT => {
@@ -483,13 +633,29 @@ impl Farm {
                 }
                 MSG_ERROR => {
                     let msg = decode_text(h.n_rollouts, &words);
-                    tracing::error!(slot = h.worker, "worker reported: {msg}");
-                    bad.push((idx, format!("an error: {msg}")));
+                    if let Some(pos) = slot.in_flight.iter().position(|&(j, _)| j == h.job_id) {
+                        // The worker is sound but this job failed there (e.g. the environment
+                        // raised): it goes to another worker, and counts as an attempt.
+                        let (_, req) = slot.in_flight.remove(pos);
+                        tracing::error!(
+                            slot = slot.id,
+                            pid = h.pid,
+                            job = h.job_id,
+                            request = req,
+                            "job failed on the worker and is re-queued: {msg}"
+                        );
+                        requeue.push((req, true));
+                        self.jobs_failed_on_worker += 1;
+                        self.jobs_requeued += 1;
+                        slot.last_progress = Instant::now();
+                    } else {
+                        tracing::error!(slot = h.worker, "worker reported: {msg}");
+                        bad.push((idx, format!("an error: {msg}")));
+                    }
                 }
                 k => bad.push((idx, format!("unknown message kind {k}"))),
             }
         }
-        let mut requeue = Vec::new();
         for (idx, why) in bad {
             requeue.extend(self.replace_worker(idx, Fault::Bad(why))?);
         }
@@ -524,13 +690,16 @@ impl Farm {
         let mut results: Vec<Option<EvalResult>> = vec![None; proposal.evals.len()];
         let mut remaining = proposal.evals.len();
         let mut last_check = Instant::now();
+        let mut last_wait_note = Instant::now();
         while remaining > 0 {
             // Hand out work in request order: every worker keeps up to `depth` jobs queued so it
             // never waits for the supervisor, except near the end of the queue, where a second
             // queued job would leave another worker idle while this one still has work.
             let ports = self.ports.as_mut().expect("ports");
             let ready = ports.slots.iter().filter(|s| s.ready).count();
-            for slot in ports.slots.iter_mut().filter(|s| s.ready) {
+            // Workers that could not be reached (an attached one that just left): theirs go back.
+            let mut unreachable: Vec<(usize, String)> = Vec::new();
+            for (si, slot) in ports.slots.iter_mut().enumerate().filter(|(_, s)| s.ready) {
                 let depth = if queue.len() > ready { self.opts.depth } else { 1 };
                 let mut sent = false;
                 if slot.in_flight.is_empty() && !queue.is_empty() {
@@ -543,7 +712,11 @@ impl Farm {
                         let words = policy_words.get_or_insert_with(|| {
                             encode_policy(params, norm.map(|n| (n.mean.as_slice(), n.std.as_slice())))
                         });
-                        send_words(&slot.publisher, policy_header, words)?;
+                        if let Err(e) = send_words(&slot.publisher, policy_header, words) {
+                            queue.push_front(req);
+                            unreachable.push((si, e.to_string()));
+                            break;
+                        }
                         slot.version = Some(version);
                         self.policies_sent += 1;
                     }
@@ -570,15 +743,32 @@ impl Farm {
                         request: req as u32,
                         dense,
                     };
-                    send_words(&slot.publisher, h, &words)?;
+                    if let Err(e) = send_words(&slot.publisher, h, &words) {
+                        queue.push_front(req);
+                        unreachable.push((si, e.to_string()));
+                        break;
+                    }
                     slot.in_flight.push((job_id, req));
                     self.jobs_sent += 1;
                     sent = true;
                 }
                 // Wake only a worker that got something: a result must not wake the whole farm.
-                if sent {
-                    slot.notifier.notify().map_err(ipc_err)?;
+                if sent && let Err(e) = slot.notifier.notify() {
+                    unreachable.push((si, format!("{e:?}")));
                 }
+            }
+            if ready == 0 && !queue.is_empty() && last_wait_note.elapsed() > Duration::from_secs(10) {
+                tracing::warn!(
+                    iteration = proposal.iteration,
+                    waiting = queue.len(),
+                    run_id = %self.run_id,
+                    "no worker is ready; waiting for one to attach (python -m hdca_farm.worker --run RUN_DIR)"
+                );
+                last_wait_note = Instant::now();
+            }
+            let mut lost = Vec::new();
+            for (si, why) in unreachable {
+                lost.extend(self.replace_worker(si, Fault::Died(format!("unreachable: {why}")))?);
             }
             let requeue = self.pump(Duration::from_millis(100), &mut |_slot, req, r| {
                 let want = proposal.evals[req].seeds.len();
@@ -610,6 +800,7 @@ impl Farm {
             }
             // Requeued requests go first, in request order; a result never depends on who ran it.
             let mut again = requeue;
+            again.extend(lost);
             if last_check.elapsed() > Duration::from_millis(100) {
                 again.extend(self.check_children(m)?);
                 last_check = Instant::now();
@@ -652,13 +843,13 @@ impl Farm {
             }
         }
         let deadline = Instant::now() + Duration::from_secs(3);
-        for s in &mut ports.slots {
+        for child in ports.slots.iter_mut().filter_map(|s| s.child.as_mut()) {
             loop {
-                match s.child.try_wait() {
+                match child.try_wait() {
                     Ok(Some(_)) | Err(_) => break,
                     Ok(None) if Instant::now() > deadline => {
-                        let _ = s.child.kill();
-                        let _ = s.child.wait();
+                        let _ = child.kill();
+                        let _ = child.wait();
                         break;
                     }
                     Ok(None) => std::thread::sleep(Duration::from_millis(10)),
@@ -668,6 +859,15 @@ impl Farm {
         let _ = ports.node.try_cleanup_dead_nodes();
         drop(ports);
         remove_namespace(&self.run_id);
+    }
+}
+
+/// Tell the worker in `slot` it is refused or retired, and why (it exits).
+fn refuse(slot: &Slot, why: &str) {
+    let (len, words) = encode_text(why);
+    let h = InHeader { protocol: PROTOCOL_VERSION, kind: MSG_REFUSE, n_seeds: len, ..Default::default() };
+    if send_words(&slot.publisher, h, &words).is_ok() {
+        let _ = slot.notifier.notify();
     }
 }
 

@@ -238,6 +238,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), FarmError> {
                     send(out, &words)?;
                 }
                 MSG_SHUTDOWN => return Ok(true),
+                MSG_REFUSE => return Err(FarmError::Handshake(decode_text(h.n_seeds, sample.payload()))),
                 other => return Err(FarmError::Protocol(format!("unknown message kind {other}"))),
             }
         }

@@ -7,7 +7,8 @@
 //! Services (names are relative to a per-run iceoryx2 namespace, see [`run_config`]):
 //! - `hdca/w<slot>/in`, pub-sub `[u64]` with [`InHeader`] plus an event service of the same name:
 //!   supervisor → one worker. Carries [`MSG_POLICY`] (the base policy, once per version), [`MSG_JOB`]
-//!   (one evaluation: sparse perturbation + rollout seeds) and [`MSG_SHUTDOWN`]. One inbox per
+//!   (one evaluation: sparse perturbation + rollout seeds), [`MSG_SHUTDOWN`] and [`MSG_REFUSE`]
+//!   (the handshake failed: go away, with the reason). One inbox per
 //!   worker means no broadcast filtering and a FIFO order: a policy always precedes its jobs.
 //! - `hdca/results`, pub-sub `[u64]` with [`OutHeader`] plus an event service: all workers →
 //!   supervisor. Carries [`MSG_HELLO`] (handshake), [`MSG_RESULT`] and [`MSG_ERROR`].
@@ -19,12 +20,20 @@
 //!   (`dense` ≠ 0, `n_block` = 0) has instead the noise seed and the scale's bits, then the seeds;
 //! - result: `n_rollouts` returns, `n_rollouts` step counts, then (if `obs_dim > 0`) the
 //!   observation statistics: count, `obs_dim` means, `obs_dim` M2 sums;
-//! - error: `n_rollouts` holds the byte length of a UTF-8 message packed little-endian in the words.
+//! - error: `n_rollouts` holds the byte length of a UTF-8 message packed little-endian in the words;
+//!   an error naming a job the worker holds means "this job failed here" (it is re-queued, the
+//!   worker stays); any other error retires the worker;
+//! - refuse: the same text packing, its byte length in `n_seeds`.
+//!
+//! Workers are Rust processes the supervisor forks (`hdca-farm worker`), Python processes it
+//! forks, or Python processes that attach on their own to a slot reserved for them: each such
+//! slot's inbox admits a single subscriber, so claiming a slot is creating its subscriber. The
+//! run's [`FARM_FILE`] in the namespace folder tells an attaching worker what the run is.
 
 use iceoryx2::prelude::*;
 
 /// Bumped on any change to the messages or their meaning; checked in the hello handshake.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// Supervisor → worker: the base policy of a version.
 pub const MSG_POLICY: u32 = 1;
@@ -32,6 +41,8 @@ pub const MSG_POLICY: u32 = 1;
 pub const MSG_JOB: u32 = 2;
 /// Supervisor → worker: exit now.
 pub const MSG_SHUTDOWN: u32 = 3;
+/// Supervisor → worker: the handshake was refused (reason in the payload); exit.
+pub const MSG_REFUSE: u32 = 4;
 /// Worker → supervisor: ready, with what the worker is.
 pub const MSG_HELLO: u32 = 10;
 /// Worker → supervisor: the outcome of a job.
@@ -125,6 +136,11 @@ pub fn inbox_service(slot: u32) -> String {
 
 /// The results service name.
 pub const RESULTS_SERVICE: &str = "hdca/results";
+
+/// The run description attaching workers read, in the namespace folder (`IOX_ROOT/<run id>/`):
+/// JSON with `run_id`, `task`, `env` (the Gymnasium id), `obs_dim`, `act_dim`, `act_low`,
+/// `act_high`, `max_steps`, `arch`, `normalize`, `protocol`, `supervisor_pid`, `external_slots`.
+pub const FARM_FILE: &str = "farm.json";
 
 /// Root folder of the per-run iceoryx2 namespaces.
 pub const IOX_ROOT: &str = "/tmp/hdca-farm-iox2";
@@ -337,8 +353,10 @@ mod tests {
 
     #[test]
     fn header_sizes_are_stable() {
-        // Python workers (a later issue) must use the same sizes; a change here is a protocol change.
+        // python/hdca_farm/proto.py declares the same sizes; a change here is a protocol change.
         assert_eq!(std::mem::size_of::<InHeader>(), 56);
         assert_eq!(std::mem::size_of::<OutHeader>(), 64);
+        // The same value is asserted by tests/python/test_hdca_farm.py: both sides hash alike.
+        assert_eq!(task_code("gym:LunarLanderContinuous-v3"), 0x5618_8635);
     }
 }

@@ -1,5 +1,6 @@
 //! MuJoCo locomotion tasks faithful to Gymnasium 1.4.0's v5 environments (Hopper, Swimmer,
-//! HalfCheetah, Walker2d), and the rollout loop that runs a policy on them.
+//! HalfCheetah, Walker2d), and the rollout loop that runs a policy on them; plus the description
+//! of Python-only tasks (`gym:<id>`, [`TaskRef`]), whose rollouts run in Python workers.
 //!
 //! Each task loads its model XML (provisioned from the gymnasium wheel into `.deps/models`) once
 //! and keeps the `MjModel`/`MjData` pair for the life of the process. A step is exactly
@@ -12,9 +13,11 @@
 //! numpy's, so episodes are reproducible from the seed alone; to compare with gymnasium, use
 //! [`MujocoTask::reset_to`] with the initial state gymnasium drew.
 
+mod gym;
 mod rollout;
 mod task;
 
+pub use gym::{GymTask, TaskRef, python_exe};
 pub use rollout::{RolloutOutcome, Runner, rollout};
 pub use task::{MujocoTask, StepOutcome, TaskError, TaskId, TaskInfo, models_dir};
 

@@ -42,7 +42,9 @@ pub struct TaskInfo {
 #[derive(Debug, thiserror::Error)]
 pub enum TaskError {
     /// The task name is not one of ours.
-    #[error("unknown task {0:?}; known tasks: Hopper, Swimmer, HalfCheetah, Walker2d")]
+    #[error(
+        "unknown task {0:?}; native tasks: Hopper, Swimmer, HalfCheetah, Walker2d; Python-only ones: gym:<Gymnasium id> or gym:module:Class"
+    )]
     Unknown(String),
     /// The models folder or file is missing.
     #[error(
@@ -55,6 +57,14 @@ pub enum TaskError {
         /// The model file.
         path: PathBuf,
         /// MuJoCo's message.
+        why: String,
+    },
+    /// A Python-only (`gym:`) task could not be described.
+    #[error("environment gym:{env}: {why}")]
+    Gym {
+        /// The Gymnasium id or module:Class.
+        env: String,
+        /// What went wrong.
         why: String,
     },
     /// A state of the wrong size was given to `reset_to`.

@@ -1,0 +1,170 @@
+"""The hdca-farm wire protocol, mirrored from crates/hdca-proto (one protocol, two
+implementations).
+
+iceoryx2 matches a service's types by name, size and alignment, so the two headers below carry
+the Rust type names (``hdca_farm::InHeader``, ``hdca_farm::OutHeader``) and the same C layout:
+56 and 64 bytes. Payloads are ``[u64]`` words; f64 values travel as their bit patterns.
+"""
+
+import ctypes
+import os
+
+import numpy as np
+
+PROTOCOL_VERSION = 2
+
+MSG_POLICY = 1
+MSG_JOB = 2
+MSG_SHUTDOWN = 3
+MSG_REFUSE = 4
+MSG_HELLO = 10
+MSG_RESULT = 11
+MSG_ERROR = 12
+
+JOB_SPARSE = 0
+JOB_GAUSSIAN = 1
+JOB_BALL = 2
+
+EVENT_INBOX = 1
+EVENT_RESULT = 2
+
+RESULTS_SERVICE = "hdca/results"
+IOX_ROOT = "/tmp/hdca-farm-iox2"
+
+
+class InHeader(ctypes.Structure):
+    """Supervisor -> worker header (``hdca_proto::InHeader``)."""
+
+    _fields_ = [
+        ("protocol", ctypes.c_uint32),
+        ("kind", ctypes.c_uint32),
+        ("version", ctypes.c_uint64),
+        ("job_id", ctypes.c_uint64),
+        ("iteration", ctypes.c_uint64),
+        ("n_params", ctypes.c_uint32),
+        ("obs_dim", ctypes.c_uint32),
+        ("n_block", ctypes.c_uint32),
+        ("n_seeds", ctypes.c_uint32),
+        ("request", ctypes.c_uint32),
+        ("dense", ctypes.c_uint32),
+    ]
+
+    @staticmethod
+    def type_name():
+        return "hdca_farm::InHeader"
+
+
+class OutHeader(ctypes.Structure):
+    """Worker -> supervisor header (``hdca_proto::OutHeader``)."""
+
+    _fields_ = [
+        ("protocol", ctypes.c_uint32),
+        ("kind", ctypes.c_uint32),
+        ("worker", ctypes.c_uint32),
+        ("n_rollouts", ctypes.c_uint32),
+        ("job_id", ctypes.c_uint64),
+        ("iteration", ctypes.c_uint64),
+        ("version", ctypes.c_uint64),
+        ("obs_dim", ctypes.c_uint32),
+        ("act_dim", ctypes.c_uint32),
+        ("n_params", ctypes.c_uint32),
+        ("task", ctypes.c_uint32),
+        ("pid", ctypes.c_uint32),
+        ("sim_warnings", ctypes.c_uint32),
+    ]
+
+    @staticmethod
+    def type_name():
+        return "hdca_farm::OutHeader"
+
+
+assert ctypes.sizeof(InHeader) == 56 and ctypes.sizeof(OutHeader) == 64
+
+
+def task_code(name):
+    """FNV-1a of the task name, as ``hdca_proto::task_code``."""
+    h = 0x811C9DC5
+    for b in name.encode():
+        h = ((h ^ b) * 0x01000193) & 0xFFFFFFFF
+    return h
+
+
+def inbox_service(slot):
+    return f"hdca/w{slot}/in"
+
+
+def shm_prefix(run_id):
+    return f"hf{run_id}_"
+
+
+def namespace_dir(run_id):
+    return os.path.join(IOX_ROOT, run_id)
+
+
+def run_config(iox2, run_id):
+    """The iceoryx2 config of a run: its own shared-memory prefix and root path."""
+    cfg = iox2.config.default()
+    cfg.global_cfg.prefix = iox2.FileName.new(shm_prefix(run_id))
+    cfg.global_cfg.root_path = iox2.Path.new(namespace_dir(run_id) + "/")
+    return cfg
+
+
+# ---- payload codecs (the layouts are documented in crates/hdca-proto/src/lib.rs) ----
+
+
+def f64s(words):
+    """u64 words -> float64 array holding the same bits."""
+    return np.asarray(words, dtype=np.uint64).view(np.float64)
+
+
+def words_of(floats):
+    return np.asarray(floats, dtype=np.float64).view(np.uint64)
+
+
+class DecodeError(Exception):
+    pass
+
+
+def decode_policy(h, words):
+    n, o = h.n_params, h.obs_dim
+    if len(words) != n + 2 * o:
+        raise DecodeError(f"policy message has {len(words)} words, header says {n + 2 * o}")
+    x = f64s(words).copy()
+    norm = (x[n : n + o], x[n + o :]) if o > 0 else None
+    return x[:n], norm
+
+
+def decode_job(h, words, n_params):
+    """-> (block indices, deltas, seeds, dense) with dense = (seed, scale, ball) or None."""
+    b, s = h.n_block, h.n_seeds
+    if h.dense != JOB_SPARSE:
+        if h.dense not in (JOB_GAUSSIAN, JOB_BALL):
+            raise DecodeError(f"job {h.job_id} has unknown perturbation form {h.dense}")
+        if b != 0 or len(words) != 2 + s:
+            raise DecodeError(f"dense job {h.job_id} has {len(words)} words, header says {2 + s}")
+        dense = (int(words[0]), float(f64s(words[1:2])[0]), h.dense == JOB_BALL)
+        return np.zeros(0, np.int64), np.zeros(0), [int(x) for x in words[2:]], dense
+    if len(words) != 2 * b + s:
+        raise DecodeError(f"job {h.job_id} has {len(words)} words, header says {2 * b + s}")
+    block = np.asarray(words[:b], dtype=np.int64)
+    if b and int(block.max()) >= n_params:
+        raise DecodeError(f"job {h.job_id} perturbs coordinate {int(block.max())} of a {n_params}-parameter policy")
+    return block, f64s(words[b : 2 * b]).copy(), [int(x) for x in words[2 * b :]], None
+
+
+def encode_result(returns, steps, stats):
+    parts = [words_of(returns), np.asarray(steps, dtype=np.uint64)]
+    if stats is not None:
+        count, mean, m2 = stats
+        parts += [np.asarray([count], dtype=np.uint64), words_of(mean), words_of(m2)]
+    return np.concatenate(parts)
+
+
+def encode_text(msg):
+    data = msg.encode()
+    padded = data + b"\0" * (-len(data) % 8)
+    return len(data), np.frombuffer(padded, dtype="<u8").astype(np.uint64)
+
+
+def decode_text(length, words):
+    return np.asarray(words, dtype="<u8").tobytes()[:length].decode("utf-8", "replace")

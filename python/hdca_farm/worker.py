@@ -1,0 +1,300 @@
+"""A Python worker of an hdca-farm run: ``python -m hdca_farm.worker --run RUN [--env ID]``.
+
+RUN is the run directory a live supervisor writes (its ``live.json`` names the run's iceoryx2
+namespace) or the namespace id itself. The worker reads the run's ``farm.json`` (task, policy
+shape, free slots), claims a free external slot (an inbox admits one subscriber, so a second
+claim of the same slot fails and the worker tries the next), says hello, and serves jobs until
+the supervisor says stop or goes away. The supervisor checks the hello (protocol, task, sizes)
+and refuses a mismatched worker with a message; this worker then prints it and exits with 2.
+
+An exception inside the environment is sent to the supervisor with its traceback (the job goes
+to another worker); a killed worker's jobs are re-queued by the supervisor.
+"""
+
+import argparse
+import ctypes
+import json
+import os
+import signal
+import sys
+import time
+import traceback
+
+import numpy as np
+
+from . import proto
+from .envs import describe, make
+from .policy import Policy, RunningStats
+from .rollout import run_episode
+
+
+class Refused(Exception):
+    pass
+
+
+def log(msg):
+    print(f"hdca_farm.worker[{os.getpid()}]: {msg}", file=sys.stderr, flush=True)
+
+
+def resolve_run_id(run):
+    live = os.path.join(run, "live.json")
+    if os.path.isfile(live):
+        with open(live) as f:
+            doc = json.load(f)
+        if "run_id" not in doc:
+            raise SystemExit(f"{live} names no farm (was the run started with `start`?)")
+        return doc["run_id"]
+    if os.path.isfile(os.path.join(proto.namespace_dir(run), "farm.json")):
+        return run
+    raise SystemExit(
+        f"{run}: no live run there (no live.json, and no farm namespace {proto.namespace_dir(run)}); "
+        "start the supervisor first, e.g. scripts/hdca-farm start --env ... --external 1"
+    )
+
+
+def pid_alive(pid):
+    try:
+        os.kill(pid, 0)
+        return True
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+
+
+def fault_rules():
+    """Test-only faults, ``HDCA_FARM_FAULT=KIND@nth=K,...``: ``raise`` (an exception inside the
+    environment's step) or ``kill`` (SIGKILL itself) during the K-th job this process gets."""
+    rules = {}
+    for rule in filter(None, os.environ.get("HDCA_FARM_FAULT", "").split(",")):
+        kind, _, sel = rule.strip().partition("@")
+        if sel.startswith("nth="):
+            rules[int(sel[4:])] = kind
+    return rules
+
+
+class Worker:
+    def __init__(self, args):
+        import iceoryx2 as iox2
+
+        self.iox2 = iox2
+        self.run_id = args.run_id or resolve_run_id(args.run)
+        farm_path = os.path.join(proto.namespace_dir(self.run_id), "farm.json")
+        try:
+            with open(farm_path) as f:
+                self.farm = json.load(f)
+        except FileNotFoundError:
+            raise SystemExit(f"{farm_path} not found: the run's supervisor is not running") from None
+        farm = self.farm
+        # The task this worker runs; a different --env is allowed here and refused by the
+        # supervisor's handshake (with a message), so mistakes are caught on both sides.
+        self.env_id = args.env or farm["env"]
+        self.task_name = farm["task"] if self.env_id == farm["env"] else "gym:" + self.env_id
+        self.env = make(self.env_id)
+        d = describe(self.env)
+        self.obs_dim, self.act_dim = d["obs_dim"], d["act_dim"]
+        self.max_steps = int(farm.get("max_steps") or d["max_steps"] or 1000)
+        self.policy = None
+        if d["obs_dim"] == farm["obs_dim"] and d["act_dim"] == farm["act_dim"]:
+            self.policy = Policy(farm["arch"], d["obs_dim"], d["act_dim"], farm["act_low"], farm["act_high"])
+        self.n_params = self.policy.num_params() if self.policy else 0
+        self.normalize = bool(farm["normalize"])
+        self.faults = fault_rules()
+        self.jobs_seen = 0
+
+        iox2.set_log_level(iox2.LogLevel.Error)
+        cfg = proto.run_config(iox2, self.run_id)
+        self.node = iox2.NodeBuilder.new().config(cfg).create(iox2.ServiceType.Ipc)
+        # A dead earlier worker may still hold a slot's subscriber until someone cleans up.
+        self.node.try_cleanup_dead_nodes()
+        results = iox2.ServiceName.new(proto.RESULTS_SERVICE)
+        self.results = (
+            self.node.service_builder(results)
+            .publish_subscribe(iox2.Slice[ctypes.c_uint64])
+            .user_header(proto.OutHeader)
+            .open()
+        )
+        self.results_ev = self.node.service_builder(results).event().open()
+        self.publisher = (
+            self.results.publisher_builder()
+            .initial_max_slice_len(64)
+            .allocation_strategy(iox2.AllocationStrategy.PowerOfTwo)
+            .create()
+        )
+        self.notifier = self.results_ev.notifier_builder().default_event_id(iox2.EventId.new(proto.EVENT_RESULT)).create()
+        self.slot = self.claim(args.slot)
+
+    def claim(self, slot):
+        iox2 = self.iox2
+        candidates = [slot] if slot is not None else self.farm["external_slots"]
+        for s in candidates:
+            name = iox2.ServiceName.new(proto.inbox_service(s))
+            try:
+                inbox = (
+                    self.node.service_builder(name)
+                    .publish_subscribe(iox2.Slice[ctypes.c_uint64])
+                    .user_header(proto.InHeader)
+                    .open()
+                )
+                sub = inbox.subscriber_builder().create()
+            except Exception:  # noqa: BLE001 - taken (one subscriber per inbox) or gone: try the next
+                continue
+            try:
+                listener = self.node.service_builder(name).event().open().listener_builder().create()
+            except Exception:  # noqa: BLE001
+                sub.delete()
+                continue
+            self.inbox, self.sub, self.listener = inbox, sub, listener
+            return s
+        raise SystemExit(
+            f"no free worker slot in run {self.run_id}: slots {candidates} are all taken "
+            "(start the supervisor with a larger --external)"
+        )
+
+    # ---- sending ----
+
+    def base_header(self, kind):
+        return proto.OutHeader(
+            protocol=proto.PROTOCOL_VERSION,
+            kind=kind,
+            worker=self.slot,
+            obs_dim=self.obs_dim,
+            act_dim=self.act_dim,
+            n_params=self.n_params,
+            task=proto.task_code(self.task_name),
+            pid=os.getpid(),
+        )
+
+    def send(self, header, words):
+        words = np.ascontiguousarray(words, dtype=np.uint64)
+        sample = self.publisher.loan_slice_uninit(len(words))
+        # Copy into the loaned header (assigning a ctypes pointer's .contents would not).
+        ctypes.memmove(sample.user_header_ptr, ctypes.byref(header), ctypes.sizeof(header))
+        if len(words):
+            ctypes.memmove(sample.payload_ptr, words.ctypes.data, words.nbytes)
+        sample = sample.assume_init()
+        sample.send()
+        self.notifier.notify()
+
+    def send_error(self, job_id, msg):
+        n, w = proto.encode_text(msg)
+        h = self.base_header(proto.MSG_ERROR)
+        h.job_id, h.n_rollouts = job_id, n
+        self.send(h, w)
+
+    # ---- receiving ----
+
+    def receive(self):
+        """-> (header copy, payload words copy) or None. Samples are copied out and released at
+        once: holding them raises ExceedsMaxBorrows, and Slice.len() counts bytes (iceoryx2
+        bug #1533), so the element count comes from the header."""
+        sample = self.sub.receive()
+        if sample is None:
+            return None
+        try:
+            h = proto.InHeader.from_buffer_copy(sample.user_header().contents)
+            n = sample.header.number_of_elements
+            words = np.ctypeslib.as_array((ctypes.c_uint64 * n).from_address(sample.payload_ptr)).copy() if n else np.zeros(0, np.uint64)
+        finally:
+            sample.delete()
+        return h, words
+
+    # ---- work ----
+
+    def evaluate(self, h, words, params, norm):
+        block, deltas, seeds, dense = proto.decode_job(h, words, self.n_params)
+        if dense is not None:
+            raise NotImplementedError("dense-noise jobs (ARS/ES/GLD) are not implemented by the Python worker")
+        saved = params[block].copy()
+        params[block] += deltas
+        try:
+            views = self.policy.views(params)
+            fault = self.faults.get(self.jobs_seen - 1)
+            stats = RunningStats(self.obs_dim) if h.obs_dim else None
+            returns, steps = [], []
+            for seed in seeds:
+                one = RunningStats(self.obs_dim) if stats is not None else None
+                ret, n = run_episode(self.env, self.policy, views, norm, seed, one, self.max_steps, fault)
+                if stats is not None:
+                    stats.merge(one)
+                returns.append(ret)
+                steps.append(n)
+        finally:
+            params[block] = saved  # restore exactly (saved values, not a subtraction)
+        out = self.base_header(proto.MSG_RESULT)
+        out.n_rollouts, out.job_id, out.iteration, out.version = len(returns), h.job_id, h.iteration, h.version
+        out.obs_dim = self.obs_dim if stats is not None else 0
+        st = (stats.count, stats.mean, stats.m2) if stats is not None else None
+        self.send(out, proto.encode_result(returns, steps, st))
+
+    def serve(self):
+        iox2 = self.iox2
+        self.send(self.base_header(proto.MSG_HELLO), [])
+        log(f"claimed slot {self.slot} of run {self.run_id} ({self.task_name}); hello sent")
+        waitset = iox2.WaitSetBuilder.new().create(iox2.ServiceType.Ipc)
+        guard = waitset.attach_notification(self.listener)  # noqa: F841 - keeps the attachment
+        owner = self.farm.get("supervisor_pid")
+        params, norm, version = None, None, None
+        while True:
+            _, result = waitset.wait_and_process_with_timeout(iox2.Duration.from_secs(1))
+            if result in (iox2.WaitSetRunResult.TerminationRequest, iox2.WaitSetRunResult.Interrupt):
+                return 0
+            self.listener.try_wait()
+            while (msg := self.receive()) is not None:
+                h, words = msg
+                if h.protocol != proto.PROTOCOL_VERSION:
+                    self.send_error(h.job_id, f"protocol mismatch: worker speaks {proto.PROTOCOL_VERSION}, message has {h.protocol}")
+                    continue
+                if h.kind == proto.MSG_REFUSE:
+                    raise Refused(proto.decode_text(h.n_seeds, words))
+                if h.kind == proto.MSG_SHUTDOWN:
+                    return 0
+                if h.kind == proto.MSG_POLICY:
+                    p, norm = proto.decode_policy(h, words)
+                    if p.size != self.n_params:
+                        raise Refused(f"policy of {p.size} parameters, expected {self.n_params}")
+                    params, version = p, h.version
+                elif h.kind == proto.MSG_JOB:
+                    if version != h.version:
+                        raise Refused(f"job {h.job_id} needs policy version {h.version}, the worker holds {version}")
+                    self.jobs_seen += 1
+                    if self.faults.get(self.jobs_seen - 1) == "kill":
+                        os.kill(os.getpid(), signal.SIGKILL)
+                    try:
+                        self.evaluate(h, words, params, norm)
+                    except Refused:
+                        raise
+                    except Exception:  # noqa: BLE001 - the env failed: report, rebuild, go on
+                        tb = traceback.format_exc()
+                        log(f"job {h.job_id} failed:\n{tb}")
+                        self.send_error(h.job_id, f"job {h.job_id} raised in the environment:\n{tb}")
+                        self.env.close()
+                        self.env = make(self.env_id)
+                else:
+                    raise Refused(f"unknown message kind {h.kind}")
+            if owner and not pid_alive(owner):
+                log("the supervisor is gone; exiting")
+                return 0
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m hdca_farm.worker", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run", help="run directory of a live supervisor (or its namespace id)")
+    ap.add_argument("--env", help="environment to run (default: the run's); a Gymnasium id or module:Class")
+    ap.add_argument("--run-id", help=argparse.SUPPRESS)  # set by a supervisor that spawns us
+    ap.add_argument("--slot", type=int, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if not args.run and not args.run_id:
+        ap.error("--run RUN is required")
+    try:
+        w = Worker(args)
+        return w.serve()
+    except Refused as e:
+        log(f"refused: {e}")
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
