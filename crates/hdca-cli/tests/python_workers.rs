@@ -1,0 +1,207 @@
+//! Python workers (python/hdca_farm) on the farm: real Python processes, real iceoryx2 messages,
+//! the real LunarLanderContinuous-v3 (Box2D). Short trainings; every test compares policy bytes
+//! with a fault-free reference run, so "nothing was lost" is checked, not assumed.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+const LUNAR: &str = "gym:LunarLanderContinuous-v3";
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_hdca-farm"))
+}
+
+fn python() -> Command {
+    let py = std::env::var_os("HDCA_FARM_PYTHON")
+        .expect("HDCA_FARM_PYTHON is not set: run the tests through scripts/test (it provisions the venv)");
+    let mut c = Command::new(py);
+    c.args(["-m", "hdca_farm.worker"]);
+    c
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("hdca-farm-py-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// A short LunarLander training: 3 iterations of 8 candidates × 2 rollouts. ABCA moves to its
+/// best candidate every iteration, so every single result shapes the final policy bytes.
+fn lunar_args(cmd: &mut Command, dir: &Path) {
+    cmd.args([
+        "--log-level",
+        "info",
+        "start",
+        "--env",
+        LUNAR,
+        "--algo",
+        "abca",
+        "--candidates",
+        "8",
+        "--rollouts",
+        "2",
+    ])
+    .args(["--max-iterations", "3"])
+    .arg("--run-dir")
+    .arg(dir);
+}
+
+fn run_spawned(dir: &Path, workers: &str, fault: Option<&str>) -> Output {
+    let mut cmd = bin();
+    lunar_args(&mut cmd, dir);
+    cmd.args(["--workers", workers]);
+    if let Some(f) = fault {
+        cmd.env("HDCA_FARM_FAULT", f);
+    }
+    let o = cmd.output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    o
+}
+
+/// What a run computed: policy and best-policy bytes, plus every iteration's return statistics
+/// (written with round-trip floats, so one changed return bit anywhere shows).
+fn policy(dir: &Path) -> (Vec<u8>, Vec<u8>, Vec<String>) {
+    let stats = metrics(dir)
+        .iter()
+        .map(|r| {
+            let keys = ["mean", "std", "best_mean", "best_margin", "best_candidate", "env_steps", "accepted"];
+            keys.iter().map(|k| r[*k].to_string()).collect::<Vec<_>>().join(" ")
+        })
+        .collect();
+    (std::fs::read(dir.join("policy.json")).unwrap(), std::fs::read(dir.join("best.json")).unwrap(), stats)
+}
+
+fn metrics(dir: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// The reference: two spawned Python workers, no faults.
+fn reference() -> (Vec<u8>, Vec<u8>, Vec<String>) {
+    static REF: std::sync::OnceLock<(Vec<u8>, Vec<u8>, Vec<String>)> = std::sync::OnceLock::new();
+    REF.get_or_init(|| {
+        let dir = tmp("reference");
+        run_spawned(&dir, "2", None);
+        let m = metrics(&dir);
+        assert!(m.iter().all(|r| r["accepted"] == true), "ABCA accepts every iteration: {m:?}");
+        policy(&dir)
+    })
+    .clone()
+}
+
+/// Start a supervisor with only external slots, in the background.
+fn start_external(dir: &Path, slots: &str) -> Child {
+    let mut cmd = bin();
+    lunar_args(&mut cmd, dir);
+    cmd.args(["--workers", "0", "--external", slots]).stdout(Stdio::null()).stderr(Stdio::piped());
+    let child = cmd.spawn().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !dir.join("live.json").exists() {
+        assert!(Instant::now() < deadline, "the supervisor wrote no live.json within 60 s");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    child
+}
+
+fn finish(child: Child) -> String {
+    let o = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(o.status.success(), "supervisor failed: {err}");
+    err
+}
+
+#[test]
+fn python_workers_train_lunar_lander_identically_for_one_and_two_workers() {
+    let one = tmp("one");
+    run_spawned(&one, "1", None);
+    let m = metrics(&one);
+    assert_eq!(m.len(), 3);
+    assert!(m.iter().all(|r| r["env_steps"].as_u64().unwrap() > 0 && r["mean"].is_number()));
+    let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(one.join("policy.json")).unwrap()).unwrap();
+    assert_eq!(doc["task"], LUNAR);
+    assert_eq!(doc["architecture"]["hidden"], 100, "the paper's policy: one tanh layer of 100 units");
+    assert!(policy(&one) == reference(), "policy bytes differ between 1 and 2 Python workers");
+}
+
+#[test]
+fn attached_workers_train_like_spawned_ones_and_a_mismatched_one_is_refused() {
+    let dir = tmp("attach");
+    let sup = start_external(&dir, "1");
+    // Wrong task: refused with a message on both sides; the run is unaffected.
+    let bad = python().args(["--run"]).arg(&dir).args(["--env", "Pendulum-v1"]).output().unwrap();
+    let bad_err = String::from_utf8_lossy(&bad.stderr);
+    assert_eq!(bad.status.code(), Some(2), "{bad_err}");
+    assert!(bad_err.contains("refused") && bad_err.contains("obs 3, act 1"), "{bad_err}");
+    let good = python().args(["--run"]).arg(&dir).spawn().unwrap();
+    let log = finish(sup);
+    let _ = good.wait_with_output();
+    assert!(log.contains("refused a worker"), "{log}");
+    assert!(policy(&dir) == reference(), "an attached worker must give the spawned workers' policy bytes");
+    let last = metrics(&dir).pop().unwrap();
+    assert_eq!(last["workers"]["refused"], 1);
+    assert_eq!(last["workers"]["attached"], 1);
+}
+
+#[test]
+fn a_python_worker_killed_mid_job_loses_nothing() {
+    let dir = tmp("kill");
+    let sup = start_external(&dir, "2");
+    // The first worker SIGKILLs itself on its 4th job; a second one carries on, and a third
+    // attaches to the freed slot.
+    let victim = python().args(["--run"]).arg(&dir).env("HDCA_FARM_FAULT", "kill@nth=3").spawn().unwrap();
+    let steady = python().args(["--run"]).arg(&dir).stderr(Stdio::null()).spawn().unwrap();
+    let out = victim.wait_with_output().unwrap();
+    assert!(!out.status.success(), "the victim should have died by SIGKILL");
+    let late = python().args(["--run"]).arg(&dir).stderr(Stdio::null()).spawn().unwrap();
+    let log = finish(sup);
+    let _ = (steady.wait_with_output(), late.wait_with_output());
+    let last = metrics(&dir).pop().unwrap();
+    assert!(last["jobs_requeued"].as_u64().unwrap() >= 1, "{last}\n{log}");
+    assert!(last["workers"]["left"].as_u64().unwrap() >= 1, "{last}");
+    assert_eq!(last["failed_evaluations"], 0);
+    assert!(policy(&dir) == reference(), "a killed Python worker changed the result");
+}
+
+#[test]
+fn an_exception_in_a_python_env_reaches_the_supervisor_log_with_its_traceback() {
+    let dir = tmp("raise");
+    // Every spawned worker raises inside env.step() on its 2nd job.
+    let o = run_spawned(&dir, "2", Some("raise@nth=1"));
+    let log = String::from_utf8_lossy(&o.stderr);
+    assert!(log.contains("job failed on the worker and is re-queued"), "{log}");
+    assert!(log.contains("Traceback (most recent call last)") && log.contains("injected fault"), "{log}");
+    let run_log = std::fs::read_to_string(dir.join("run.log")).unwrap();
+    assert!(run_log.contains("Traceback (most recent call last)"), "the traceback must be in run.log too");
+    let last = metrics(&dir).pop().unwrap();
+    assert!(last["workers"]["jobs_failed_on_worker"].as_u64().unwrap() >= 2, "{last}");
+    assert_eq!(last["worker_restarts"], 0, "a worker whose env raised stays in service");
+    assert!(policy(&dir) == reference(), "a failed job must be redone elsewhere, not lost");
+}
+
+#[test]
+fn a_worker_for_a_missing_run_says_what_is_wrong() {
+    let o = python().args(["--run", "/nonexistent/run"]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(err.contains("/nonexistent/run") && err.contains("no live run"), "{err}");
+}
+
+#[test]
+fn unknown_gym_env_and_dense_algorithms_are_refused_up_front() {
+    let o = bin().args(["start", "--env", "gym:NoSuchEnv-v0", "--workers", "1"]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("NoSuchEnv-v0"), "{err}");
+    let o = bin().args(["start", "--env", LUNAR, "--algo", "ars", "--workers", "1"]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("--algo ars") && err.contains("hdca or abca"), "{err}");
+    let o = bin().args(["train", "--env", LUNAR]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("Python workers"), "{err}");
+}

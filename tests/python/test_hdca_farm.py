@@ -1,0 +1,108 @@
+"""Unit tests of the Python worker package (python/hdca_farm), run by scripts/test:
+
+    .deps/venv/bin/python -m unittest discover -s tests/python -p 'test_*.py'
+
+The policy test vectors are the ones crates/hdca-policy/tests/vectors.rs writes and checks bit
+for bit in Rust; here the worker's numpy forward pass must agree to 1e-12.
+"""
+
+import ctypes
+import json
+import os
+import unittest
+
+import numpy as np
+
+from hdca_farm import proto
+from hdca_farm.policy import Policy, RunningStats
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+class PolicyVectors(unittest.TestCase):
+    def test_numpy_forward_pass_matches_rust_to_1e12(self):
+        with open(os.path.join(ROOT, "tests", "data", "policy_vectors.json")) as f:
+            doc = json.load(f)
+        kinds, worst = set(), 0.0
+        for case in doc["cases"]:
+            pol, params, norm = Policy.from_file(case["policy"])
+            kinds.add((pol.kind, norm is not None))
+            views = pol.views(params)
+            for obs, want in zip(case["observations"], case["actions"]):
+                got = pol.act(views, norm, np.asarray(obs, dtype=np.float64))
+                err = float(np.max(np.abs(got - np.asarray(want))))
+                worst = max(worst, err)
+                self.assertLessEqual(err, 1e-12, f"{case['name']}: {got} vs {want}")
+        # Both shapes, each with and without normalisation, are covered by the vectors.
+        self.assertEqual(kinds, {("linear", False), ("linear", True), ("mlp", False), ("mlp", True)})
+        print(f"\n{len(doc['cases'])} policies, worst |numpy - rust| = {worst:.3e}")
+
+    def test_views_see_in_place_perturbations(self):
+        pol = Policy({"kind": "mlp", "hidden": 3}, 2, 1, [-5.0], [5.0])
+        p = np.zeros(pol.num_params())
+        views = pol.views(p)
+        obs = np.array([0.3, -0.2])
+        self.assertEqual(pol.act(views, None, obs)[0], 0.0)
+        p[-1] = 0.25  # b2, changed in place as the worker perturbs a block
+        self.assertEqual(pol.act(views, None, obs)[0], 0.25)
+
+    def test_unbounded_actions_are_not_clipped(self):
+        pol = Policy({"kind": "linear", "bias": False}, 1, 1, [None], [None])
+        self.assertEqual(pol.act(pol.views(np.array([1e6])), None, np.array([2.0]))[0], 2e6)
+
+
+class Protocol(unittest.TestCase):
+    def test_headers_have_the_rust_layout(self):
+        self.assertEqual(ctypes.sizeof(proto.InHeader), 56)
+        self.assertEqual(ctypes.sizeof(proto.OutHeader), 64)
+        self.assertEqual(ctypes.alignment(proto.InHeader), 8)
+        self.assertEqual(proto.InHeader.dense.offset, 52)
+        self.assertEqual(proto.OutHeader.sim_warnings.offset, 60)
+        self.assertEqual(proto.InHeader.type_name(), "hdca_farm::InHeader")
+        self.assertEqual(proto.OutHeader.type_name(), "hdca_farm::OutHeader")
+
+    def test_task_code_matches_rust(self):
+        # The same value is asserted in crates/hdca-proto (header_sizes_are_stable).
+        self.assertEqual(proto.task_code("gym:LunarLanderContinuous-v3"), 0x56188635)
+
+    def test_text_round_trips(self):
+        n, w = proto.encode_text("Traceback: ✓ übel")
+        self.assertEqual(proto.decode_text(n, w), "Traceback: ✓ übel")
+
+    def test_jobs_decode_and_bad_ones_are_named(self):
+        h = proto.InHeader(n_block=2, n_seeds=1, job_id=7)
+        words = np.array([3, 1, np.float64(0.25).view(np.uint64), np.float64(-1.5).view(np.uint64), 99], dtype=np.uint64)
+        block, deltas, seeds, dense = proto.decode_job(h, words, 4)
+        self.assertEqual(block.tolist(), [3, 1])
+        self.assertEqual(deltas.tolist(), [0.25, -1.5])
+        self.assertEqual((seeds, dense), ([99], None))
+        with self.assertRaisesRegex(proto.DecodeError, "coordinate 3 of a 3-parameter"):
+            proto.decode_job(h, words, 3)
+        with self.assertRaisesRegex(proto.DecodeError, "4 words"):
+            proto.decode_job(h, words[:4], 4)
+
+    def test_result_layout(self):
+        w = proto.encode_result([1.5, -2.0], [10, 20], (5, np.array([0.1]), np.array([0.2])))
+        self.assertEqual(w.dtype, np.uint64)
+        self.assertEqual(w[:2].view(np.float64).tolist(), [1.5, -2.0])
+        self.assertEqual(w[2:5].tolist(), [10, 20, 5])
+        self.assertEqual(w[5:].view(np.float64).tolist(), [0.1, 0.2])
+
+
+class Stats(unittest.TestCase):
+    def test_welford_merge_gives_mean_and_variance(self):
+        rng = np.random.default_rng(3)
+        xs = rng.normal(size=(50, 4)) * 3 + 1
+        total = RunningStats(4)
+        for part in (xs[:17], xs[17:]):
+            s = RunningStats(4)
+            for x in part:
+                s.push(x)
+            total.merge(s)
+        self.assertEqual(total.count, 50)
+        np.testing.assert_allclose(total.mean, xs.mean(axis=0), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(total.m2 / 49, xs.var(axis=0, ddof=1), rtol=1e-12)
+
+
+if __name__ == "__main__":
+    unittest.main()
