@@ -1,34 +1,62 @@
-//! `hdca-farm eval`: run a saved policy for N episodes and report the returns.
+//! `hdca-farm eval`: run a saved policy for N episodes and report the returns. Native tasks run
+//! in this process; a `gym:` task runs its episodes on one Python worker (a one-slot farm).
 
 use std::path::Path;
 
 use hdca_core::draws::{derive, kind};
 use hdca_policy::{PolicyFile, Workspace};
-use hdca_tasks::{TaskId, models_dir, rollout};
+use hdca_core::{EvalRequest, Proposal};
+use hdca_tasks::{TaskRef, models_dir, rollout};
 use serde_json::json;
 
 use crate::UserError;
 
 /// Episode returns of a policy file on a task.
 pub fn run(task: &str, policy: &Path, episodes: usize, seed: u64, as_json: bool) -> anyhow::Result<()> {
-    let task_id: TaskId = task.parse().map_err(|e: hdca_tasks::TaskError| UserError(e.to_string()))?;
+    let task_ref = crate::settings::resolve_task(task)?;
     if episodes == 0 {
         return Err(UserError("--episodes must be at least 1".into()).into());
     }
     let doc = PolicyFile::read(policy).map_err(|e| UserError(e.to_string()))?;
-    let info = task_id.info();
     let (spec, params, norm) = doc
-        .into_parts(info.obs_dim, info.act_dim)
+        .into_parts(task_ref.obs_dim(), task_ref.act_dim())
         .map_err(|why| UserError(format!("policy file {}: {why}", policy.display())))?;
-    let mut t = task_id.load(&models_dir())?;
-    let mut ws = Workspace::new(&spec);
-    let mut returns = Vec::with_capacity(episodes);
-    let mut steps = Vec::with_capacity(episodes);
-    for e in 0..episodes as u64 {
-        let out = rollout(&mut t, &spec, &params, norm.as_ref(), derive(seed, &[kind::EVAL, e]), None, &mut ws);
-        returns.push(out.ret);
-        steps.push(out.steps);
-    }
+    let seeds: Vec<u64> = (0..episodes as u64).map(|e| derive(seed, &[kind::EVAL, e])).collect();
+    let (returns, steps): (Vec<f64>, Vec<u64>) = match &task_ref {
+        TaskRef::Native(task_id) => {
+            let mut t = task_id.load(&models_dir())?;
+            let mut ws = Workspace::new(&spec);
+            seeds
+                .iter()
+                .map(|&s| {
+                    let out = rollout(&mut t, &spec, &params, norm.as_ref(), s, None, &mut ws);
+                    (out.ret, out.steps as u64)
+                })
+                .unzip()
+        }
+        TaskRef::Gym(_) => {
+            let mut farm = hdca_farm::Farm::start(hdca_farm::FarmOptions {
+                workers: 1,
+                external: 0,
+                python: hdca_tasks::python_exe(),
+                task: task_ref.clone(),
+                spec: spec.clone(),
+                normalize: false,
+                exe: std::env::current_exe()?,
+                worker_command: vec![],
+                worker_args: vec![],
+                depth: 1,
+            })?;
+            let evals = vec![EvalRequest { index: 0, deltas: vec![], seeds, noise: None }];
+            let p = Proposal { iteration: 0, block: vec![], evals, confirmation: false };
+            let mut r = farm.evaluate(&p, &params, norm.as_ref())?;
+            farm.shutdown();
+            let r = r.remove(0);
+            anyhow::ensure!(!r.failed, "the Python worker could not run the episodes (see the log above)");
+            (r.returns, r.steps)
+        }
+    };
+    let name = task_ref.name();
     let n = returns.len() as f64;
     let mean = returns.iter().sum::<f64>() / n;
     let std = if returns.len() > 1 {
@@ -37,11 +65,11 @@ pub fn run(task: &str, policy: &Path, episodes: usize, seed: u64, as_json: bool)
         0.0
     };
     if as_json {
-        let doc = json!({ "task": info.name, "policy": policy.display().to_string(), "episodes": episodes,
+        let doc = json!({ "task": name, "policy": policy.display().to_string(), "episodes": episodes,
                           "seed": seed, "mean": mean, "std": std, "returns": returns, "steps": steps });
         println!("{doc}");
     } else {
-        println!("{}: {episodes} episodes, return {mean:.3} ± {std:.3} (sample std)", info.name);
+        println!("{name}: {episodes} episodes, return {mean:.3} ± {std:.3} (sample std)");
         for (i, (r, s)) in returns.iter().zip(&steps).enumerate() {
             println!("  episode {i:>3}: return {r:>10.3}  steps {s:>4}");
         }
