@@ -6,18 +6,31 @@ Parameters are one flat float64 vector (what the optimizer perturbs), each matri
 - mlp:    ``W1`` (hidden x obs), ``b1`` (hidden), ``W2`` (act x hidden), ``b2`` (act).
 
 Observations are normalised as ``(o - mean) / std`` when the run normalises, and actions are
-clipped to the task's bounds. Agreement with Rust is checked on tests/data/policy_vectors.json
-(tests/python/test_hdca_farm.py); it is within rounding (1e-12), not bit for bit, because the
-matrix products sum in a different order.
+clipped to the task's bounds. Two ways to compute it:
+- fast (default): numpy matrix products and np.tanh; within rounding (1e-12) of Rust;
+- exact: the products summed in Rust's order (column by column, bias last) and tanh from the C
+  library, so the actions are Rust's bit for bit. Workers use it on native tasks, where Rust and
+  Python workers may share a run and every result must be the same whoever computed it.
+Both are checked on tests/data/policy_vectors.json (tests/python/test_hdca_farm.py).
 """
 
+import math
+
 import numpy as np
+
+
+def _affine_exact(w, b, x):
+    acc = np.zeros(w.shape[0])
+    for j in range(w.shape[1]):
+        acc = acc + w[:, j] * x[j]
+    return acc if b is None else acc + b
 
 
 class Policy:
     """A policy shape: architecture, sizes and action bounds."""
 
-    def __init__(self, arch, obs_dim, act_dim, act_low, act_high):
+    def __init__(self, arch, obs_dim, act_dim, act_low, act_high, exact=False):
+        self.exact = exact
         self.kind = arch["kind"]
         if self.kind not in ("linear", "mlp"):
             raise ValueError(f"unknown policy kind {self.kind!r}")
@@ -49,6 +62,14 @@ class Policy:
 
     def act(self, views, norm, obs):
         z = obs if norm is None else (obs - norm[0]) / norm[1]
+        if self.exact:
+            if self.kind == "linear":
+                y = _affine_exact(views[0], views[1], z)
+            else:
+                w1, b1, w2, b2 = views
+                h = np.array([math.tanh(v) for v in _affine_exact(w1, b1, z)])
+                y = _affine_exact(w2, b2, h)
+            return np.clip(y, self.low, self.high)
         if self.kind == "linear":
             w, b = views
             y = w @ z
@@ -60,12 +81,12 @@ class Policy:
         return np.clip(y, self.low, self.high)
 
     @staticmethod
-    def from_file(doc):
+    def from_file(doc, exact=False):
         """(policy, flat params, norm or None) from a policy-file document (README, "Policy file")."""
         if doc.get("format") != "hdca-farm-policy":
             raise ValueError("not an hdca-farm policy file")
         arch = doc["architecture"]
-        pol = Policy(arch, doc["obs_dim"], doc["act_dim"], doc["action_low"], doc["action_high"])
+        pol = Policy(arch, doc["obs_dim"], doc["act_dim"], doc["action_low"], doc["action_high"], exact)
         flat = []
         for layer in doc["layers"]:
             flat.extend(np.asarray(layer["weight"], dtype=np.float64).ravel())

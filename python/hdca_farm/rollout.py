@@ -3,11 +3,40 @@ benchmark's plain loop run, so the benchmark compares like with like."""
 
 import numpy as np
 
+from .draws import Stream
 
-def run_episode(env, policy, views, norm, seed, stats, max_steps, fault=None):
+# Reset noise of the native MuJoCo tasks (crates/hdca-tasks, MujocoTask::reset): qpos uniform in
+# +-scale, qvel uniform in +-scale or scale * N(0, 1), drawn in that order from the seed's stream.
+NATIVE_RESET = {"Hopper": (5e-3, False), "Walker2d": (5e-3, False), "Swimmer": (0.1, False), "HalfCheetah": (0.1, True)}
+
+
+def native_reset(task):
+    """A reset function giving the Rust task's initial state for a seed (so either kind of
+    worker produces the same episode), or None for tasks without a Rust twin."""
+    if task not in NATIVE_RESET:
+        return None
+    scale, qvel_normal = NATIVE_RESET[task]
+
+    def reset(env, seed):
+        env.reset()  # gymnasium's bookkeeping (TimeLimit, order enforcing); its state is replaced
+        u = env.unwrapped
+        rng = Stream(seed)
+        qpos = np.array([q + rng.uniform(-scale, scale) for q in u.init_qpos.tolist()])
+        if qvel_normal:
+            qvel = np.array([v + scale * rng.normal() for v in u.init_qvel.tolist()])
+        else:
+            qvel = np.array([v + rng.uniform(-scale, scale) for v in u.init_qvel.tolist()])
+        u.set_state(qpos, qvel)
+        return u._get_obs()
+
+    return reset
+
+
+def run_episode(env, policy, views, norm, seed, stats, max_steps, fault=None, reset=None):
     """-> (return, steps). Every observation the policy sees (the first included) is pushed into
-    ``stats`` when given, before normalisation, as the Rust rollout does."""
-    obs, _ = env.reset(seed=seed)
+    ``stats`` when given, before normalisation, as the Rust rollout does. ``reset(env, seed)``
+    replaces Gymnasium's own seeded reset (native tasks draw their reset noise like Rust)."""
+    obs = reset(env, seed) if reset is not None else env.reset(seed=seed)[0]
     ret, steps = 0.0, 0
     while True:
         obs = np.asarray(obs, dtype=np.float64)

@@ -25,7 +25,8 @@ import numpy as np
 from . import proto
 from .envs import describe, make
 from .policy import Policy, RunningStats
-from .rollout import run_episode
+from .draws import dense_noise
+from .rollout import native_reset, run_episode
 
 
 class Refused(Exception):
@@ -96,11 +97,15 @@ class Worker:
         self.max_steps = int(farm.get("max_steps") or d["max_steps"] or 1000)
         self.policy = None
         if d["obs_dim"] == farm["obs_dim"] and d["act_dim"] == farm["act_dim"]:
-            self.policy = Policy(farm["arch"], d["obs_dim"], d["act_dim"], farm["act_low"], farm["act_high"])
+            # Bitwise mode where Rust workers may share the run (native tasks).
+            exact = bool(farm.get("bitwise", False))
+            self.policy = Policy(farm["arch"], d["obs_dim"], d["act_dim"], farm["act_low"], farm["act_high"], exact)
+        self.reset = native_reset(self.task_name)
         self.n_params = self.policy.num_params() if self.policy else 0
         self.normalize = bool(farm["normalize"])
         self.faults = fault_rules()
         self.jobs_seen = 0
+        self.jobs_done = 0
 
         iox2.set_log_level(iox2.LogLevel.Error)
         cfg = proto.run_config(iox2, self.run_id)
@@ -203,18 +208,20 @@ class Worker:
 
     def evaluate(self, h, words, params, norm):
         block, deltas, seeds, dense = proto.decode_job(h, words, self.n_params)
-        if dense is not None:
-            raise NotImplementedError("dense-noise jobs (ARS/ES/GLD) are not implemented by the Python worker")
         saved = params[block].copy()
         params[block] += deltas
         try:
-            views = self.policy.views(params)
+            if dense is not None:
+                # ARS/ES/GLD: the whole vector moves by noise regenerated from its seed.
+                views = self.policy.views(params + dense_noise(*dense, params.size))
+            else:
+                views = self.policy.views(params)
             fault = self.faults.get(self.jobs_seen - 1)
             stats = RunningStats(self.obs_dim) if h.obs_dim else None
             returns, steps = [], []
             for seed in seeds:
                 one = RunningStats(self.obs_dim) if stats is not None else None
-                ret, n = run_episode(self.env, self.policy, views, norm, seed, one, self.max_steps, fault)
+                ret, n = run_episode(self.env, self.policy, views, norm, seed, one, self.max_steps, fault, self.reset)
                 if stats is not None:
                     stats.merge(one)
                 returns.append(ret)
@@ -226,6 +233,7 @@ class Worker:
         out.obs_dim = self.obs_dim if stats is not None else 0
         st = (stats.count, stats.mean, stats.m2) if stats is not None else None
         self.send(out, proto.encode_result(returns, steps, st))
+        self.jobs_done += 1
 
     def serve(self):
         iox2 = self.iox2
@@ -237,7 +245,9 @@ class Worker:
         params, norm, version = None, None, None
         while True:
             _, result = waitset.wait_and_process_with_timeout(iox2.Duration.from_secs(1))
-            if result in (iox2.WaitSetRunResult.TerminationRequest, iox2.WaitSetRunResult.Interrupt):
+            # Interrupt is any EINTR (SIGCONT after Ctrl-Z, SIGWINCH...): go on. Ctrl-C raises
+            # KeyboardInterrupt at the next bytecode; SIGTERM shows as a termination request.
+            if result == iox2.WaitSetRunResult.TerminationRequest:
                 return 0
             self.listener.try_wait()
             while (msg := self.receive()) is not None:
@@ -248,6 +258,7 @@ class Worker:
                 if h.kind == proto.MSG_REFUSE:
                     raise Refused(proto.decode_text(h.n_seeds, words))
                 if h.kind == proto.MSG_SHUTDOWN:
+                    log(f"shut down by the supervisor after {self.jobs_done} jobs")
                     return 0
                 if h.kind == proto.MSG_POLICY:
                     p, norm = proto.decode_policy(h, words)
@@ -273,7 +284,7 @@ class Worker:
                 else:
                     raise Refused(f"unknown message kind {h.kind}")
             if owner and not pid_alive(owner):
-                log("the supervisor is gone; exiting")
+                log(f"the supervisor is gone; exiting after {self.jobs_done} jobs")
                 return 0
 
 

@@ -14,6 +14,7 @@ import unittest
 import numpy as np
 
 from hdca_farm import proto
+from hdca_farm.draws import Stream, dense_noise, derive
 from hdca_farm.policy import Policy, RunningStats
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -36,6 +37,16 @@ class PolicyVectors(unittest.TestCase):
         # Both shapes, each with and without normalisation, are covered by the vectors.
         self.assertEqual(kinds, {("linear", False), ("linear", True), ("mlp", False), ("mlp", True)})
         print(f"\n{len(doc['cases'])} policies, worst |numpy - rust| = {worst:.3e}")
+
+    def test_exact_forward_pass_is_rusts_bit_for_bit(self):
+        with open(os.path.join(ROOT, "tests", "data", "policy_vectors.json")) as f:
+            doc = json.load(f)
+        for case in doc["cases"]:
+            pol, params, norm = Policy.from_file(case["policy"], exact=True)
+            views = pol.views(params)
+            for obs, want in zip(case["observations"], case["actions"]):
+                got = pol.act(views, norm, np.asarray(obs, dtype=np.float64))
+                self.assertEqual(got.tolist(), want, case["name"])
 
     def test_views_see_in_place_perturbations(self):
         pol = Policy({"kind": "mlp", "hidden": 3}, 2, 1, [-5.0], [5.0])
@@ -87,6 +98,29 @@ class Protocol(unittest.TestCase):
         self.assertEqual(w[:2].view(np.float64).tolist(), [1.5, -2.0])
         self.assertEqual(w[2:5].tolist(), [10, 20, 5])
         self.assertEqual(w[5:].view(np.float64).tolist(), [0.1, 0.2])
+
+
+class Draws(unittest.TestCase):
+    """The port of hdca-core's streams against tests/data/draws_vectors.json, bit for bit."""
+
+    @classmethod
+    def setUpClass(cls):
+        with open(os.path.join(ROOT, "tests", "data", "draws_vectors.json")) as f:
+            cls.doc = json.load(f)
+
+    def test_derive(self):
+        self.assertEqual(derive(7, [3, 1, 2, 0]), self.doc["derive_7_3_1_2_0"])
+
+    def test_streams_and_dense_noise(self):
+        bits = lambda xs: np.asarray(xs, dtype=np.float64).view(np.uint64).tolist()  # noqa: E731
+        for case in self.doc["cases"]:
+            key = case["key"]
+            s = Stream(key)
+            self.assertEqual([s.next_u64() for _ in range(40)], case["next_u64"], key)
+            self.assertEqual(bits([s.uniform(-0.1, 0.1) for _ in range(10)]), case["uniform_bits"], key)
+            self.assertEqual(bits([s.normal() for _ in range(10)]), case["normal_bits"], key)
+            self.assertEqual(bits(dense_noise(key, 0.02, False, 33)), case["gaussian_0.02_dim33_bits"], key)
+            self.assertEqual(bits(dense_noise(key, 0.5, True, 16)), case["ball_0.5_dim16_bits"], key)
 
 
 class Stats(unittest.TestCase):

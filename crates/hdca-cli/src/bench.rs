@@ -24,6 +24,12 @@ use serde_json::json;
 
 const ROLLOUTS_PER_JOB: usize = 4;
 
+/// Jobs per worker in each batch of the Python benchmark. A batch ends at a barrier (like an
+/// iteration), where a worker that drew short episodes waits for one still running long ones;
+/// LunarLander episodes vary from ~60 to 1000 steps, so small batches measure that straggler
+/// tail rather than the IPC. 64 per worker is still far below a paper iteration (5000 candidates).
+const PY_JOBS_PER_WORKER: usize = 64;
+
 fn fixed_linear_params(spec: &PolicySpec) -> Vec<f64> {
     // A fixed, mildly active policy: Hopper episodes of varied length, not all instant falls.
     let mut rng = Stream::new(12345, &[kind::INIT]);
@@ -91,6 +97,7 @@ fn farm_options(exe: &Path, task: TaskId, spec: PolicySpec, workers: usize, arch
         workers,
         external: 0,
         python: python_exe(),
+        min_ready: 0,
         task: TaskRef::Native(task),
         spec,
         normalize: false,
@@ -269,6 +276,7 @@ pub fn run_python(task: &TaskRef, workers: &[usize], seconds: f64, reps: usize) 
             workers: k,
             external: 0,
             python: python_exe(),
+            min_ready: 0,
             task: task.clone(),
             spec: spec.clone(),
             normalize: false,
@@ -282,9 +290,9 @@ pub fn run_python(task: &TaskRef, workers: &[usize], seconds: f64, reps: usize) 
         for rep in 0..reps {
             let (l, f) = if rep % 2 == 0 {
                 let l = python_limit_steps_per_s(&g.env, &policy_path, k, seconds)?;
-                (l, farm_steps_per_s(&mut farm, &params, seconds, 8 * k)?)
+                (l, farm_steps_per_s(&mut farm, &params, seconds, PY_JOBS_PER_WORKER * k)?)
             } else {
-                let f = farm_steps_per_s(&mut farm, &params, seconds, 8 * k)?;
+                let f = farm_steps_per_s(&mut farm, &params, seconds, PY_JOBS_PER_WORKER * k)?;
                 (python_limit_steps_per_s(&g.env, &policy_path, k, seconds)?, f)
             };
             eprintln!(

@@ -4,8 +4,8 @@
 use std::path::Path;
 
 use hdca_core::draws::{derive, kind};
-use hdca_policy::{PolicyFile, Workspace};
 use hdca_core::{EvalRequest, Proposal};
+use hdca_policy::{PolicyFile, Workspace};
 use hdca_tasks::{TaskRef, models_dir, rollout};
 use serde_json::json;
 
@@ -39,6 +39,7 @@ pub fn run(task: &str, policy: &Path, episodes: usize, seed: u64, as_json: bool)
                 workers: 1,
                 external: 0,
                 python: hdca_tasks::python_exe(),
+                min_ready: 0,
                 task: task_ref.clone(),
                 spec: spec.clone(),
                 normalize: false,

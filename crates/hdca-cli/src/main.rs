@@ -89,6 +89,9 @@ enum Command {
         /// Slots kept for Python workers that attach themselves: `python -m hdca_farm.worker --run RUN_DIR`.
         #[arg(long, default_value_t = 0)]
         external: usize,
+        /// Start the first iteration only once this many workers (spawned + attached) are ready.
+        #[arg(long, default_value_t = 0)]
+        wait_workers: usize,
     },
     /// Benchmark the farm against the no-IPC limit (run through scripts/bench).
     #[command(hide = true)]
@@ -138,6 +141,9 @@ enum Command {
         /// Slots kept for Python workers that attach themselves.
         #[arg(long, default_value_t = 0)]
         external: usize,
+        /// Continue only once this many workers (spawned + attached) are ready.
+        #[arg(long, default_value_t = 0)]
+        wait_workers: usize,
         /// New iteration limit (counts all iterations of the run).
         #[arg(long)]
         max_iterations: Option<u64>,
@@ -258,9 +264,11 @@ impl RunArgs {
     }
 
     fn run_dir(&self, s: &Settings) -> PathBuf {
-        self.run_dir
-            .clone()
-            .unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}-seed{}", s.task, s.hdca.algorithm, s.hdca.seed)))
+        self.run_dir.clone().unwrap_or_else(|| {
+            // gym:module:Class names carry ':' (and could carry '/'): keep the folder name plain.
+            let task = s.task.name().replace([':', '/'], "-");
+            PathBuf::from(format!("runs/{task}-{}-seed{}", s.hdca.algorithm, s.hdca.seed))
+        })
     }
 }
 
@@ -286,17 +294,18 @@ fn parse_arch(s: &str) -> Result<Architecture, UserError> {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Start { run: args, workers, external } => {
+        Command::Start { run: args, workers, external, wait_workers } => {
             if workers + external == 0 {
                 return Err(UserError(
                     "--workers must be at least 1, or --external at least 1 (or use `train` for in-process)".into(),
                 )
                 .into());
             }
-            fresh_run(&args, workers, external)
+            fresh_run(&args, Shape { workers, external, wait_workers })
         }
-        Command::Train(args) => fresh_run(&args, 0, 0),
-        Command::Resume { run_dir, workers, external, max_iterations, max_env_steps, force_config } => {
+        Command::Train(args) => fresh_run(&args, Shape::default()),
+        Command::Resume { run_dir, workers, external, wait_workers, max_iterations, max_env_steps, force_config } => {
+            Shape { workers, external, wait_workers }.check()?;
             // Check before locking: the lock file must not create a directory for a typo.
             if !run_dir.join("config.toml").is_file() {
                 return Err(UserError(format!("{} is not a run directory (no config.toml)", run_dir.display())).into());
@@ -349,7 +358,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             tracing::info!(checkpoint = %path.display(), iteration = ckpt.optimizer.iteration, "resuming");
             let mut session = train::resumed_session(&run_dir, ckpt)?;
             session.opt.set_termination(termination);
-            run_session(&settings, &spec, &run_dir, session, workers, external)
+            run_session(&settings, &spec, &run_dir, session, Shape { workers, external, wait_workers })
         }
         Command::Status { run_dir, json } => status::run(&run_dir, json),
         Command::Export { run_dir, out, best } => {
@@ -401,14 +410,45 @@ fn worker_exe() -> PathBuf {
 }
 
 /// A new run (`start`, or `train` with `workers == 0`): settings, lock, log, first state.
-fn fresh_run(args: &RunArgs, workers: usize, external: usize) -> anyhow::Result<()> {
+/// Which workers a session has: spawned, reserved for attaching, and how many to wait for.
+#[derive(Clone, Copy, Default)]
+struct Shape {
+    workers: usize,
+    external: usize,
+    wait_workers: usize,
+}
+
+impl Shape {
+    fn check(&self) -> Result<(), UserError> {
+        if self.wait_workers > self.workers + self.external {
+            return Err(UserError(format!(
+                "--wait-workers {} exceeds the {} worker slots (--workers {} + --external {})",
+                self.wait_workers,
+                self.workers + self.external,
+                self.workers,
+                self.external
+            )));
+        }
+        Ok(())
+    }
+}
+
+fn fresh_run(args: &RunArgs, shape: Shape) -> anyhow::Result<()> {
+    shape.check()?;
     let settings = Settings::resolve(&args.overrides())?;
+    if shape.workers + shape.external == 0 && settings.task.native().is_none() {
+        return Err(UserError(format!(
+            "{} runs only on Python workers: use `start` (with --workers or --external), not in-process training",
+            settings.task
+        ))
+        .into());
+    }
     let dir = args.run_dir(&settings);
     let _lock = checkpoint::RunLock::acquire(&dir)?;
     log_to_run_dir(&dir)?;
     let spec = spec_of(&settings)?;
     let session = train::fresh_session(&settings, &spec, &dir)?;
-    run_session(&settings, &spec, &dir, session, workers, external)
+    run_session(&settings, &spec, &dir, session, shape)
 }
 
 /// The run's policy shape with the task's action bounds (the MuJoCo model's, or the probed ones).
@@ -427,9 +467,9 @@ fn run_session(
     spec: &hdca_policy::PolicySpec,
     dir: &std::path::Path,
     session: train::Session,
-    workers: usize,
-    external: usize,
+    shape: Shape,
 ) -> anyhow::Result<()> {
+    let Shape { workers, external, wait_workers } = shape;
     let summary = if workers + external == 0 {
         let Some(task) = settings.task.native() else {
             return Err(UserError(format!(
@@ -450,6 +490,7 @@ fn run_session(
             workers,
             external,
             python: hdca_tasks::python_exe(),
+            min_ready: wait_workers,
             task: settings.task.clone(),
             spec: spec.clone(),
             normalize: settings.normalize,

@@ -340,14 +340,6 @@ impl Settings {
                 }
             },
         };
-        if task.native().is_none() && !matches!(hdca.algorithm, Algorithm::Hdca | Algorithm::Abca) {
-            return Err(UserError(format!(
-                "--algo {} is not available for {task}: its jobs carry dense noise regenerated from seeds, which the \
-                 Python worker does not implement (use hdca or abca)",
-                hdca.algorithm
-            ))
-            .into());
-        }
         let settings = Settings { task, hdca, arch, normalize: p.normalize.unwrap_or(false), resolved: cfg };
         let spec = settings.policy_spec_unbounded();
         settings.hdca.validate(spec.num_params()).map_err(|e| UserError(e.to_string()))?;

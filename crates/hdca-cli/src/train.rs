@@ -45,6 +45,10 @@ pub trait Evaluator {
     fn run_id(&self) -> Option<String> {
         None
     }
+    /// Wait for enough workers before the first iteration (after live.json is written).
+    fn wait_ready(&mut self) -> anyhow::Result<()> {
+        Ok(())
+    }
     /// Workers (attached, left, refused, ready now) and jobs that failed on a worker, this session.
     fn worker_events(&self) -> serde_json::Value {
         serde_json::Value::Null
@@ -99,6 +103,9 @@ impl Evaluator for OnFarm {
     }
     fn run_id(&self) -> Option<String> {
         Some(self.0.run_id().to_string())
+    }
+    fn wait_ready(&mut self) -> anyhow::Result<()> {
+        Ok(self.0.wait_for_workers()?)
     }
     fn worker_events(&self) -> serde_json::Value {
         let f = &self.0;
@@ -242,6 +249,7 @@ pub fn run(
     tracing::info!(task = %task_name, algo = %settings.hdca.algorithm, params = spec.num_params(),
                    iteration = s.opt.iteration(), run_dir = %run_dir.display(), "training");
     write_live(run_dir, evaluator);
+    evaluator.wait_ready()?;
 
     while let Ok(proposal) = s.opt.ask() {
         let norm = s.opt.obs_stats().map(Normalizer::from_stats);

@@ -191,17 +191,79 @@ fn a_worker_for_a_missing_run_says_what_is_wrong() {
 }
 
 #[test]
-fn unknown_gym_env_and_dense_algorithms_are_refused_up_front() {
+fn an_unknown_gym_env_and_an_impossible_wait_are_refused_up_front() {
     let o = bin().args(["start", "--env", "gym:NoSuchEnv-v0", "--workers", "1"]).output().unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("NoSuchEnv-v0"), "{err}");
-    let o = bin().args(["start", "--env", LUNAR, "--algo", "ars", "--workers", "1"]).output().unwrap();
+    let dir = tmp("refused");
+    let o = bin()
+        .args(["start", "--env", LUNAR, "--workers", "0", "--external", "1", "--wait-workers", "2", "--run-dir"])
+        .arg(&dir)
+        .output()
+        .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
-    assert!(err.contains("--algo ars") && err.contains("hdca or abca"), "{err}");
-    let o = bin().args(["train", "--env", LUNAR]).output().unwrap();
+    assert!(err.contains("--wait-workers 2 exceeds the 1 worker slots"), "{err}");
+    let o = bin().args(["train", "--env", LUNAR, "--run-dir"]).arg(&dir).output().unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(!dir.exists(), "a refused start must not create its run directory");
     assert!(err.contains("Python workers"), "{err}");
+}
+
+/// A native task on one Rust and one attached Python worker (Gymnasium's Hopper-v5 with the Rust
+/// reset noise and the exact forward pass) must give the bytes of two Rust workers.
+fn mixed_run_matches_rust_only(algo: &str, iterations: &str) {
+    let hopper = |cmd: &mut Command, dir: &Path| {
+        cmd.args(["--log-level", "info", "start", "--env", "Hopper", "--algo", algo, "--candidates", "6"])
+            .args(["--rollouts", "2", "--max-iterations", iterations])
+            .arg("--run-dir")
+            .arg(dir);
+    };
+    let rust = tmp(&format!("rust-{algo}"));
+    let mut cmd = bin();
+    hopper(&mut cmd, &rust);
+    let o = cmd.arg("--workers").arg("2").output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let mixed = tmp(&format!("mixed-{algo}"));
+    let mut cmd = bin();
+    hopper(&mut cmd, &mixed);
+    cmd.args(["--workers", "1", "--external", "1", "--wait-workers", "2"]).stdout(Stdio::null()).stderr(Stdio::piped());
+    let sup = cmd.spawn().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !mixed.join("live.json").exists() {
+        assert!(Instant::now() < deadline, "no live.json within 60 s");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let py = python().args(["--run"]).arg(&mixed).stderr(Stdio::piped()).spawn().unwrap();
+    let log = finish(sup);
+    let py_err = String::from_utf8_lossy(&py.wait_with_output().unwrap().stderr).into_owned();
+    let jobs: u64 = py_err
+        .split("after ")
+        .nth(1)
+        .and_then(|r| r.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("the Python worker did not report its jobs: {py_err}\n{log}"));
+    assert!(jobs > 0, "the Python worker ran no job: {py_err}");
+    let (r, m) = (policy(&rust), policy(&mixed));
+    assert_eq!(r.2, m.2, "{algo}: per-iteration statistics differ between Rust-only and mixed runs");
+    assert!(r == m, "{algo}: policy bytes differ between Rust-only and mixed runs");
+}
+
+#[test]
+fn rust_and_python_workers_share_a_hopper_run_bit_for_bit() {
+    mixed_run_matches_rust_only("abca", "3");
+}
+
+#[test]
+fn python_workers_run_dense_ars_jobs_with_normalisation_bit_for_bit() {
+    // ARS V2-t on Hopper: Gaussian noise regenerated from seeds, and observation statistics.
+    mixed_run_matches_rust_only("ars", "2");
+}
+
+#[test]
+fn python_workers_run_dense_gld_ball_jobs_bit_for_bit() {
+    mixed_run_matches_rust_only("gld", "2");
 }

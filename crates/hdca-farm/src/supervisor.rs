@@ -34,6 +34,8 @@ pub struct FarmOptions {
     pub task: TaskRef,
     /// The Python interpreter that runs Python workers.
     pub python: PathBuf,
+    /// Workers (spawned plus attached) that must be ready before `start` returns.
+    pub min_ready: usize,
     /// Policy shape (with the task's action bounds).
     pub spec: PolicySpec,
     /// Whether results carry observation statistics.
@@ -216,6 +218,13 @@ impl Farm {
         farm.write_farm_file()?;
         farm.ports = Some(farm.create_ports()?);
         farm.await_hellos(Duration::from_secs(60))?;
+        if farm.opts.min_ready > farm.opts.workers + farm.opts.external {
+            return Err(FarmError::Config(format!(
+                "waiting for {} workers, but the farm has only {} slots",
+                farm.opts.min_ready,
+                farm.opts.workers + farm.opts.external
+            )));
+        }
         if farm.opts.external > 0 {
             tracing::info!(
                 slots = farm.opts.external,
@@ -225,6 +234,22 @@ impl Farm {
             );
         }
         Ok(farm)
+    }
+
+    /// Block until [`FarmOptions::min_ready`] workers are ready (call it once the run's files
+    /// say where to attach, or nobody can).
+    pub fn wait_for_workers(&mut self) -> Result<(), FarmError> {
+        let mut last_note = Instant::now();
+        while self.ready_workers() < self.opts.min_ready {
+            if last_note.elapsed() > Duration::from_secs(10) {
+                tracing::info!(ready = self.ready_workers(), want = self.opts.min_ready, "still waiting for workers");
+                last_note = Instant::now();
+            }
+            let requeue = self.check_children(0)?;
+            debug_assert!(requeue.is_empty(), "no jobs before the first iteration");
+            self.pump(Duration::from_millis(100), &mut |_, _, _| Ok(()))?;
+        }
+        Ok(())
     }
 
     /// Slots kept for attaching workers: after the spawned ones.
@@ -253,6 +278,8 @@ impl Farm {
             "max_steps": self.opts.task.max_steps(),
             "arch": spec.arch,
             "normalize": self.opts.normalize,
+            // Python workers compute actions bit for bit like Rust where both may share a run.
+            "bitwise": self.opts.task.native().is_some(),
             "supervisor_pid": std::process::id(),
             "external_slots": self.external_slots().collect::<Vec<_>>(),
         });
@@ -540,7 +567,10 @@ impl Farm {
             let _guard = waitset.attach_notification(&ports.listener).map_err(ipc_err)?;
             let r =
                 waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout).map_err(ipc_err)?;
-            if r == WaitSetRunResult::TerminationRequest || r == WaitSetRunResult::Interrupt {
+            // Only a real SIGINT/SIGTERM stops the run. `Interrupt` is any EINTR, e.g. SIGCONT
+            // after a Ctrl-Z or `kill -STOP`; a termination signal shows as TerminationRequest
+            // on the next wait (iceoryx2 checks its flag first), so just go round again.
+            if r == WaitSetRunResult::TerminationRequest {
                 return Err(FarmError::Interrupted);
             }
         }

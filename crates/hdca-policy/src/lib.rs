@@ -26,7 +26,7 @@ pub use file::{POLICY_FORMAT, POLICY_FORMAT_VERSION, PolicyFile, PolicyFileError
 
 use hdca_core::RunningStats;
 use hdca_core::draws::{Stream, kind};
-use nalgebra::{DMatrixView, DVectorView, DVectorViewMut};
+use nalgebra::DMatrixView;
 use serde::{Deserialize, Serialize};
 
 /// Shape of the policy function.
@@ -138,18 +138,17 @@ impl PolicySpec {
             }
             None => ws.z.copy_from_slice(obs),
         }
-        let z = DVectorView::from_slice(&ws.z, o);
         match self.arch {
             Architecture::Linear { bias } => {
-                affine(&params[..a * o], bias.then(|| &params[a * o..a * o + a]), &z, out);
+                affine(&params[..a * o], bias.then(|| &params[a * o..a * o + a]), &ws.z, out);
             }
             Architecture::Mlp { hidden } => {
                 let (w1, rest) = params.split_at(hidden * o);
                 let (b1, rest) = rest.split_at(hidden);
                 let (w2, b2) = rest.split_at(a * hidden);
-                affine(w1, Some(b1), &z, &mut ws.h);
+                affine(w1, Some(b1), &ws.z, &mut ws.h);
                 ws.h.iter_mut().for_each(|x| *x = x.tanh());
-                affine(w2, Some(b2), &DVectorView::from_slice(&ws.h, hidden), out);
+                affine(w2, Some(b2), &ws.h, out);
             }
         }
         for ((x, lo), hi) in out.iter_mut().zip(&self.act_low).zip(&self.act_high) {
@@ -159,16 +158,24 @@ impl PolicySpec {
 }
 
 /// out = W·x (+ b) for a row-major W of shape (out.len() × x.len()).
-fn affine(w: &[f64], b: Option<&[f64]>, x: &DVectorView<f64>, out: &mut [f64]) {
+///
+/// Each output is summed in a fixed order (input 0 first, the bias last) rather than by a BLAS-
+/// style kernel: the Python worker's exact forward pass (python/hdca_farm/policy.py) follows the
+/// same order, so a Rust and a Python worker compute bit-identical actions and may share a run.
+fn affine(w: &[f64], b: Option<&[f64]>, x: &[f64], out: &mut [f64]) {
     let (rows, cols) = (out.len(), x.len());
-    // A row-major (rows × cols) matrix is the transpose of a column-major (cols × rows) one.
+    // A row-major (rows × cols) matrix is the transpose of a column-major (cols × rows) one, so
+    // column i of this view is row i of W.
     let wt = DMatrixView::from_slice(w, cols, rows);
-    let mut y = DVectorViewMut::from_slice(out, rows);
-    wt.tr_mul_to(x, &mut y);
-    if let Some(b) = b {
-        for (yi, bi) in out.iter_mut().zip(b) {
-            *yi += bi;
+    for (i, y) in out.iter_mut().enumerate() {
+        let mut acc = 0.0;
+        for (wij, xj) in wt.column(i).iter().zip(x) {
+            acc += wij * xj;
         }
+        if let Some(b) = b {
+            acc += b[i];
+        }
+        *y = acc;
     }
 }
 

@@ -139,7 +139,8 @@ pub const RESULTS_SERVICE: &str = "hdca/results";
 
 /// The run description attaching workers read, in the namespace folder (`IOX_ROOT/<run id>/`):
 /// JSON with `run_id`, `task`, `env` (the Gymnasium id), `obs_dim`, `act_dim`, `act_low`,
-/// `act_high`, `max_steps`, `arch`, `normalize`, `protocol`, `supervisor_pid`, `external_slots`.
+/// `act_high`, `max_steps`, `arch`, `normalize`, `bitwise` (compute actions in Rust's exact
+/// order: native tasks), `protocol`, `supervisor_pid`, `external_slots`.
 pub const FARM_FILE: &str = "farm.json";
 
 /// Root folder of the per-run iceoryx2 namespaces.
