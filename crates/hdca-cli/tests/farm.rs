@@ -122,7 +122,10 @@ fn an_idle_farm_uses_no_cpu() {
     // measures CPU time, not wall time: a spinning process burns ~1 CPU-second per second.
     let farm = hdca_farm::Farm::start(hdca_farm::FarmOptions {
         workers: 2,
-        task: hdca_tasks::TaskId::Swimmer,
+        external: 0,
+        python: hdca_tasks::python_exe(),
+        min_ready: 0,
+        task: hdca_tasks::TaskRef::Native(hdca_tasks::TaskId::Swimmer),
         spec: hdca_policy::PolicySpec::new(
             hdca_policy::Architecture::Linear { bias: false },
             8,

@@ -267,3 +267,41 @@ fn python_workers_run_dense_ars_jobs_with_normalisation_bit_for_bit() {
 fn python_workers_run_dense_gld_ball_jobs_bit_for_bit() {
     mixed_run_matches_rust_only("gld", "2");
 }
+
+fn cpu_seconds(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    let after_comm = &stat[stat.rfind(')').unwrap() + 2..];
+    let f: Vec<&str> = after_comm.split_whitespace().collect();
+    // utime and stime are fields 14 and 15 of stat, 12 and 13 after the command name.
+    (f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap()) / 100.0
+}
+
+#[test]
+fn an_idle_python_worker_uses_no_cpu_and_leaves_with_its_supervisor() {
+    // The supervisor waits for a second worker that never comes; the first one waits for jobs.
+    let dir = tmp("idle");
+    let mut cmd = bin();
+    lunar_args(&mut cmd, &dir);
+    cmd.args(["--workers", "0", "--external", "2", "--wait-workers", "2"]).stdout(Stdio::null()).stderr(Stdio::null());
+    let mut sup = cmd.spawn().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !dir.join("live.json").exists() {
+        assert!(Instant::now() < deadline, "no live.json within 60 s");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let mut worker = python().args(["--run"]).arg(&dir).stderr(Stdio::piped()).spawn().unwrap();
+    // Let it import gymnasium and say hello, then measure CPU time (not wall time) over 2 s.
+    std::thread::sleep(Duration::from_secs(4));
+    assert!(worker.try_wait().unwrap().is_none(), "the worker exited early");
+    let before = cpu_seconds(worker.id());
+    std::thread::sleep(Duration::from_secs(2));
+    let used = cpu_seconds(worker.id()) - before;
+    assert!(used < 0.2, "an idle Python worker used {used:.2} CPU-seconds in 2 s");
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(sup.id() as i32), nix::sys::signal::Signal::SIGTERM).unwrap();
+    assert_eq!(sup.wait().unwrap().code(), Some(130), "SIGTERM must stop a supervisor that waits for workers");
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while worker.try_wait().unwrap().is_none() {
+        assert!(Instant::now() < deadline, "the attached worker outlived its supervisor by 10 s");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
