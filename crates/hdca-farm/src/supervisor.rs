@@ -625,9 +625,17 @@ impl Farm {
                 MSG_HELLO => {
                     if attached {
                         if slot.pid.is_some_and(|p| p != h.pid) {
-                            // The previous occupant left without our noticing; its jobs go back.
+                            // The previous occupant died before we noticed, and this worker
+                            // claimed its freed slot: the dead one's jobs go back.
+                            let held = slot.in_flight.len();
                             requeue.extend(slot.in_flight.drain(..).enumerate().map(|(k, (_, r))| (r, k == 0)));
+                            self.jobs_requeued += held as u64;
                             self.external_left += 1;
+                            tracing::warn!(
+                                slot = slot.id,
+                                jobs = held,
+                                "the slot's previous worker is gone; re-queueing its jobs"
+                            );
                         }
                         slot.pid = Some(h.pid);
                         self.external_attached += 1;
