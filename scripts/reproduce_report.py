@@ -20,11 +20,15 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-THRESHOLD = {"Swimmer": 325.0, "Hopper": 3120.0, "HalfCheetah": 3430.0}
-PAPER = {  # average training iterations (paper Table 2); None = not in the paper
+LUNAR = "gym:LunarLanderContinuous-v3"
+THRESHOLD = {"Swimmer": 325.0, "Hopper": 3120.0, "HalfCheetah": 3430.0, LUNAR: 200.0}
+TITLE = {"Swimmer": "Swimmer-v5", "Hopper": "Hopper-v5", "HalfCheetah": "HalfCheetah-v5", LUNAR: "LunarLanderContinuous-v3"}
+SLUG = {"Swimmer": "swimmer", "Hopper": "hopper", "HalfCheetah": "halfcheetah", LUNAR: "lunarlander"}
+PAPER = {  # average training iterations (paper Tables 1 and 2); None = not in the paper
     "Swimmer": {"hdca": "2.2 ± 0.75", "ars": "25.6 ± 2.65", "gld": "2.2 ± 0.4", "es": None},
     "Hopper": {"hdca": "80.8 ± 30.9", "ars": "121 ± 34.9", "gld": "393 ± 245", "es": None},
     "HalfCheetah": {"hdca": "116 ± 72.8", "ars": "93.6 ± 11.3", "gld": "did not converge at 500", "es": None},
+    LUNAR: {"hdca": "4.4 ± 0.80 (HDCA-10)", "ars": "20.8", "es": "18.4", "gld": None},
 }
 ORDER = ["hdca", "abca", "ars", "es", "gld"]
 
@@ -64,11 +68,18 @@ def main(runs_dir, docs_dir):
         "candidates per iteration on HalfCheetah (about 1M env steps each), so a 3M budget buys them "
         "3 iterations.\n"
     )
-    for task in ["Swimmer", "Hopper", "HalfCheetah"]:
+    for task in ["Swimmer", "Hopper", "HalfCheetah", LUNAR]:
         if task not in runs:
             continue
         thr = THRESHOLD[task]
-        out.append(f"\n## {task} (threshold {thr:g})\n")
+        out.append(f"\n## {TITLE[task]} (threshold {thr:g})\n")
+        if task == LUNAR:
+            out.append(
+                "Python workers (2, spawned by the supervisor). The paper's settings: HDCA-10 (blocks of 10 "
+                "coordinates) with 5000 candidates per iteration on the MLP with one tanh layer of 100 units "
+                "(1102 parameters), M = 4 rollouts each (M is ours); ARS with 5000 directions on a linear "
+                "policy (16 parameters); ES with 5000 perturbations on the MLP.\n"
+            )
         out.append("| method | reached / runs | training iterations (ours) | paper | iterations run | env steps per run | wall time per run | best mean − std reached |")
         out.append("|---|---|---|---|---|---|---|---|")
         fig, ax = plt.subplots(figsize=(7, 4))
@@ -106,18 +117,17 @@ def main(runs_dir, docs_dir):
         ax.axhline(thr, color="grey", linestyle="--", linewidth=1, label=f"threshold {thr:g}")
         ax.set_xlabel("iteration")
         ax.set_ylabel("mean return of the current policy")
-        ax.set_title(f"{task}-v5: mean and min-max over seeds")
+        ax.set_title(f"{TITLE[task]}: mean and min-max over seeds")
         ax.legend(fontsize=8)
         fig.tight_layout()
-        png = pathlib.Path(docs_dir) / f"curve-{task.lower()}.png"
+        png = pathlib.Path(docs_dir) / f"curve-{SLUG[task]}.png"
         fig.savefig(png, dpi=110)
         plt.close(fig)
-        out.append(f"\n![{task} learning curves](curve-{task.lower()}.png)\n")
+        out.append(f"\n![{TITLE[task]} learning curves](curve-{SLUG[task]}.png)\n")
         out.append("Curves: mean return of the current policy per iteration; the line is the mean and the band the min–max over the seeds still running at that iteration (a run stops at the threshold or its budget).\n")
-    out.append(
-        "\n## Not run\n\nLunarLanderContinuous (threshold 200; paper: HDCA-10 4.4 ± 0.80, ARS 20.8, "
-        "ES 18.4 iterations) needs the external Python workers, which are not implemented yet.\n"
-    )
+    missing = [f"{TITLE[t]} × {a.upper()}" for t in PAPER for a, p in PAPER[t].items() if p and a not in runs.get(t, {})]
+    if missing:
+        out.append("\n## Not run within this session's budget\n\n" + ", ".join(missing) + ".\n")
     (pathlib.Path(docs_dir) / "reproduction.md").write_text("\n".join(out) + "\n")
     print("\n".join(out))
 

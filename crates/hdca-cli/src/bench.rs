@@ -183,46 +183,30 @@ pub fn run(task: TaskId, workers: &[usize], seconds: f64, reps: usize) -> anyhow
     let mut throughput = Vec::new();
     for &k in workers {
         let mut farm = Farm::start(farm_options(&exe, task, spec.clone(), k, "linear"))?;
-        let (mut limits, mut farms, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
-        for rep in 0..reps {
-            // Alternate the order so slow drift of the shared machine hits both sides alike.
-            let (l, f) = if rep % 2 == 0 {
-                let l = limit_steps_per_s(&exe, task, k, seconds)?;
-                (l, farm_steps_per_s(&mut farm, &params, seconds, 32 * k)?)
-            } else {
-                let f = farm_steps_per_s(&mut farm, &params, seconds, 32 * k)?;
-                (limit_steps_per_s(&exe, task, k, seconds)?, f)
-            };
-            eprintln!(
-                "  {task} workers={k} rep {rep}: limit {l:>9.0} steps/s  farm {f:>9.0} steps/s  ratio {:.3}",
-                f / l
-            );
-            limits.push(l);
-            farms.push(f);
-            ratios.push(f / l);
-        }
+        let r = compare(
+            &Side { task: task.to_string(), k, seconds, reps, baseline: "limit", key: "limit", target: 0.95 },
+            || limit_steps_per_s(&exe, task, k, seconds),
+            || farm_steps_per_s(&mut farm, &params, seconds, 32 * k),
+        )?;
         let worker_hwm = farm.worker_pids().first().and_then(|&pid| vm_hwm_kib(pid));
         drop(farm);
-        let r = json!({"workers": k, "seconds_per_side": seconds, "reps": reps,
-            "limit_steps_per_s_median": median(&mut limits), "farm_steps_per_s_median": median(&mut farms),
-            "ratio_median": median(&mut ratios.clone()), "ratios": ratios, "worker_peak_rss_kib": worker_hwm});
-        eprintln!(
-            "{task} workers={k}: median limit {:.0} steps/s, farm {:.0} steps/s, ratio {:.3} (target >= 0.95)",
-            r["limit_steps_per_s_median"].as_f64().unwrap(),
-            r["farm_steps_per_s_median"].as_f64().unwrap(),
-            r["ratio_median"].as_f64().unwrap()
-        );
+        let mut r = r;
+        r["worker_peak_rss_kib"] = json!(worker_hwm);
         throughput.push(r);
     }
     let lat_small = latency(&exe, 66, 2000)?;
     eprintln!(
         "latency, {} params: p50 {:.0} us, p99 {:.0} us",
-        lat_small["params"], lat_small["p50_us"], lat_small["p99_us"]
+        lat_small["params"],
+        lat_small["p50_us"].as_f64().unwrap_or(f64::NAN),
+        lat_small["p99_us"].as_f64().unwrap_or(f64::NAN)
     );
     let lat_big = latency(&exe, 6667, 2000)?;
     eprintln!(
         "latency, {} params: p50 {:.0} us, p99 {:.0} us",
-        lat_big["params"], lat_big["p50_us"], lat_big["p99_us"]
+        lat_big["params"],
+        lat_big["p50_us"].as_f64().unwrap_or(f64::NAN),
+        lat_big["p99_us"].as_f64().unwrap_or(f64::NAN)
     );
     let sup_hwm = vm_hwm_kib(std::process::id());
     eprintln!("peak RSS: supervisor (bench process) {} KiB", sup_hwm.unwrap_or(0));
@@ -286,34 +270,15 @@ pub fn run_python(task: &TaskRef, workers: &[usize], seconds: f64, reps: usize) 
             depth: 2,
         };
         let mut farm = Farm::start(opts)?;
-        let (mut limits, mut farms, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
-        for rep in 0..reps {
-            let (l, f) = if rep % 2 == 0 {
-                let l = python_limit_steps_per_s(&g.env, &policy_path, k, seconds)?;
-                (l, farm_steps_per_s(&mut farm, &params, seconds, PY_JOBS_PER_WORKER * k)?)
-            } else {
-                let f = farm_steps_per_s(&mut farm, &params, seconds, PY_JOBS_PER_WORKER * k)?;
-                (python_limit_steps_per_s(&g.env, &policy_path, k, seconds)?, f)
-            };
-            eprintln!(
-                "  {task} workers={k} rep {rep}: plain loops {l:>8.0} steps/s  farm {f:>8.0} steps/s  ratio {:.3}",
-                f / l
-            );
-            limits.push(l);
-            farms.push(f);
-            ratios.push(f / l);
-        }
+        let r = compare(
+            &Side { task: task.name(), k, seconds, reps, baseline: "plain loops", key: "plain_loops", target: 0.9 },
+            || python_limit_steps_per_s(&g.env, &policy_path, k, seconds),
+            || farm_steps_per_s(&mut farm, &params, seconds, PY_JOBS_PER_WORKER * k),
+        )?;
         let worker_hwm = farm.worker_pids().first().and_then(|&pid| vm_hwm_kib(pid));
         drop(farm);
-        let r = json!({"workers": k, "seconds_per_side": seconds, "reps": reps,
-            "plain_loops_steps_per_s_median": median(&mut limits), "farm_steps_per_s_median": median(&mut farms),
-            "ratio_median": median(&mut ratios.clone()), "ratios": ratios, "worker_peak_rss_kib": worker_hwm});
-        eprintln!(
-            "{task} workers={k}: median plain loops {:.0} steps/s, Python-worker farm {:.0} steps/s, ratio {:.3} (target >= 0.9)",
-            r["plain_loops_steps_per_s_median"].as_f64().unwrap_or(0.0),
-            r["farm_steps_per_s_median"].as_f64().unwrap_or(0.0),
-            r["ratio_median"].as_f64().unwrap_or(0.0)
-        );
+        let mut r = r;
+        r["worker_peak_rss_kib"] = json!(worker_hwm);
         throughput.push(r);
     }
     let _ = std::fs::remove_dir_all(&dir);
@@ -322,4 +287,47 @@ pub fn run_python(task: &TaskRef, workers: &[usize], seconds: f64, reps: usize) 
         json!({"task": task.name(), "policy": "mlp:100 (fixed random weights)", "throughput": throughput})
     );
     Ok(())
+}
+
+/// What one side-by-side comparison is about (for its printout and JSON keys).
+struct Side {
+    task: String,
+    k: usize,
+    seconds: f64,
+    reps: usize,
+    baseline: &'static str,
+    key: &'static str,
+    target: f64,
+}
+
+/// Alternate baseline and farm measurements `reps` times (so slow drift of the shared machine
+/// hits both sides alike), print each repetition, and return the medians as a JSON row.
+fn compare(
+    side: &Side,
+    mut baseline: impl FnMut() -> anyhow::Result<f64>,
+    mut farm: impl FnMut() -> anyhow::Result<f64>,
+) -> anyhow::Result<serde_json::Value> {
+    let Side { task, k, seconds, reps, baseline: name, key, target } = side;
+    let (mut limits, mut farms, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
+    for rep in 0..*reps {
+        let (l, f) = if rep % 2 == 0 {
+            let l = baseline()?;
+            (l, farm()?)
+        } else {
+            let f = farm()?;
+            (baseline()?, f)
+        };
+        eprintln!("  {task} workers={k} rep {rep}: {name} {l:>9.0} steps/s  farm {f:>9.0} steps/s  ratio {:.3}", f / l);
+        limits.push(l);
+        farms.push(f);
+        ratios.push(f / l);
+    }
+    let (lm, fm, rm) = (median(&mut limits), median(&mut farms), median(&mut ratios.clone()));
+    eprintln!(
+        "{task} workers={k}: median {name} {lm:.0} steps/s, farm {fm:.0} steps/s, ratio {rm:.3} (target >= {target})"
+    );
+    let mut row = json!({"workers": k, "seconds_per_side": seconds, "reps": reps,
+        "farm_steps_per_s_median": fm, "ratio_median": rm, "ratios": ratios});
+    row[format!("{key}_steps_per_s_median")] = json!(lm);
+    Ok(row)
 }
