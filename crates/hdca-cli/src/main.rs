@@ -45,7 +45,7 @@ struct Cli {
 #[derive(clap::Args, Clone)]
 struct RunArgs {
     /// Task: Hopper, Swimmer, HalfCheetah or Walker2d (native, Gymnasium v5 semantics), or
-    /// gym:<Gymnasium id> / gym:module:Class (Python workers), e.g. gym:LunarLanderContinuous-v3.
+    /// gym:ID (a Gymnasium id) or gym:module:Class (Python workers), e.g. gym:LunarLanderContinuous-v3.
     #[arg(long)]
     env: Option<String>,
     /// TOML config file; its values override the task's defaults (configs/TASK.toml).
