@@ -65,7 +65,8 @@ def pid_alive(pid):
 
 def fault_rules():
     """Test-only faults, ``HDCA_FARM_FAULT=KIND@nth=K,...``: ``raise`` (an exception inside the
-    environment's step) or ``kill`` (SIGKILL itself) during the K-th job this process gets."""
+    environment's step), ``kill`` (SIGKILL itself) or ``nan`` (a NaN return in the result)
+    during the K-th job (counted from 0) this process gets."""
     rules = {}
     for rule in filter(None, os.environ.get("HDCA_FARM_FAULT", "").split(",")):
         kind, _, sel = rule.strip().partition("@")
@@ -228,6 +229,8 @@ class Worker:
                 steps.append(n)
         finally:
             params[block] = saved  # restore exactly (saved values, not a subtraction)
+        if fault == "nan":
+            returns[0] = float("nan")
         out = self.base_header(proto.MSG_RESULT)
         out.n_rollouts, out.job_id, out.iteration, out.version = len(returns), h.job_id, h.iteration, h.version
         out.obs_dim = self.obs_dim if stats is not None else 0

@@ -305,3 +305,22 @@ fn an_idle_python_worker_uses_no_cpu_and_leaves_with_its_supervisor() {
         std::thread::sleep(Duration::from_millis(50));
     }
 }
+
+#[test]
+fn an_attached_worker_that_sends_a_nan_is_retired_with_a_message_and_nothing_is_lost() {
+    let dir = tmp("nan");
+    let sup = start_external(&dir, "2");
+    let bad =
+        python().args(["--run"]).arg(&dir).env("HDCA_FARM_FAULT", "nan@nth=2").stderr(Stdio::piped()).spawn().unwrap();
+    let good = python().args(["--run"]).arg(&dir).stderr(Stdio::null()).spawn().unwrap();
+    let bad_out = bad.wait_with_output().unwrap();
+    let bad_err = String::from_utf8_lossy(&bad_out.stderr);
+    let log = finish(sup);
+    let _ = good.wait_with_output();
+    assert_eq!(bad_out.status.code(), Some(2), "{bad_err}");
+    assert!(bad_err.contains("retired by the supervisor") && bad_err.contains("non-finite return"), "{bad_err}");
+    assert!(log.contains("attached worker sent a bad message"), "{log}");
+    let last = metrics(&dir).pop().unwrap();
+    assert!(last["workers"]["left"].as_u64().unwrap() >= 1, "{last}");
+    assert!(policy(&dir) == reference(), "a NaN from one worker changed the result");
+}
