@@ -17,7 +17,6 @@ import json
 import os
 import signal
 import sys
-import time
 import traceback
 
 import numpy as np
@@ -88,6 +87,12 @@ class Worker:
         except FileNotFoundError:
             raise SystemExit(f"{farm_path} not found: the run's supervisor is not running") from None
         farm = self.farm
+        if farm.get("protocol") != proto.PROTOCOL_VERSION:
+            # Checked before opening any service: another layout would fail there less clearly.
+            raise SystemExit(
+                f"run {self.run_id} speaks hdca-farm protocol {farm.get('protocol')}, this worker {proto.PROTOCOL_VERSION}: "
+                "use the python/ package of the same hdca-farm checkout"
+            )
         # The task this worker runs; a different --env is allowed here and refused by the
         # supervisor's handshake (with a message), so mistakes are caught on both sides.
         self.env_id = args.env or farm["env"]
@@ -103,7 +108,6 @@ class Worker:
             self.policy = Policy(farm["arch"], d["obs_dim"], d["act_dim"], farm["act_low"], farm["act_high"], exact)
         self.reset = native_reset(self.task_name)
         self.n_params = self.policy.num_params() if self.policy else 0
-        self.normalize = bool(farm["normalize"])
         self.faults = fault_rules()
         self.jobs_seen = 0
         self.jobs_done = 0
@@ -243,7 +247,7 @@ class Worker:
         self.send(self.base_header(proto.MSG_HELLO), [])
         log(f"claimed slot {self.slot} of run {self.run_id} ({self.task_name}); hello sent")
         waitset = iox2.WaitSetBuilder.new().create(iox2.ServiceType.Ipc)
-        guard = waitset.attach_notification(self.listener)  # noqa: F841 - keeps the attachment
+        _guard = waitset.attach_notification(self.listener)  # kept alive: dropping it detaches
         owner = self.farm.get("supervisor_pid")
         params, norm, version = None, None, None
         while True:
