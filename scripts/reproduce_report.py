@@ -40,6 +40,15 @@ def load(run):
     return cfg, lines, status
 
 
+def label(cfg):
+    """The method, with the options beyond the paper it used (e.g. "hdca+crn+confirm")."""
+    h = cfg.get("hdca", {})
+    extra = [name for key, name in (("common-random-numbers", "crn"), ("confirm", "confirm")) if h.get(key)]
+    if h.get("correction", "none") != "none":
+        extra.append(h["correction"])
+    return "+".join([cfg["algo"]] + extra) if cfg["algo"] in ("hdca", "abca") else cfg["algo"]
+
+
 def main(runs_dir, docs_dir):
     runs = {}
     for run in sorted(pathlib.Path(runs_dir).iterdir()):
@@ -48,7 +57,7 @@ def main(runs_dir, docs_dir):
         cfg, lines, status = load(run)
         if not lines:
             continue
-        runs.setdefault(cfg["task"], {}).setdefault(cfg["algo"], []).append((cfg, lines, status))
+        runs.setdefault(cfg["task"], {}).setdefault(label(cfg), []).append((cfg, lines, status))
     out = []
     out.append("# Reproduction of the paper's Table 2 on this machine\n")
     out.append(
@@ -83,9 +92,11 @@ def main(runs_dir, docs_dir):
         out.append("| method | reached / runs | training iterations (ours) | paper | iterations run | env steps per run | wall time per run | best mean − std reached |")
         out.append("|---|---|---|---|---|---|---|---|")
         fig, ax = plt.subplots(figsize=(7, 4))
-        for algo in sorted(runs[task], key=lambda a: ORDER.index(a) if a in ORDER else 99):
+        for algo in sorted(runs[task], key=lambda a: (ORDER.index(a.split("+")[0]) if a.split("+")[0] in ORDER else 99, a)):
             rs = runs[task][algo]
             reached, steps, walls, bests, ran = [], [], [], [], []
+            # A run stopped with Ctrl-C/SIGINT (for lack of session time) says so in the table.
+            by_hand = any(status.get("state") == "interrupted" for _, _, status in rs)
             for cfg, lines, status in rs:
                 ran.append(len(lines))
                 hit = next((l for l in lines if l["mean_minus_std"] >= thr), None)
@@ -98,9 +109,10 @@ def main(runs_dir, docs_dir):
                 its = f"{statistics.mean(reached):.1f} ± {statistics.pstdev(reached):.1f}" if len(reached) > 1 else f"{reached[0]}"
             else:
                 its = "not reached"
-            paper = PAPER.get(task, {}).get(algo) or "–"
+            paper = (PAPER.get(task, {}).get(algo) or "–") if "+" not in algo else "– (beyond the paper)"
             out.append(
-                f"| {algo.upper()} | {len(reached)} / {len(rs)} | {its} | {paper} | {min(ran)}–{max(ran)} | "
+                f"| {algo.upper()} | {len(reached)} / {len(rs)} | {its} | {paper} | {min(ran)}–{max(ran)}"
+                f"{' (stopped by hand)' if by_hand else ''} | "
                 f"{statistics.mean(steps) / 1e6:.2f} M | {statistics.mean(walls):.0f} s | {max(bests):.1f} |"
             )
             # Learning curve: min / mean / max over seeds of the current policy's mean return.
@@ -125,7 +137,7 @@ def main(runs_dir, docs_dir):
         plt.close(fig)
         out.append(f"\n![{TITLE[task]} learning curves](curve-{SLUG[task]}.png)\n")
         out.append("Curves: mean return of the current policy per iteration; the line is the mean and the band the min–max over the seeds still running at that iteration (a run stops at the threshold or its budget).\n")
-    missing = [f"{TITLE[t]} × {a.upper()}" for t in PAPER for a, p in PAPER[t].items() if p and a not in runs.get(t, {})]
+    missing = [f"{TITLE[t]} × {a.upper()}" for t in PAPER for a, p in PAPER[t].items() if p and a not in runs.get(t, {})]  # noqa: E501
     if missing:
         out.append("\n## Not run within this session's budget\n\n" + ", ".join(missing) + ".\n")
     (pathlib.Path(docs_dir) / "reproduction.md").write_text("\n".join(out) + "\n")
