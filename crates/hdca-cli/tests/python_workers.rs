@@ -94,21 +94,34 @@ fn reference() -> (Vec<u8>, Vec<u8>, Vec<String>) {
 }
 
 /// Start a supervisor with only external slots, in the background.
-fn start_external(dir: &Path, slots: &str) -> Child {
+/// A background supervisor that is killed if the test fails before waiting for it, so a failed
+/// assertion cannot leave a farm waiting for workers forever.
+struct Sup(Option<Child>);
+
+impl Drop for Sup {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.0.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn start_external(dir: &Path, slots: &str) -> Sup {
     let mut cmd = bin();
     lunar_args(&mut cmd, dir);
     cmd.args(["--workers", "0", "--external", slots]).stdout(Stdio::null()).stderr(Stdio::piped());
-    let child = cmd.spawn().unwrap();
+    let sup = Sup(Some(cmd.spawn().unwrap()));
     let deadline = Instant::now() + Duration::from_secs(60);
     while !dir.join("live.json").exists() {
         assert!(Instant::now() < deadline, "the supervisor wrote no live.json within 60 s");
         std::thread::sleep(Duration::from_millis(50));
     }
-    child
+    sup
 }
 
-fn finish(child: Child) -> String {
-    let o = child.wait_with_output().unwrap();
+fn finish(mut sup: Sup) -> String {
+    let o = sup.0.take().unwrap().wait_with_output().unwrap();
     let err = String::from_utf8_lossy(&o.stderr).into_owned();
     assert!(o.status.success(), "supervisor failed: {err}");
     err
@@ -231,7 +244,7 @@ fn mixed_run_matches_rust_only(algo: &str, iterations: &str) {
     let mut cmd = bin();
     hopper(&mut cmd, &mixed);
     cmd.args(["--workers", "1", "--external", "1", "--wait-workers", "2"]).stdout(Stdio::null()).stderr(Stdio::piped());
-    let sup = cmd.spawn().unwrap();
+    let sup = Sup(Some(cmd.spawn().unwrap()));
     let deadline = Instant::now() + Duration::from_secs(60);
     while !mixed.join("live.json").exists() {
         assert!(Instant::now() < deadline, "no live.json within 60 s");
@@ -283,7 +296,7 @@ fn an_idle_python_worker_uses_no_cpu_and_leaves_with_its_supervisor() {
     let mut cmd = bin();
     lunar_args(&mut cmd, &dir);
     cmd.args(["--workers", "0", "--external", "2", "--wait-workers", "2"]).stdout(Stdio::null()).stderr(Stdio::null());
-    let mut sup = cmd.spawn().unwrap();
+    let mut sup = Sup(Some(cmd.spawn().unwrap()));
     let deadline = Instant::now() + Duration::from_secs(60);
     while !dir.join("live.json").exists() {
         assert!(Instant::now() < deadline, "no live.json within 60 s");
@@ -297,8 +310,9 @@ fn an_idle_python_worker_uses_no_cpu_and_leaves_with_its_supervisor() {
     std::thread::sleep(Duration::from_secs(2));
     let used = cpu_seconds(worker.id()) - before;
     assert!(used < 0.2, "an idle Python worker used {used:.2} CPU-seconds in 2 s");
-    nix::sys::signal::kill(nix::unistd::Pid::from_raw(sup.id() as i32), nix::sys::signal::Signal::SIGTERM).unwrap();
-    assert_eq!(sup.wait().unwrap().code(), Some(130), "SIGTERM must stop a supervisor that waits for workers");
+    let child = sup.0.as_mut().unwrap();
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGTERM).unwrap();
+    assert_eq!(child.wait().unwrap().code(), Some(130), "SIGTERM must stop a supervisor that waits for workers");
     let deadline = Instant::now() + Duration::from_secs(10);
     while worker.try_wait().unwrap().is_none() {
         assert!(Instant::now() < deadline, "the attached worker outlived its supervisor by 10 s");
