@@ -40,13 +40,11 @@ def load(run):
     return cfg, lines, status
 
 
-def label(cfg):
-    """The method, with the options beyond the paper it used (e.g. "hdca+crn+confirm")."""
-    h = cfg.get("hdca", {})
-    extra = [name for key, name in (("common-random-numbers", "crn"), ("confirm", "confirm")) if h.get(key)]
-    if h.get("correction", "none") != "none":
-        extra.append(h["correction"])
-    return "+".join([cfg["algo"]] + extra) if cfg["algo"] in ("hdca", "abca") else cfg["algo"]
+def label(run, cfg):
+    """A table row: the method, or the variant the run directory names (TASK-VARIANT-seedN,
+    e.g. "hdca+crn+confirm" or "ars-n32"). Variants are settings beyond the paper's."""
+    middle = run.name.split("-", 1)[1].rsplit("-seed", 1)[0] if "-seed" in run.name else cfg["algo"]
+    return middle if middle.startswith(cfg["algo"]) else cfg["algo"]
 
 
 def main(runs_dir, docs_dir):
@@ -57,7 +55,7 @@ def main(runs_dir, docs_dir):
         cfg, lines, status = load(run)
         if not lines:
             continue
-        runs.setdefault(cfg["task"], {}).setdefault(label(cfg), []).append((cfg, lines, status))
+        runs.setdefault(cfg["task"], {}).setdefault(label(run, cfg), []).append((cfg, lines, status))
     out = []
     out.append("# Reproduction of the paper's Table 2 on this machine\n")
     out.append(
@@ -92,7 +90,8 @@ def main(runs_dir, docs_dir):
         out.append("| method | reached / runs | training iterations (ours) | paper | iterations run | env steps per run | wall time per run | best mean − std reached |")
         out.append("|---|---|---|---|---|---|---|---|")
         fig, ax = plt.subplots(figsize=(7, 4))
-        for algo in sorted(runs[task], key=lambda a: (ORDER.index(a.split("+")[0]) if a.split("+")[0] in ORDER else 99, a)):
+        base = lambda a: a.split("+")[0].split("-")[0]  # noqa: E731
+        for algo in sorted(runs[task], key=lambda a: (ORDER.index(base(a)) if base(a) in ORDER else 99, a)):
             rs = runs[task][algo]
             reached, steps, walls, bests, ran = [], [], [], [], []
             # A run stopped with Ctrl-C/SIGINT (for lack of session time) says so in the table.
@@ -109,7 +108,7 @@ def main(runs_dir, docs_dir):
                 its = f"{statistics.mean(reached):.1f} ± {statistics.pstdev(reached):.1f}" if len(reached) > 1 else f"{reached[0]}"
             else:
                 its = "not reached"
-            paper = (PAPER.get(task, {}).get(algo) or "–") if "+" not in algo else "– (beyond the paper)"
+            paper = (PAPER.get(task, {}).get(algo) or "–") if algo == base(algo) else "– (our variant)"
             out.append(
                 f"| {algo.upper()} | {len(reached)} / {len(rs)} | {its} | {paper} | {min(ran)}–{max(ran)}"
                 f"{' (stopped by hand)' if by_hand else ''} | "
