@@ -37,6 +37,10 @@ def load(run):
     cfg = tomllib.loads((run / "config.toml").read_text())
     lines = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines() if l.strip()]
     status = json.loads((run / "status.json").read_text()) if (run / "status.json").exists() else {}
+    # `hdca-farm eval RUN --episodes 100 --seed 7 --json > RUN/eval-100.json`, where it was run:
+    # the final policy on 100 fresh episodes (the paper's "averaged over 100 trials").
+    ev = run / "eval-100.json"
+    status["eval"] = json.loads(ev.read_text()) if ev.exists() else None
     return cfg, lines, status
 
 
@@ -85,10 +89,19 @@ def main(runs_dir, docs_dir):
                 "Python workers (2, spawned by the supervisor). The paper's settings: HDCA-10 (blocks of 10 "
                 "coordinates) with 5000 candidates per iteration on the MLP with one tanh layer of 100 units "
                 "(1102 parameters), M = 4 rollouts each (M is ours); ARS with 5000 directions on a linear "
-                "policy (16 parameters); ES with 5000 perturbations on the MLP.\n"
+                "policy (16 parameters); ES with 5000 perturbations on the MLP.\n\n"
+                "Commands. HDCA: `scripts/bench-lunar` (linked into the runs folder as LunarLander-hdca-seed1). "
+                "ARS, ES: `TASKS=LunarLander METHODS=\"ars es\" scripts/reproduce` (40M env steps each). Our "
+                "variants, run by hand into the runs folder: HDCA+CRN+CONFIRM is `hdca-farm start --env "
+                "gym:LunarLanderContinuous-v3 --workers 2 --candidates 5000 --rollouts 4 --config "
+                "configs/lunarlander-crn-confirm.toml`; ARS-N32 is `hdca-farm start --env gym:LunarLanderContinuous-v3 "
+                "--algo ars --workers 2 --seed S --config configs/lunarlander-ars-n32.toml --max-env-steps 30000000` "
+                "for S = 1, 2, 3 (32 directions, top 8, state normalisation, α = 0.02, ν = 0.03).\n"
             )
-        out.append("| method | reached / runs | training iterations (ours) | paper | iterations run | env steps per run | wall time per run | best mean − std reached |")
-        out.append("|---|---|---|---|---|---|---|---|")
+        evals = any(st.get("eval") for a in runs[task].values() for _, _, st in a)
+        head = "| method | reached / runs | training iterations (ours) | paper | iterations run | env steps per run | wall time per run | best mean − std reached |"
+        out.append(head + (" final policy, 100 fresh episodes |" if evals else ""))
+        out.append("|---|---|---|---|---|---|---|---|" + ("---|" if evals else ""))
         fig, ax = plt.subplots(figsize=(7, 4))
         base = lambda a: a.split("+")[0].split("-")[0]  # noqa: E731
         for algo in sorted(runs[task], key=lambda a: (ORDER.index(base(a)) if base(a) in ORDER else 99, a)):
@@ -113,6 +126,7 @@ def main(runs_dir, docs_dir):
                 f"| {algo.upper()} | {len(reached)} / {len(rs)} | {its} | {paper} | {min(ran)}–{max(ran)}"
                 f"{' (stopped by hand)' if by_hand else ''} | "
                 f"{statistics.mean(steps) / 1e6:.2f} M | {statistics.mean(walls):.0f} s | {max(bests):.1f} |"
+                + (" " + ", ".join(f"{st['eval']['mean']:.1f} ± {st['eval']['std']:.1f}" for _, _, st in rs if st.get("eval")) + " |" if evals else "")
             )
             # Learning curve: min / mean / max over seeds of the current policy's mean return.
             n = max(len(lines) for _, lines, _ in rs)
@@ -134,6 +148,13 @@ def main(runs_dir, docs_dir):
         png = pathlib.Path(docs_dir) / f"curve-{SLUG[task]}.png"
         fig.savefig(png, dpi=110)
         plt.close(fig)
+        if evals:
+            out.append(
+                "\nThe last column runs each final policy on 100 fresh episodes (`hdca-farm eval RUN --episodes 100 "
+                "--seed 7`, saved as `RUN/eval-100.json`), as the paper averages over 100 trials. The stop rule sees "
+                "only the M rollouts of one iteration: a policy that passes it on M = 4 episodes can be far from "
+                "solving the task on 100.\n"
+            )
         out.append(f"\n![{TITLE[task]} learning curves](curve-{SLUG[task]}.png)\n")
         out.append("Curves: mean return of the current policy per iteration; the line is the mean and the band the min–max over the seeds still running at that iteration (a run stops at the threshold or its budget).\n")
     missing = [f"{TITLE[t]} × {a.upper()}" for t in PAPER for a, p in PAPER[t].items() if p and a not in runs.get(t, {})]  # noqa: E501
