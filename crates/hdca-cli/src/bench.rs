@@ -183,14 +183,13 @@ pub fn run(task: TaskId, workers: &[usize], seconds: f64, reps: usize) -> anyhow
     let mut throughput = Vec::new();
     for &k in workers {
         let mut farm = Farm::start(farm_options(&exe, task, spec.clone(), k, "linear"))?;
-        let r = compare(
+        let mut r = compare(
             &Side { task: task.to_string(), k, seconds, reps, baseline: "limit", key: "limit", target: 0.95 },
             || limit_steps_per_s(&exe, task, k, seconds),
             || farm_steps_per_s(&mut farm, &params, seconds, 32 * k),
         )?;
         let worker_hwm = farm.worker_pids().first().and_then(|&pid| vm_hwm_kib(pid));
         drop(farm);
-        let mut r = r;
         r["worker_peak_rss_kib"] = json!(worker_hwm);
         throughput.push(r);
     }
@@ -270,14 +269,13 @@ pub fn run_python(task: &TaskRef, workers: &[usize], seconds: f64, reps: usize) 
             depth: 2,
         };
         let mut farm = Farm::start(opts)?;
-        let r = compare(
+        let mut r = compare(
             &Side { task: task.name(), k, seconds, reps, baseline: "plain loops", key: "plain_loops", target: 0.9 },
             || python_limit_steps_per_s(&g.env, &policy_path, k, seconds),
             || farm_steps_per_s(&mut farm, &params, seconds, PY_JOBS_PER_WORKER * k),
         )?;
         let worker_hwm = farm.worker_pids().first().and_then(|&pid| vm_hwm_kib(pid));
         drop(farm);
-        let mut r = r;
         r["worker_peak_rss_kib"] = json!(worker_hwm);
         throughput.push(r);
     }

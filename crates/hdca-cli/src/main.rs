@@ -431,18 +431,23 @@ impl Shape {
         }
         Ok(())
     }
+
+    /// In-process training exists only for native tasks.
+    fn check_task(&self, task: &TaskRef) -> Result<(), UserError> {
+        if self.workers + self.external == 0 && task.native().is_none() {
+            return Err(UserError(format!(
+                "{task} runs only on Python workers: use `start` (with --workers or --external), not in-process training"
+            )));
+        }
+        Ok(())
+    }
 }
 
 fn fresh_run(args: &RunArgs, shape: Shape) -> anyhow::Result<()> {
     shape.check()?;
     let settings = Settings::resolve(&args.overrides())?;
-    if shape.workers + shape.external == 0 && settings.task.native().is_none() {
-        return Err(UserError(format!(
-            "{} runs only on Python workers: use `start` (with --workers or --external), not in-process training",
-            settings.task
-        ))
-        .into());
-    }
+    // Before the run directory exists: a refused run must leave nothing behind.
+    shape.check_task(&settings.task)?;
     let dir = args.run_dir(&settings);
     let _lock = checkpoint::RunLock::acquire(&dir)?;
     log_to_run_dir(&dir)?;
@@ -469,15 +474,9 @@ fn run_session(
     session: train::Session,
     shape: Shape,
 ) -> anyhow::Result<()> {
+    shape.check_task(&settings.task)?;
     let Shape { workers, external, wait_workers } = shape;
-    let summary = if workers + external == 0 {
-        let Some(task) = settings.task.native() else {
-            return Err(UserError(format!(
-                "{} runs only on Python workers: use `start` (with --workers or --external), not in-process training",
-                settings.task
-            ))
-            .into());
-        };
+    let summary = if let (0, 0, Some(task)) = (workers, external, settings.task.native()) {
         let task = task.load(&models_dir())?;
         let mut evaluator = train::InProcess::new(task, spec.clone(), settings.normalize);
         train::run(settings, spec, dir, session, &mut evaluator)?

@@ -94,6 +94,15 @@ fn reference() -> (Vec<u8>, Vec<u8>, Vec<String>) {
 }
 
 /// Start a supervisor with only external slots, in the background.
+/// Wait (bounded) until a starting supervisor has written the run's live.json.
+fn wait_for_live(dir: &Path) {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !dir.join("live.json").exists() {
+        assert!(Instant::now() < deadline, "the supervisor wrote no live.json within 60 s");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
 /// A background supervisor that is killed if the test fails before waiting for it, so a failed
 /// assertion cannot leave a farm waiting for workers forever.
 struct Sup(Option<Child>);
@@ -112,11 +121,7 @@ fn start_external(dir: &Path, slots: &str) -> Sup {
     lunar_args(&mut cmd, dir);
     cmd.args(["--workers", "0", "--external", slots]).stdout(Stdio::null()).stderr(Stdio::piped());
     let sup = Sup(Some(cmd.spawn().unwrap()));
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while !dir.join("live.json").exists() {
-        assert!(Instant::now() < deadline, "the supervisor wrote no live.json within 60 s");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_for_live(dir);
     sup
 }
 
@@ -245,11 +250,7 @@ fn mixed_run_matches_rust_only(algo: &str, iterations: &str) {
     hopper(&mut cmd, &mixed);
     cmd.args(["--workers", "1", "--external", "1", "--wait-workers", "2"]).stdout(Stdio::null()).stderr(Stdio::piped());
     let sup = Sup(Some(cmd.spawn().unwrap()));
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while !mixed.join("live.json").exists() {
-        assert!(Instant::now() < deadline, "no live.json within 60 s");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_for_live(&mixed);
     let py = python().args(["--run"]).arg(&mixed).stderr(Stdio::piped()).spawn().unwrap();
     let log = finish(sup);
     let py_err = String::from_utf8_lossy(&py.wait_with_output().unwrap().stderr).into_owned();
@@ -297,11 +298,7 @@ fn an_idle_python_worker_uses_no_cpu_and_leaves_with_its_supervisor() {
     lunar_args(&mut cmd, &dir);
     cmd.args(["--workers", "0", "--external", "2", "--wait-workers", "2"]).stdout(Stdio::null()).stderr(Stdio::null());
     let mut sup = Sup(Some(cmd.spawn().unwrap()));
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while !dir.join("live.json").exists() {
-        assert!(Instant::now() < deadline, "no live.json within 60 s");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_for_live(&dir);
     let mut worker = python().args(["--run"]).arg(&dir).stderr(Stdio::piped()).spawn().unwrap();
     // Let it import gymnasium and say hello, then measure CPU time (not wall time) over 2 s.
     std::thread::sleep(Duration::from_secs(4));

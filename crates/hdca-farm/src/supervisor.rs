@@ -70,6 +70,14 @@ struct Slot {
     early_deaths: u32,
 }
 
+impl Slot {
+    /// Take back the requests this worker held, in dispatch order, each with whether it was the
+    /// one being run (the first) rather than only queued behind it.
+    fn take_held(&mut self) -> Vec<(usize, bool)> {
+        self.in_flight.drain(..).enumerate().map(|(k, (_, r))| (r, k == 0)).collect()
+    }
+}
+
 struct Ports {
     node: Node<ipc::Service>,
     results: Subscriber<ipc::Service, [u64], OutHeader>,
@@ -103,6 +111,8 @@ pub struct Farm {
     pub jobs_failed_on_worker: u64,
     /// Attempts per request of the current proposal.
     attempts: Vec<u32>,
+    /// [`task_code`] of the run's task, checked against every hello.
+    task_code: u32,
     /// Iteration of the proposal being evaluated.
     current_iteration: u64,
     /// Called with (results in, requests) as an iteration's results arrive.
@@ -197,6 +207,7 @@ impl Farm {
         std::fs::create_dir_all(format!("{IOX_ROOT}/{run_id}")).map_err(|e| FarmError::Ipc(e.to_string()))?;
         std::fs::write(format!("{IOX_ROOT}/{run_id}/owner.pid"), std::process::id().to_string())
             .map_err(|e| FarmError::Ipc(e.to_string()))?;
+        let code = task_code(&opts.task.name());
         let mut farm = Farm {
             opts,
             run_id,
@@ -212,6 +223,7 @@ impl Farm {
             refused: 0,
             jobs_failed_on_worker: 0,
             attempts: Vec::new(),
+            task_code: code,
             current_iteration: 0,
             progress: None,
         };
@@ -485,8 +497,7 @@ impl Farm {
             Fault::Hung => "exceeded its job deadline".to_string(),
             Fault::Bad(m) => format!("sent a bad message: {m}"),
         };
-        // The first job is the one the worker was running; the rest were only queued behind it.
-        let held: Vec<(usize, bool)> = slot.in_flight.drain(..).enumerate().map(|(k, (_, r))| (r, k == 0)).collect();
+        let held = slot.take_held();
         let was_ready = slot.ready;
         slot.ready = false;
         slot.version = None;
@@ -556,7 +567,7 @@ impl Farm {
         let mut requeue: Vec<(usize, bool)> = Vec::new();
         let current_iteration = self.current_iteration;
         let (expected_task, obs_dim, act_dim, n_params) = (
-            task_code(&self.opts.task.name()),
+            self.task_code,
             self.opts.spec.obs_dim as u32,
             self.opts.spec.act_dim as u32,
             self.opts.spec.num_params() as u32,
@@ -627,15 +638,15 @@ impl Farm {
                         if slot.pid.is_some_and(|p| p != h.pid) {
                             // The previous occupant died before we noticed, and this worker
                             // claimed its freed slot: the dead one's jobs go back.
-                            let held = slot.in_flight.len();
-                            requeue.extend(slot.in_flight.drain(..).enumerate().map(|(k, (_, r))| (r, k == 0)));
-                            self.jobs_requeued += held as u64;
+                            let held = slot.take_held();
+                            self.jobs_requeued += held.len() as u64;
                             self.external_left += 1;
                             tracing::warn!(
                                 slot = slot.id,
-                                jobs = held,
+                                jobs = held.len(),
                                 "the slot's previous worker is gone; re-queueing its jobs"
                             );
+                            requeue.extend(held);
                         }
                         slot.pid = Some(h.pid);
                         self.external_attached += 1;
