@@ -43,6 +43,10 @@ pub mod kind {
     pub const EVAL: u64 = 5;
     /// Fresh rollouts of an iteration's confirmation round.
     pub const CONFIRM: u64 = 6;
+    /// Shared seeds of the screening rounds of a sequential (screen-confirm) iteration.
+    pub const SCREEN: u64 = 7;
+    /// Episodes of a verified stop: seeds no training rollout ever uses.
+    pub const VERIFY: u64 = 8;
 }
 
 /// A deterministic random stream (ChaCha8 keyed by [`derive()`]).

@@ -1,5 +1,6 @@
-//! The pure core of hdca-farm: the HDCA and ABCA optimizers, the Welch test they rest on,
-//! counter-based seeding and mergeable observation statistics.
+//! The pure core of hdca-farm: the HDCA and ABCA optimizers (the paper's fixed evaluation and a
+//! sequential screen-confirm mode), the baselines ARS, ES and GLD, the Welch and paired tests
+//! they rest on, counter-based seeding and mergeable observation statistics.
 //!
 //! This crate does no IO, starts no processes and reads no clock; it knows nothing of MuJoCo or
 //! iceoryx2. A driver (the in-process trainer, or the farm's supervisor) asks the optimizer what
@@ -11,8 +12,7 @@
 //!     algorithm: Algorithm::Hdca, search_range: 0.5, candidates: 4, block_size: 2,
 //!     rollouts: 3, alpha: 0.05, seed: 7, reevaluate_current: true,
 //!     termination: Termination { max_iterations: Some(2), ..Default::default() },
-//!     correction: Default::default(), common_random_numbers: false, confirm: false,
-//!     baseline: Default::default(),
+//!     ..Default::default()
 //! };
 //! let mut opt = Hdca::new(config, vec![0.0; 5], None).unwrap();
 //! while let Ok(proposal) = opt.ask() {
@@ -31,16 +31,39 @@
 //! }
 //! ```
 
-pub mod baselines;
-pub mod draws;
+// Shared types: what is asked and told, reported, configured and checkpointed.
+pub mod config;
+pub mod error;
+pub mod proposal;
+pub mod report;
+pub mod state;
+
+// The driver every method runs under, and the methods.
+pub mod ars;
+pub mod dense;
+pub mod es;
+pub mod gld;
+pub mod hdca;
 pub mod optimizer;
+pub mod screen;
+
+// Numerics.
+pub mod draws;
 pub mod running;
 pub mod synthetic;
 pub mod welch;
 
-pub use optimizer::{
-    Algorithm, CoreError, Correction, EvalRequest, EvalResult, Hdca, HdcaConfig, IterationReport, Optimizer,
-    OptimizerState, Proposal, STATE_VERSION, StopReason, Termination, candidate_params,
+pub use ars::ArsConfig;
+pub use config::{
+    Algorithm, Correction, Evaluation, Geometry, HdcaConfig, Objective, ScreenConfig, Termination, VerifyConfig,
 };
+pub use dense::{DenseNoise, dense_noise};
+pub use error::CoreError;
+pub use es::EsConfig;
+pub use gld::GldConfig;
+pub use optimizer::{Hdca, Optimizer};
+pub use proposal::{EvalRequest, EvalResult, Proposal, candidate_params};
+pub use report::{IterationReport, StopReason, Verification};
 pub use running::RunningStats;
+pub use state::{OptimizerState, STATE_VERSION, Step};
 pub use welch::{SampleStats, WelchOutcome, paired_test, t_quantile, welch_df, welch_test};

@@ -1,369 +1,58 @@
-//! HDCA (paper Algorithm 3) and ABCA (Algorithm 2) behind one two-step interface.
+//! The driver of every method behind one two-step interface, and what all methods share: the
+//! rounds of an iteration, the training objective, the stop rule and its verification, the
+//! observation statistics, and the step and iteration limits.
 //!
-//! A caller drives an iteration in two steps: [`Optimizer::ask`] returns the evaluations the
-//! iteration needs (the current policy and n candidates, each with M rollout seeds), the caller
-//! runs them however it likes (in process, or on a farm of processes), and
-//! [`Optimizer::tell`] takes their returns in the same order and performs the update.
+//! A caller drives a round in two steps: [`Optimizer::ask`] returns the evaluations the round
+//! needs (the current policy and candidates, each with rollout seeds), the caller runs them
+//! however it likes (in process, or on a farm of processes), and [`Optimizer::tell`] takes their
+//! returns in the same order. An iteration is one round for the paper's methods, and several for
+//! a confirmation, a screen-confirm race or a verification ([`IterationReport::round_pending`]).
+//! The methods' own proposals and updates are in [`crate::hdca`], [`crate::screen`],
+//! [`crate::ars`], [`crate::es`] and [`crate::gld`].
 //!
 //! Everything random is drawn from counter-based streams ([`crate::draws`]) keyed by the seed and
 //! the iteration, so the proposal of iteration i is a pure function of (config, seed, θ^i), and a
 //! serialised [`OptimizerState`] restores an optimizer that continues bit for bit.
 
-use serde::{Deserialize, Serialize};
-
-use crate::baselines::{AdamState, BaselineConfig, DenseNoise};
-use crate::draws::{Stream, derive, kind};
+use crate::config::{Algorithm, Evaluation, HdcaConfig, Termination};
+use crate::draws::{derive, kind};
+use crate::error::CoreError;
+use crate::proposal::{EvalRequest, EvalResult, Proposal, shaped};
+use crate::report::{IterationReport, StopReason, Verification};
 use crate::running::RunningStats;
-use crate::welch::{SampleStats, paired_test, welch_test};
+use crate::state::{OptimizerState, STATE_VERSION, Step};
+use crate::welch::SampleStats;
 
-/// Version of [`OptimizerState`]'s serialised layout; bump on any incompatible change.
-pub const STATE_VERSION: u32 = 1;
-
-/// The update rule.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Algorithm {
-    /// Hypothesis-test Driven Coordinate Ascent: accept the most significant candidate by a
-    /// one-sided Welch test, only if it is significant (Algorithm 3).
-    Hdca,
-    /// Approximate Block Coordinate Ascent: move to the candidate of highest mean (Algorithm 2).
-    Abca,
-    /// Augmented Random Search (baseline).
-    Ars,
-    /// OpenAI evolution strategies (baseline).
-    Es,
-    /// Gradientless descent with ball sampling (baseline).
-    Gld,
-}
-
-impl Algorithm {
-    /// One of the comparison methods rather than HDCA/ABCA.
-    pub fn is_baseline(self) -> bool {
-        matches!(self, Algorithm::Ars | Algorithm::Es | Algorithm::Gld)
-    }
-}
-
-impl std::fmt::Display for Algorithm {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Algorithm::Hdca => "hdca",
-            Algorithm::Abca => "abca",
-            Algorithm::Ars => "ars",
-            Algorithm::Es => "es",
-            Algorithm::Gld => "gld",
-        })
-    }
-}
-
-/// When to stop; whichever limit is reached first ends the run.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct Termination {
-    /// Stop when mean − std of the current policy's returns reaches this (the paper's rule).
-    pub target: Option<f64>,
-    /// Stop after this many iterations.
-    pub max_iterations: Option<u64>,
-    /// Stop once this many environment steps have been spent.
-    pub max_env_steps: Option<u64>,
-}
-
-/// Hyperparameters of HDCA/ABCA.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct HdcaConfig {
-    /// Update rule.
-    pub algorithm: Algorithm,
-    /// Search range s: perturbations are drawn from Uniform(−s, s).
-    pub search_range: f64,
-    /// Candidates per iteration n.
-    pub candidates: usize,
-    /// Coordinates per block c (drawn without replacement).
-    pub block_size: usize,
-    /// Rollouts per evaluation M (>= 2: the Welch test needs a sample variance).
-    pub rollouts: usize,
-    /// Significance level α of the one-sided test (HDCA only).
-    pub alpha: f64,
-    /// Run seed; every random draw derives from it.
-    pub seed: u64,
-    /// Re-measure the current policy with fresh rollouts every iteration (default). When false,
-    /// an accepted candidate's own scores are carried over as the current policy's, which is
-    /// biased upward (winner's curse); offered only to reproduce that variant.
-    pub reevaluate_current: bool,
-    /// Stopping rule.
-    pub termination: Termination,
-    /// Multiple-comparison correction across the n tests of an iteration (HDCA only).
-    #[serde(default)]
-    pub correction: Correction,
-    /// Common random numbers: every candidate and the current policy use the iteration's same
-    /// rollout seeds, and HDCA compares them with a paired test.
-    #[serde(default)]
-    pub common_random_numbers: bool,
-    /// Confirmation: before accepting, re-evaluate the winner with fresh rollouts and accept
-    /// only if that fresh sample is also significantly better (one test at α).
-    #[serde(default)]
-    pub confirm: bool,
-    /// Hyperparameters of the baselines (ARS, ES, GLD).
-    #[serde(default)]
-    pub baseline: BaselineConfig,
-}
-
-/// Multiple-comparison correction.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Correction {
-    /// None: each of the n candidates is tested at α (the paper's HDCA).
+/// Where an iteration is between its rounds.
+#[derive(Clone, Debug, Default)]
+pub(crate) enum Stage {
+    /// The next tell answers the iteration's first round.
     #[default]
-    None,
-    /// Bonferroni: each test at α / n, so the chance of accepting any candidate that is not
-    /// better is at most α per iteration (family-wise). Holm's step-down would reject the same
-    /// smallest p-value first, so for "is any candidate significant" it decides identically.
-    Bonferroni,
+    First,
+    /// A verification of the current policy runs; the first round's data wait for its verdict.
+    Verify { round1: Proposal, results: Vec<EvalResult> },
+    /// The fixed-evaluation winner's confirmation round.
+    Confirm(Box<crate::hdca::PendingConfirmation>),
+    /// A screening or confirmation round of screen-confirm.
+    Screen(Box<crate::screen::Screen>),
 }
 
-impl HdcaConfig {
-    /// Check the hyperparameters against a policy of `dim` parameters.
-    pub fn validate(&self, dim: usize) -> Result<(), CoreError> {
-        let bad = |key: &'static str, why: String| Err(CoreError::Config { key, why });
-        if self.rollouts < 2 {
-            return bad(
-                "rollouts",
-                format!("must be at least 2 (the Welch test needs a sample variance), got {}", self.rollouts),
-            );
-        }
-        if self.candidates == 0 {
-            return bad("candidates", "must be at least 1".into());
-        }
-        if dim == 0 {
-            return bad("policy", "has no parameters".into());
-        }
-        if !self.algorithm.is_baseline() && (self.block_size == 0 || self.block_size > dim) {
-            return bad(
-                "block-size",
-                format!("must be in 1..={dim} (the policy's parameter count), got {}", self.block_size),
-            );
-        }
-        if !(self.search_range.is_finite() && self.search_range > 0.0) {
-            return bad("search-range", format!("must be a positive number, got {}", self.search_range));
-        }
-        if !(self.alpha > 0.0 && self.alpha < 1.0) {
-            return bad("alpha", format!("must lie strictly between 0 and 1, got {}", self.alpha));
-        }
-        let b = &self.baseline;
-        if self.algorithm == Algorithm::Ars && (b.ars_directions == 0 || b.ars_top == 0 || b.ars_top > b.ars_directions)
-        {
-            return bad(
-                "ars.top",
-                format!("needs 1 <= top <= directions, got top {} of {}", b.ars_top, b.ars_directions),
-            );
-        }
-        if self.algorithm == Algorithm::Es && (b.es_pairs == 0 || b.es_sigma <= 0.0) {
-            return bad("es.pairs", "ES needs at least one pair and sigma > 0".into());
-        }
-        if self.algorithm == Algorithm::Gld && (b.gld_radii == 0 || b.gld_max_radius <= 0.0) {
-            return bad("gld.radii", "GLD needs at least one radius and max-radius > 0".into());
-        }
-        if self.common_random_numbers && !self.reevaluate_current {
-            return bad(
-                "common-random-numbers",
-                "needs reevaluate-current = true (the paired test compares each candidate with the current policy on the same seeds)".into(),
-            );
-        }
-        if let Some(t) = self.termination.target
-            && !t.is_finite()
-        {
-            return bad("target", format!("must be finite, got {t}"));
-        }
-        Ok(())
-    }
+/// What an iteration has spent so far, over all of its rounds.
+#[derive(Clone, Debug, Default)]
+struct Spent {
+    env_steps: u64,
+    failed: u32,
+    sim_warnings: u64,
+    rounds: u32,
+    /// Observation statistics of each round, merged into the run's in round order when the
+    /// iteration ends (so every round of an iteration runs with the same normalisation).
+    stats: Vec<RunningStats>,
+    verification: Option<Verification>,
 }
 
-/// Errors of the optimizer core.
-#[derive(Debug, thiserror::Error, PartialEq)]
-pub enum CoreError {
-    /// A hyperparameter is out of range.
-    #[error("invalid hyperparameter `{key}`: {why}")]
-    Config {
-        /// The offending key (as in the config file).
-        key: &'static str,
-        /// What is wrong with it.
-        why: String,
-    },
-    /// `tell` got results that do not answer the pending proposal.
-    #[error("bad results for iteration {iteration}: {why}")]
-    BadResults {
-        /// Iteration whose proposal was being answered.
-        iteration: u64,
-        /// What is wrong.
-        why: String,
-    },
-    /// `tell` was called with no proposal outstanding.
-    #[error("tell() called with no outstanding proposal (call ask() first)")]
-    NoProposal,
-    /// The run has met its termination rule.
-    #[error("the optimizer has stopped: {0}")]
-    Stopped(StopReason),
-    /// A restored state does not fit.
-    #[error("incompatible optimizer state: {0}")]
-    State(String),
-}
-
-/// Why a run ended.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "reason", rename_all = "kebab-case")]
-pub enum StopReason {
-    /// mean − std of the current policy reached the target.
-    TargetReached {
-        /// The value of mean − std that met it.
-        mean_minus_std: f64,
-    },
-    /// The iteration limit was reached.
-    MaxIterations,
-    /// The environment-step budget was spent.
-    MaxEnvSteps,
-}
-
-impl std::fmt::Display for StopReason {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            StopReason::TargetReached { mean_minus_std } => {
-                write!(f, "target reached (mean - std = {mean_minus_std:.3})")
-            }
-            StopReason::MaxIterations => f.write_str("iteration limit reached"),
-            StopReason::MaxEnvSteps => f.write_str("environment-step budget spent"),
-        }
-    }
-}
-
-/// One evaluation to run: a policy (current or candidate) and its rollout seeds.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct EvalRequest {
-    /// 0 for the current policy, j for candidate j (1..=n).
-    pub index: u32,
-    /// Perturbation added to the proposal's block coordinates (empty for the current policy).
-    pub deltas: Vec<f64>,
-    /// One seed per rollout; derived from (run seed, iteration, index, rollout) only.
-    pub seeds: Vec<u64>,
-    /// A dense perturbation of all parameters, regenerated from its seed (baselines).
-    #[serde(default)]
-    pub noise: Option<DenseNoise>,
-}
-
-/// What one iteration needs evaluated.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Proposal {
-    /// Iteration number i (θ^i is the policy being improved).
-    pub iteration: u64,
-    /// The block of coordinates shared by all candidates of this iteration.
-    pub block: Vec<u32>,
-    /// Evaluations in a fixed order: the current policy first (when measured), then candidates.
-    pub evals: Vec<EvalRequest>,
-    /// This is the confirmation round of the iteration (a fresh evaluation of its winner).
-    #[serde(default)]
-    pub confirmation: bool,
-}
-
-/// The outcome of one [`EvalRequest`].
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct EvalResult {
-    /// Return of each rollout, in seed order.
-    pub returns: Vec<f64>,
-    /// Environment steps of each rollout, in seed order.
-    pub steps: Vec<u64>,
-    /// Observation statistics of these rollouts merged in seed order (when normalising).
-    pub obs_stats: Option<RunningStats>,
-    /// The evaluation could not be done (e.g. it killed every worker that tried it). A failed
-    /// candidate is never accepted and never the best; a failed current-policy evaluation means
-    /// the iteration makes no update. Its returns and steps are empty.
-    #[serde(default)]
-    pub failed: bool,
-    /// Simulator instability warnings raised during these rollouts (MuJoCo's own recovery).
-    #[serde(default)]
-    pub sim_warnings: u64,
-}
-
-impl EvalResult {
-    /// A failed evaluation.
-    pub fn failed() -> Self {
-        Self { failed: true, ..Default::default() }
-    }
-}
-
-/// What happened in one iteration.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct IterationReport {
-    /// The iteration evaluated (θ^i was the current policy).
-    pub iteration: u64,
-    /// Returns of the current policy θ^i.
-    pub current: SampleStats,
-    /// Candidate judged best (1-based), if any was compared (None when the target stopped it).
-    pub best_candidate: Option<u32>,
-    /// Mean return of that candidate.
-    pub best_mean: f64,
-    /// HDCA: T − t(1−α, ν) of the best candidate; ABCA: best mean − current mean.
-    pub best_margin: f64,
-    /// Whether θ moved to the best candidate.
-    pub accepted: bool,
-    /// Environment steps spent in this iteration.
-    pub iteration_env_steps: u64,
-    /// Environment steps spent so far.
-    pub env_steps: u64,
-    /// Rollouts run so far.
-    pub rollouts: u64,
-    /// Set when this iteration ended the run.
-    pub stop: Option<StopReason>,
-    /// Evaluations of this iteration recorded as failed.
-    pub failed_evaluations: u32,
-    /// Simulator instability warnings raised in this iteration's rollouts.
-    pub sim_warnings: u64,
-    /// The iteration is not over: a confirmation round is outstanding (call `ask` again).
-    #[serde(default)]
-    pub awaiting_confirmation: bool,
-    /// The winner failed its confirmation round.
-    #[serde(default)]
-    pub confirmation_failed: bool,
-}
-
-/// The first round's verdict, kept while the confirmation round runs.
-#[derive(Clone, Debug)]
-struct PendingConfirmation {
-    round1: Proposal,
-    winner: usize,
-    current_returns: Vec<f64>,
-    report: IterationReport,
-    round1_stats: Option<RunningStats>,
-}
-
-/// Everything needed to continue a run exactly: parameters, counters, observation statistics.
-///
-/// There is no generator state to save: random draws are keyed by (seed, iteration, ...).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct OptimizerState {
-    /// Layout version ([`STATE_VERSION`]).
-    pub version: u32,
-    /// Hyperparameters.
-    pub config: HdcaConfig,
-    /// Current policy parameters θ^i.
-    pub params: Vec<f64>,
-    /// Iteration counter i.
-    pub iteration: u64,
-    /// Environment steps spent.
-    pub env_steps: u64,
-    /// Rollouts run.
-    pub rollouts: u64,
-    /// Accepted updates so far.
-    pub accepted: u64,
-    /// Observation statistics (present when the policy normalises observations).
-    pub obs_stats: Option<RunningStats>,
-    /// Returns carried as the current policy's when `reevaluate_current` is false.
-    pub carried_returns: Option<Vec<f64>>,
-    /// Set once the run has stopped.
-    pub stopped: Option<StopReason>,
-    /// ES's Adam moments.
-    #[serde(default)]
-    pub adam: Option<AdamState>,
-}
-
-/// The two-step optimizer interface shared by HDCA, ABCA and (later) the baselines.
+/// The two-step optimizer interface shared by HDCA, ABCA and the baselines.
 pub trait Optimizer {
-    /// The evaluations of the next iteration. Calling it again before `tell` returns the same.
+    /// The evaluations of the next round. Calling it again before `tell` returns the same.
     fn ask(&mut self) -> Result<Proposal, CoreError>;
     /// Results for the outstanding proposal, one per request, in the proposal's order.
     fn tell(&mut self, results: &[EvalResult]) -> Result<IterationReport, CoreError>;
@@ -375,12 +64,13 @@ pub trait Optimizer {
     fn state(&self) -> OptimizerState;
 }
 
-/// HDCA / ABCA optimizer.
+/// HDCA / ABCA optimizer (and the driver of the baselines' updates).
 #[derive(Clone, Debug)]
 pub struct Hdca {
-    state: OptimizerState,
+    pub(crate) state: OptimizerState,
     pending: Option<Proposal>,
-    confirming: Option<PendingConfirmation>,
+    pub(crate) stage: Stage,
+    spent: Spent,
 }
 
 impl Hdca {
@@ -403,9 +93,14 @@ impl Hdca {
                 carried_returns: None,
                 stopped: None,
                 adam: None,
+                radius: None,
+                last_step: None,
+                last_verified: None,
+                verification_env_steps: 0,
             },
             pending: None,
-            confirming: None,
+            stage: Stage::First,
+            spent: Spent::default(),
         })
     }
 
@@ -418,7 +113,7 @@ impl Hdca {
             )));
         }
         state.config.validate(state.params.len())?;
-        Ok(Self { state, pending: None, confirming: None })
+        Ok(Self { state, pending: None, stage: Stage::First, spent: Spent::default() })
     }
 
     /// Replace the stopping rule (e.g. `resume --max-iterations K`). A stop caused by a limit the
@@ -460,54 +155,95 @@ impl Hdca {
         self.state.stopped.as_ref()
     }
 
+    /// The base search radius of the next iteration.
+    pub fn radius(&self) -> f64 {
+        self.state.radius.unwrap_or(self.state.config.search_range)
+    }
+
+    /// Env steps spent on verifications so far.
+    pub fn verification_env_steps(&self) -> u64 {
+        self.state.verification_env_steps
+    }
+
+    /// Seeds of the current policy's first-round rollouts (and, with common random numbers or
+    /// screen-confirm, the candidates' too).
+    pub(crate) fn rollout_seeds(&self, j: u64, m: std::ops::Range<u64>) -> Vec<u64> {
+        let (seed, i) = (self.state.config.seed, self.state.iteration);
+        m.map(|m| derive(seed, &[kind::ROLLOUT, i, j, m])).collect()
+    }
+
     fn propose(&self) -> Proposal {
-        if self.state.config.algorithm.is_baseline() {
-            return crate::baselines::propose(&self.state);
+        match self.state.config.algorithm {
+            Algorithm::Hdca | Algorithm::Abca => crate::hdca::propose(self),
+            Algorithm::Ars => crate::ars::propose(&self.state),
+            Algorithm::Es => crate::es::propose(&self.state),
+            Algorithm::Gld => crate::gld::propose(&self.state),
         }
+    }
+
+    /// The verification round: V episodes of the current policy on seeds of their own, in
+    /// chunks so that a farm spreads them over its workers.
+    fn propose_verification(&self) -> Proposal {
         let cfg = &self.state.config;
         let i = self.state.iteration;
-        let block = Stream::new(cfg.seed, &[kind::BLOCK, i]).choose_distinct(self.state.params.len(), cfg.block_size);
-        // Common random numbers: every evaluation of the iteration uses candidate 0's seeds.
-        let crn = cfg.common_random_numbers;
-        let seeds = |j: u64| {
-            (0..cfg.rollouts as u64)
-                .map(|m| derive(cfg.seed, &[kind::ROLLOUT, i, if crn { 0 } else { j }, m]))
-                .collect()
-        };
-        let mut evals = Vec::with_capacity(cfg.candidates + 1);
-        if cfg.reevaluate_current || self.state.carried_returns.is_none() {
-            evals.push(EvalRequest { index: 0, deltas: Vec::new(), seeds: seeds(0), noise: None });
-        }
-        let s = cfg.search_range;
-        for j in 1..=cfg.candidates as u64 {
-            // One stream per candidate: candidate j's perturbation does not depend on n.
-            let mut rng = Stream::new(cfg.seed, &[kind::PERTURB, i, j]);
-            let deltas = (0..cfg.block_size).map(|_| rng.uniform(-s, s)).collect();
-            evals.push(EvalRequest { index: j as u32, deltas, seeds: seeds(j), noise: None });
-        }
-        Proposal { iteration: i, block, evals, confirmation: false }
+        let seeds: Vec<u64> =
+            (0..cfg.verify.episodes as u64).map(|m| derive(cfg.seed, &[kind::VERIFY, i, m])).collect();
+        let evals = seeds
+            .chunks(VERIFY_CHUNK)
+            .map(|c| EvalRequest { index: 0, deltas: Vec::new(), seeds: c.to_vec(), noise: None, block: Vec::new() })
+            .collect();
+        Proposal { iteration: i, block: Vec::new(), evals, confirmation: true }
     }
 
-    /// The confirmation round: the winner (and, with common random numbers, the current policy
-    /// too, so the pair shares seeds) on fresh seeds no first-round evaluation used.
-    fn propose_confirmation(&self, round1: &Proposal, winner: usize) -> Proposal {
-        let cfg = &self.state.config;
-        let i = round1.iteration;
-        let fresh = |j: u64| -> Vec<u64> {
-            (0..cfg.rollouts as u64).map(|m| derive(cfg.seed, &[kind::CONFIRM, i, j, m])).collect()
-        };
-        let w = &round1.evals[winner];
-        let key = if cfg.common_random_numbers { 0 } else { w.index as u64 };
-        let mut evals = Vec::new();
-        if cfg.common_random_numbers {
-            evals.push(EvalRequest { index: 0, deltas: Vec::new(), seeds: fresh(0), noise: None });
+    /// Ask for another round of the same iteration.
+    pub(crate) fn next_round(
+        &mut self,
+        proposal: Proposal,
+        stage_screen: Option<crate::screen::Screen>,
+    ) -> IterationReport {
+        self.pending = Some(proposal);
+        if let Some(s) = stage_screen {
+            self.stage = Stage::Screen(Box::new(s));
         }
-        evals.push(EvalRequest { index: w.index, deltas: w.deltas.clone(), seeds: fresh(key), noise: None });
-        Proposal { iteration: i, block: round1.block.clone(), evals, confirmation: true }
+        let mut r = IterationReport::empty(self.state.iteration, self.radius());
+        r.round_pending = true;
+        r
     }
 
-    /// Count the iteration and apply the iteration and step limits.
-    fn finish_iteration(&mut self, mut report: IterationReport) -> IterationReport {
+    /// Move θ by an accepted step; adapt the radius toward the winner's.
+    pub(crate) fn accept(&mut self, block: &[u32], deltas: &[f64], candidate: u32) {
+        let st = &mut self.state;
+        for (&b, &d) in block.iter().zip(deltas) {
+            st.params[b as usize] += d;
+        }
+        st.accepted += 1;
+        let g = &st.config.geometry;
+        if g.momentum {
+            st.last_step = Some(Step { block: block.to_vec(), deltas: deltas.to_vec() });
+        }
+        let j = candidate as usize;
+        if g.adapt_radius && (1..=st.config.candidates).contains(&j) {
+            let draw = if g.antithetic { j.div_ceil(2) } else { j };
+            let mult = g.radii[(draw - 1) % g.radii.len()];
+            let r = st.radius.unwrap_or(st.config.search_range) * mult.sqrt();
+            st.radius = Some(clamp_radius(r, st.config.search_range));
+        }
+    }
+
+    /// After an iteration that found nothing better: shrink the adaptive radius.
+    pub(crate) fn shrink_radius(&mut self) {
+        let st = &mut self.state;
+        let g = &st.config.geometry;
+        if g.adapt_radius && g.shrink < 1.0 {
+            let r = st.radius.unwrap_or(st.config.search_range) * g.shrink;
+            st.radius = Some(clamp_radius(r, st.config.search_range));
+        }
+    }
+
+    /// End the iteration: fill in what every round spent, apply the statistics, count the
+    /// iteration and apply the iteration and step limits.
+    pub(crate) fn finish_iteration(&mut self, mut report: IterationReport) -> IterationReport {
+        self.fill_spent(&mut report);
         let st = &mut self.state;
         st.iteration += 1;
         let t = &st.config.termination;
@@ -521,6 +257,38 @@ impl Hdca {
         st.stopped = stop.clone();
         report.stop = stop;
         report
+    }
+
+    /// End the run at the target (the iteration is not counted: θ^i is the answer).
+    fn stop_at_target(&mut self, mut report: IterationReport, verified: Option<Verification>) -> IterationReport {
+        self.fill_spent(&mut report);
+        let score = report.current.mean - report.current.std();
+        let reason = StopReason::TargetReached { mean_minus_std: score, verified };
+        self.state.stopped = Some(reason.clone());
+        report.stop = Some(reason);
+        report
+    }
+
+    fn fill_spent(&mut self, report: &mut IterationReport) {
+        let spent = std::mem::take(&mut self.spent);
+        let st = &mut self.state;
+        let frozen = st.config.normalize_until.is_some_and(|n| st.iteration >= n);
+        if let Some(own) = st.obs_stats.as_mut()
+            && !frozen
+        {
+            for r in &spent.stats {
+                own.merge(r);
+            }
+        }
+        report.iteration_env_steps = spent.env_steps;
+        report.failed_evaluations = spent.failed;
+        report.sim_warnings = spent.sim_warnings;
+        report.rounds = spent.rounds;
+        report.verification = spent.verification;
+        report.env_steps = st.env_steps;
+        report.rollouts = st.rollouts;
+        report.radius = st.radius.unwrap_or(st.config.search_range);
+        report.round_pending = false;
     }
 
     fn validate_results(&self, proposal: &Proposal, results: &[EvalResult]) -> Result<(), CoreError> {
@@ -561,7 +329,112 @@ impl Hdca {
         }
         Ok(())
     }
+
+    /// The iteration's first round: the stop rule (and verification), then the update.
+    /// `screened`: the stop rule was already applied to these data (after a verification).
+    fn first_round(&mut self, proposal: Proposal, results: Vec<EvalResult>, screened: bool) -> IterationReport {
+        let cfg = self.state.config.clone();
+        let shift = cfg.objective.shift_per_step;
+        let measured = proposal.evals.first().is_some_and(|e| e.index == 0);
+        let current_failed = measured && results[0].failed;
+        let (current_returns, current_shaped, cand_offset) = if measured {
+            (results[0].returns.clone(), shaped(&results[0], shift), 1)
+        } else {
+            let carried = self.state.carried_returns.clone().expect("carried returns exist when not re-evaluating");
+            (carried.clone(), carried, 0)
+        };
+        let mut report = IterationReport::empty(proposal.iteration, self.radius());
+        if !current_failed {
+            report.current = SampleStats::of(&current_returns);
+            report.current_shaped = SampleStats::of(&current_shaped);
+        }
+
+        if let Some(target) = cfg.termination.target.filter(|_| !current_failed && !screened) {
+            let score = report.current.mean - report.current.std();
+            if score >= target {
+                if cfg.verify.episodes == 0 {
+                    return self.stop_at_target(report, None);
+                }
+                let i = self.state.iteration;
+                if self.state.last_verified.is_none_or(|l| i >= l + cfg.verify.interval) {
+                    let next = self.propose_verification();
+                    self.stage = Stage::Verify { round1: proposal, results };
+                    return self.next_round(next, None);
+                }
+            }
+        }
+        if current_failed {
+            // Without a measurement of the current policy there is nothing to test against.
+            return self.finish_iteration(report);
+        }
+
+        match cfg.algorithm {
+            Algorithm::Ars | Algorithm::Es | Algorithm::Gld => {
+                let shaped_results: Vec<EvalResult>;
+                let used = if shift == 0.0 {
+                    &results
+                } else {
+                    shaped_results =
+                        results.iter().map(|r| EvalResult { returns: shaped(r, shift), ..r.clone() }).collect();
+                    &shaped_results
+                };
+                match cfg.algorithm {
+                    Algorithm::Ars => crate::ars::update(&mut self.state, &proposal, used, &mut report),
+                    Algorithm::Es => crate::es::update(&mut self.state, &proposal, used, &mut report),
+                    _ => crate::gld::update(&mut self.state, &proposal, used, &mut report),
+                }
+                if let Some(j) = report.best_candidate {
+                    // Reports carry true returns.
+                    report.best_mean = SampleStats::of(&results[j as usize].returns).mean;
+                }
+                self.finish_iteration(report)
+            }
+            Algorithm::Hdca if cfg.evaluation == Evaluation::ScreenConfirm => {
+                crate::screen::start(self, proposal, &results, report)
+            }
+            Algorithm::Hdca | Algorithm::Abca => crate::hdca::update(
+                self,
+                crate::hdca::FirstRound { proposal, results, report, current_returns, current_shaped, cand_offset },
+            ),
+        }
+    }
+
+    fn after_verification(
+        &mut self,
+        round1: Proposal,
+        first: Vec<EvalResult>,
+        results: &[EvalResult],
+    ) -> IterationReport {
+        let cfg = &self.state.config;
+        let target = cfg.termination.target.expect("verification runs only against a target");
+        let returns: Vec<f64> = results.iter().filter(|r| !r.failed).flat_map(|r| r.returns.iter().copied()).collect();
+        let stats = (returns.len() >= 2).then(|| SampleStats::of(&returns));
+        let v = Verification {
+            iteration: self.state.iteration,
+            episodes: returns.len(),
+            mean: stats.map_or(f64::NAN, |s| s.mean),
+            std: stats.map_or(f64::NAN, |s| s.std()),
+            passed: returns.len() == cfg.verify.episodes && stats.is_some_and(|s| s.mean >= target),
+        };
+        self.state.last_verified = Some(self.state.iteration);
+        self.spent.verification = Some(v.clone());
+        if v.passed {
+            let mut report = IterationReport::empty(round1.iteration, self.radius());
+            report.current = SampleStats::of(&first[0].returns);
+            report.current_shaped = SampleStats::of(&shaped(&first[0], cfg.objective.shift_per_step));
+            return self.stop_at_target(report, Some(v));
+        }
+        self.first_round(round1, first, true)
+    }
 }
+
+/// Keep an adapted radius within a factor 20 of the configured search range.
+pub(crate) fn clamp_radius(r: f64, base: f64) -> f64 {
+    r.clamp(base / 20.0, base * 20.0)
+}
+
+/// Verification episodes per request: small enough to spread over a farm's workers.
+const VERIFY_CHUNK: usize = 5;
 
 impl Optimizer for Hdca {
     fn ask(&mut self) -> Result<Proposal, CoreError> {
@@ -581,187 +454,40 @@ impl Optimizer for Hdca {
             return Err(e);
         }
         let st = &mut self.state;
-        let cfg = st.config.clone();
-
-        let iteration_env_steps: u64 = results.iter().flat_map(|r| &r.steps).sum();
-        st.env_steps += iteration_env_steps;
+        let steps: u64 = results.iter().flat_map(|r| &r.steps).sum();
+        st.env_steps += steps;
         st.rollouts += proposal.evals.iter().map(|e| e.seeds.len() as u64).sum::<u64>();
+        let verifying = matches!(self.stage, Stage::Verify { .. });
+        if verifying {
+            st.verification_env_steps += steps;
+        }
         // Merge in proposal order, never arrival order: the floats must not depend on scheduling.
-        // The iteration's statistics are applied when it ends, so a confirmation round runs with
-        // the same normalisation as the first round.
-        let round_stats = st.obs_stats.as_ref().map(|own| {
+        // Verification episodes are not training data and add no statistics.
+        if let Some(own) = st.obs_stats.as_ref()
+            && !verifying
+        {
             let mut acc = RunningStats::new(own.dim());
             // ARS V2 (and ES) gather statistics from training rollouts only, not the evaluation
             // of the current policy.
-            let skip_current = cfg.algorithm.is_baseline();
+            let skip_current = st.config.algorithm.is_baseline();
             for (r, req) in results.iter().zip(&proposal.evals) {
                 if !(r.failed || (skip_current && req.index == 0)) {
                     acc.merge(r.obs_stats.as_ref().expect("validated"));
                 }
             }
-            acc
-        });
-        let failed_evaluations = results.iter().filter(|r| r.failed).count() as u32;
-        let sim_warnings: u64 = results.iter().map(|r| r.sim_warnings).sum();
+            self.spent.stats.push(acc);
+        }
+        self.spent.env_steps += steps;
+        self.spent.failed += results.iter().filter(|r| r.failed).count() as u32;
+        self.spent.sim_warnings += results.iter().map(|r| r.sim_warnings).sum::<u64>();
+        self.spent.rounds += 1;
 
-        if proposal.confirmation {
-            let conf = self.confirming.take().expect("a confirmation round follows a first round");
-            if let (Some(own), Some(a), Some(b)) = (st.obs_stats.as_mut(), &conf.round1_stats, &round_stats) {
-                own.merge(a);
-                own.merge(b);
-            }
-            let mut report = conf.report;
-            report.iteration_env_steps += iteration_env_steps;
-            report.env_steps = st.env_steps;
-            report.rollouts = st.rollouts;
-            report.failed_evaluations += failed_evaluations;
-            report.sim_warnings += sim_warnings;
-            report.awaiting_confirmation = false;
-            let fresh = results.last().expect("the winner's evaluation");
-            let passed = !fresh.failed
-                && match (cfg.common_random_numbers, results.first()) {
-                    (true, Some(cur)) if !cur.failed => {
-                        paired_test(&fresh.returns, &cur.returns, cfg.alpha).margin > 0.0
-                    }
-                    (true, _) => false,
-                    (false, _) => {
-                        let cur = SampleStats::of(&conf.current_returns);
-                        welch_test(&SampleStats::of(&fresh.returns), &cur, cfg.alpha).margin > 0.0
-                    }
-                };
-            report.accepted = passed;
-            report.confirmation_failed = !passed;
-            if passed {
-                let req = &conf.round1.evals[conf.winner];
-                for (&b, &d) in conf.round1.block.iter().zip(&req.deltas) {
-                    st.params[b as usize] += d;
-                }
-                st.accepted += 1;
-            }
-            return Ok(self.finish_iteration(report));
-        }
-
-        let (current_returns, cand_results) = if proposal.evals[0].index == 0 {
-            (results[0].returns.clone(), &results[1..])
-        } else {
-            (st.carried_returns.clone().expect("carried returns exist when not re-evaluating"), results)
-        };
-        let current_failed = proposal.evals[0].index == 0 && results[0].failed;
-        let current = if current_failed {
-            SampleStats { n: 0, mean: f64::NAN, var: f64::NAN }
-        } else {
-            SampleStats::of(&current_returns)
-        };
-        let mut report = IterationReport {
-            iteration: proposal.iteration,
-            current,
-            best_candidate: None,
-            best_mean: f64::NAN,
-            best_margin: f64::NAN,
-            accepted: false,
-            iteration_env_steps,
-            env_steps: st.env_steps,
-            rollouts: st.rollouts,
-            stop: None,
-            failed_evaluations,
-            sim_warnings,
-            awaiting_confirmation: false,
-            confirmation_failed: false,
-        };
-
-        if let Some(target) = cfg.termination.target.filter(|_| !current_failed) {
-            let score = current.mean - current.std();
-            if score >= target {
-                if let (Some(own), Some(r)) = (st.obs_stats.as_mut(), &round_stats) {
-                    own.merge(r);
-                }
-                let reason = StopReason::TargetReached { mean_minus_std: score };
-                st.stopped = Some(reason.clone());
-                report.stop = Some(reason);
-                return Ok(report);
-            }
-        }
-
-        if cfg.algorithm.is_baseline() {
-            if !current_failed {
-                crate::baselines::update(st, &proposal, results, &mut report);
-            }
-            if let (Some(own), Some(r)) = (st.obs_stats.as_mut(), &round_stats) {
-                own.merge(r);
-            }
-            return Ok(self.finish_iteration(report));
-        }
-
-        // Without a measurement of the current policy there is nothing to test against.
-        let tested: Vec<usize> = if current_failed {
-            Vec::new()
-        } else {
-            (0..cand_results.len()).filter(|&k| !cand_results[k].failed).collect()
-        };
-        let alpha = match cfg.correction {
-            Correction::None => cfg.alpha,
-            Correction::Bonferroni => cfg.alpha / tested.len().max(1) as f64,
-        };
-        // argmax over (margin, mean); ties keep the lowest candidate index.
-        let mut best: Option<(usize, f64, SampleStats)> = None;
-        for &k in &tested {
-            let r = &cand_results[k];
-            let cs = SampleStats::of(&r.returns);
-            let margin = match (cfg.algorithm, cfg.common_random_numbers) {
-                (Algorithm::Hdca, false) => welch_test(&cs, &current, alpha).margin,
-                (Algorithm::Hdca, true) => paired_test(&r.returns, &current_returns, alpha).margin,
-                (Algorithm::Abca, _) => cs.mean - current.mean,
-                (a, _) => unreachable!("{a} is handled above"),
-            };
-            let better = match &best {
-                None => true,
-                Some((_, bm, bs)) => margin > *bm || (margin == *bm && cs.mean > bs.mean),
-            };
-            if better {
-                best = Some((k, margin, cs));
-            }
-        }
-        if let Some((k, margin, cs)) = best {
-            let winner = proposal.evals.len() - cand_results.len() + k;
-            let req = &proposal.evals[winner];
-            report.best_candidate = Some(req.index);
-            report.best_mean = cs.mean;
-            report.best_margin = margin;
-            report.accepted = match cfg.algorithm {
-                Algorithm::Hdca => margin > 0.0,
-                _ => true,
-            };
-            if report.accepted && cfg.confirm && cfg.algorithm == Algorithm::Hdca {
-                // Not yet: the winner must pass again on fresh rollouts.
-                report.accepted = false;
-                report.awaiting_confirmation = true;
-                let next = self.propose_confirmation(&proposal, winner);
-                self.confirming = Some(PendingConfirmation {
-                    round1: proposal,
-                    winner,
-                    current_returns,
-                    report: report.clone(),
-                    round1_stats: round_stats,
-                });
-                self.pending = Some(next);
-                return Ok(report);
-            }
-            if report.accepted {
-                for (&b, &d) in proposal.block.iter().zip(&req.deltas) {
-                    st.params[b as usize] += d;
-                }
-                st.accepted += 1;
-                if !cfg.reevaluate_current {
-                    st.carried_returns = Some(cand_results[k].returns.clone());
-                }
-            } else if !cfg.reevaluate_current && !current_failed {
-                st.carried_returns = Some(current_returns);
-            }
-        }
-        if let (Some(own), Some(r)) = (st.obs_stats.as_mut(), &round_stats) {
-            own.merge(r);
-        }
-        Ok(self.finish_iteration(report))
+        Ok(match std::mem::take(&mut self.stage) {
+            Stage::First => self.first_round(proposal, results.to_vec(), false),
+            Stage::Verify { round1, results: first } => self.after_verification(round1, first, results),
+            Stage::Confirm(conf) => self.after_confirmation(*conf, results),
+            Stage::Screen(screen) => crate::screen::next(self, *screen, &proposal, results),
+        })
     }
 
     fn params(&self) -> &[f64] {
@@ -775,18 +501,4 @@ impl Optimizer for Hdca {
     fn state(&self) -> OptimizerState {
         self.state.clone()
     }
-}
-
-/// Parameters of evaluation `req` of `proposal` built from the base `params`
-/// (the same float operations the optimizer applies when it accepts).
-pub fn candidate_params(params: &[f64], proposal: &Proposal, req: &EvalRequest) -> Vec<f64> {
-    let mut p = params.to_vec();
-    for (&b, &d) in proposal.block.iter().zip(&req.deltas) {
-        p[b as usize] += d;
-    }
-    if let Some(noise) = &req.noise {
-        let delta = crate::baselines::dense_noise(noise, p.len());
-        p.iter_mut().zip(&delta).for_each(|(x, dv)| *x += dv);
-    }
-    p
 }

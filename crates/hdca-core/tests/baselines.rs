@@ -17,14 +17,14 @@ fn config(algorithm: Algorithm, seed: u64) -> HdcaConfig {
         correction: Default::default(),
         common_random_numbers: false,
         confirm: false,
-        baseline: Default::default(),
+        ..Default::default()
     };
-    c.baseline.ars_directions = 8;
-    c.baseline.ars_top = 4;
-    c.baseline.ars_noise = 0.05;
-    c.baseline.ars_step_size = 0.05;
-    c.baseline.gld_max_radius = 1.0;
-    c.baseline.es_learning_rate = 0.03;
+    c.ars.directions = 8;
+    c.ars.top = 4;
+    c.ars.noise = 0.05;
+    c.ars.step_size = 0.05;
+    c.gld.max_radius = 1.0;
+    c.es.learning_rate = 0.03;
     c
 }
 

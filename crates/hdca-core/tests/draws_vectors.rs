@@ -7,8 +7,8 @@
 
 use std::path::PathBuf;
 
-use hdca_core::baselines::{DenseNoise, dense_noise};
 use hdca_core::draws::{Stream, derive};
+use hdca_core::{DenseNoise, dense_noise};
 use serde_json::{Value, json};
 
 fn path() -> PathBuf {

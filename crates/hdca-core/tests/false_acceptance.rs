@@ -4,7 +4,7 @@
 //! often than α; the corrected variants must stay at or below α.
 
 use hdca_core::synthetic::NoisyQuadratic;
-use hdca_core::{Algorithm, Correction, Hdca, HdcaConfig, Optimizer, Termination};
+use hdca_core::{Algorithm, Correction, Evaluation, Geometry, Hdca, HdcaConfig, Optimizer, ScreenConfig, Termination};
 
 const TRIALS: u64 = 3000;
 const ALPHA: f64 = 0.05;
@@ -25,22 +25,37 @@ fn config(seed: u64, correction: Correction, crn: bool, confirm: bool) -> HdcaCo
         correction,
         common_random_numbers: crn,
         confirm,
-        baseline: Default::default(),
+        ..Default::default()
     }
 }
 
 /// Fraction of trials whose single iteration accepted a truly worse candidate.
 fn false_acceptance_rate(correction: Correction, crn: bool, confirm: bool) -> f64 {
+    rate_of(TRIALS, |seed| config(seed, correction, crn, confirm))
+}
+
+/// The screen-confirm mode with n candidates and the geometry a default config would use.
+fn screen_config(seed: u64, n: usize) -> HdcaConfig {
+    HdcaConfig {
+        candidates: n,
+        evaluation: Evaluation::ScreenConfirm,
+        screen: ScreenConfig { rollouts: 2, rounds: 3, confirm_rollouts: 4 },
+        geometry: Geometry { radii: vec![0.5, 1.0, 2.0], block_per_candidate: true, ..Default::default() },
+        ..config(seed, Correction::None, false, false)
+    }
+}
+
+fn rate_of(trials: u64, config: impl Fn(u64) -> HdcaConfig) -> f64 {
     let task = NoisyQuadratic { optimum: vec![0.5; 6], noise: 1.0, shared: 0.7 };
     let mut false_accepts = 0u64;
-    for seed in 0..TRIALS {
-        let mut opt = Hdca::new(config(seed, correction, crn, confirm), task.optimum.clone(), None).unwrap();
+    for seed in 0..trials {
+        let mut opt = Hdca::new(config(seed), task.optimum.clone(), None).unwrap();
         let before = task.value(opt.params());
         loop {
             let p = opt.ask().unwrap();
             let results = task.evaluate(opt.params(), &p);
             let r = opt.tell(&results).unwrap();
-            if !r.awaiting_confirmation {
+            if !r.round_pending {
                 if r.accepted && task.value(opt.params()) < before {
                     false_accepts += 1;
                 }
@@ -48,12 +63,63 @@ fn false_acceptance_rate(correction: Correction, crn: bool, confirm: bool) -> f6
             }
         }
     }
-    false_accepts as f64 / TRIALS as f64
+    false_accepts as f64 / trials as f64
 }
 
 /// α plus three binomial standard errors: a correct test exceeds this by chance ~0.1% of the time.
 fn bound() -> f64 {
-    ALPHA + 3.0 * (ALPHA * (1.0 - ALPHA) / TRIALS as f64).sqrt()
+    bound_for(TRIALS)
+}
+
+fn bound_for(trials: u64) -> f64 {
+    ALPHA + 3.0 * (ALPHA * (1.0 - ALPHA) / trials as f64).sqrt()
+}
+
+#[test]
+fn screen_confirm_keeps_false_acceptance_at_or_below_alpha_with_20_candidates() {
+    let rate = rate_of(TRIALS, |seed| screen_config(seed, 20));
+    eprintln!("screen-confirm, n = 20: false-acceptance rate {rate:.4}");
+    assert!(rate <= bound(), "rate {rate} > {}", bound());
+}
+
+#[test]
+fn screen_confirm_keeps_false_acceptance_at_or_below_alpha_with_5000_candidates() {
+    // The screen picks the luckiest of 5000; only the fresh confirmation decides.
+    let trials = 1000;
+    let rate = rate_of(trials, |seed| screen_config(seed, 5000));
+    eprintln!("screen-confirm, n = 5000: false-acceptance rate {rate:.4}");
+    assert!(rate <= bound_for(trials), "rate {rate} > {}", bound_for(trials));
+}
+
+#[test]
+fn screen_confirm_has_power_when_some_candidates_are_better() {
+    // Away from the optimum, with candidates that really improve f, the mode must accept most
+    // iterations; the paper's fixed test with Bonferroni (also ≤ α) is the comparison.
+    let task = NoisyQuadratic { optimum: vec![0.5; 6], noise: 0.3, shared: 0.7 };
+    let accepted = |cfg: &dyn Fn(u64) -> HdcaConfig| -> u64 {
+        (0..400)
+            .map(|seed| {
+                let mut opt = Hdca::new(cfg(seed), vec![0.0; 6], None).unwrap();
+                let before = task.value(opt.params());
+                loop {
+                    let p = opt.ask().unwrap();
+                    let r = opt.tell(&task.evaluate(opt.params(), &p)).unwrap();
+                    if !r.round_pending {
+                        return (r.accepted && task.value(opt.params()) > before) as u64;
+                    }
+                }
+            })
+            .sum()
+    };
+    let wide = |mut c: HdcaConfig| {
+        c.search_range = 0.3;
+        c
+    };
+    let screen = accepted(&|s| wide(screen_config(s, 20)));
+    let fixed = accepted(&|s| wide(config(s, Correction::Bonferroni, false, false)));
+    eprintln!("true improvements accepted in 400 iterations: screen-confirm {screen}, fixed + Bonferroni {fixed}");
+    assert!(screen >= 240, "screen-confirm accepted a true improvement in only {screen} of 400 iterations");
+    assert!(screen > fixed, "screen-confirm {screen} vs fixed + Bonferroni {fixed}");
 }
 
 #[test]

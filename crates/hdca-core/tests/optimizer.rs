@@ -1,8 +1,8 @@
 //! Behaviour of the HDCA/ABCA core on a synthetic noisy objective.
 
 use hdca_core::{
-    Algorithm, CoreError, EvalResult, Hdca, HdcaConfig, Optimizer, OptimizerState, Proposal, StopReason, Termination,
-    candidate_params, draws::Stream,
+    Algorithm, CoreError, EvalResult, Evaluation, Geometry, Hdca, HdcaConfig, Objective, Optimizer, OptimizerState,
+    Proposal, ScreenConfig, StopReason, Termination, VerifyConfig, candidate_params, draws::Stream,
 };
 
 fn config(algorithm: Algorithm, seed: u64) -> HdcaConfig {
@@ -19,7 +19,7 @@ fn config(algorithm: Algorithm, seed: u64) -> HdcaConfig {
         correction: Default::default(),
         common_random_numbers: false,
         confirm: false,
-        baseline: Default::default(),
+        ..Default::default()
     }
 }
 
@@ -265,4 +265,153 @@ fn failed_evaluations_are_never_accepted() {
     assert!(!r.accepted && r.best_candidate.is_none());
     assert_eq!(opt.params(), &before[..]);
     assert!(opt.ask().is_ok());
+}
+
+/// The screen-confirm mode with every search-geometry option on, shaping and verification.
+fn sequential(seed: u64) -> HdcaConfig {
+    HdcaConfig {
+        evaluation: Evaluation::ScreenConfirm,
+        screen: ScreenConfig { rollouts: 2, rounds: 3, confirm_rollouts: 4 },
+        geometry: Geometry {
+            radii: vec![0.5, 1.0, 2.0],
+            adapt_radius: true,
+            shrink: 0.9,
+            block_per_candidate: true,
+            momentum: true,
+            antithetic: true,
+        },
+        objective: Objective { shift_per_step: 0.5 },
+        verify: VerifyConfig { episodes: 12, interval: 3 },
+        termination: Termination { max_iterations: Some(25), target: Some(8.0), ..Default::default() },
+        ..config(Algorithm::Hdca, seed)
+    }
+}
+
+/// Drive a run to its end, recording every round's proposal; `fail` marks results as failed
+/// (a worker that died on them) by (iteration, round, request).
+fn run_rounds(opt: &mut Hdca, fail: &dyn Fn(u64, u32, usize) -> bool) -> (Vec<Proposal>, Vec<Vec<u64>>) {
+    let mut proposals = Vec::new();
+    let mut trace = vec![opt.params().iter().map(|x| x.to_bits()).collect()];
+    let mut round = 0;
+    while let Ok(p) = opt.ask() {
+        let mut results = evaluate(opt, &p, 0.3);
+        for (k, r) in results.iter_mut().enumerate() {
+            if fail(p.iteration, round, k) {
+                *r = EvalResult::failed();
+            }
+        }
+        let report = opt.tell(&results).unwrap();
+        proposals.push(p);
+        round = if report.round_pending { round + 1 } else { 0 };
+        if !report.round_pending {
+            trace.push(opt.params().iter().map(|x| x.to_bits()).collect());
+        }
+        if report.stop.is_some() {
+            break;
+        }
+    }
+    (proposals, trace)
+}
+
+#[test]
+fn screen_confirm_is_deterministic_and_improves() {
+    let never = |_, _, _| false;
+    let (pa, a) = run_rounds(&mut Hdca::new(sequential(3), vec![0.0; 6], None).unwrap(), &never);
+    let (pb, b) = run_rounds(&mut Hdca::new(sequential(3), vec![0.0; 6], None).unwrap(), &never);
+    assert_eq!(a, b, "same seed, same policies bit for bit");
+    assert_eq!(pa, pb, "same seed, same rounds");
+    let rounds_per_iteration = pa.len() as f64 / (a.len() - 1) as f64;
+    assert!(rounds_per_iteration > 2.0, "screening should take several rounds, got {rounds_per_iteration}");
+    let last: Vec<f64> = a.last().unwrap().iter().map(|&x| f64::from_bits(x)).collect();
+    assert!(objective(&last) > objective(&[0.0; 6]) + 2.0, "f went from 4 to {}", objective(&last));
+}
+
+#[test]
+fn screen_confirm_resumes_mid_run_to_the_same_bytes() {
+    let never = |_, _, _| false;
+    let mut full = Hdca::new(sequential(4), vec![0.0; 6], None).unwrap();
+    let (_, whole) = run_rounds(&mut full, &never);
+    // Stop in the middle of an iteration (after its first screening round), checkpoint the
+    // state as of the iteration's start, and resume: the iteration re-runs from its first round.
+    let mut first = Hdca::new(sequential(4), vec![0.0; 6], None).unwrap();
+    let mut state = first.state();
+    loop {
+        let p = first.ask().unwrap();
+        let r = first.tell(&evaluate(&first, &p, 0.3)).unwrap();
+        if !r.round_pending {
+            state = first.state();
+        } else if state.iteration >= 2 {
+            break; // inside iteration 3, after one of its rounds
+        }
+    }
+    let json = serde_json::to_string(&state).unwrap();
+    let mut resumed = Hdca::restore(serde_json::from_str(&json).unwrap()).unwrap();
+    let (_, rest) = run_rounds(&mut resumed, &never);
+    assert_eq!(rest.last(), whole.last());
+    assert_eq!(resumed.state(), full.state());
+}
+
+#[test]
+fn screen_confirm_survives_failed_evaluations_in_every_round() {
+    // Faults in screening rounds, confirmations and verifications: the run goes on, a failed
+    // candidate is never accepted, and the same faults give the same bytes.
+    let faults = |i: u64, round: u32, k: usize| (i * 7 + round as u64 * 3 + k as u64).is_multiple_of(5);
+    let (_, a) = run_rounds(&mut Hdca::new(sequential(5), vec![0.0; 6], None).unwrap(), &faults);
+    let (_, b) = run_rounds(&mut Hdca::new(sequential(5), vec![0.0; 6], None).unwrap(), &faults);
+    assert_eq!(a, b);
+    assert!(a.len() > 5, "the run should go on through the faults");
+}
+
+#[test]
+fn verification_runs_on_seeds_no_training_rollout_used() {
+    let mut cfg = sequential(6);
+    cfg.termination.target = Some(-1e9); // the screen passes at once
+    let mut opt = Hdca::new(cfg, vec![0.0; 6], None).unwrap();
+    let first = opt.ask().unwrap();
+    let r = opt.tell(&evaluate(&opt, &first, 0.3)).unwrap();
+    assert!(r.round_pending, "a passed screen asks for a verification");
+    let verify = opt.ask().unwrap();
+    let seeds: Vec<u64> = verify.evals.iter().flat_map(|e| e.seeds.clone()).collect();
+    assert_eq!(seeds.len(), 12);
+    assert!(verify.evals.iter().all(|e| e.index == 0 && e.deltas.is_empty()), "the current policy only");
+    let steps_before = opt.state().env_steps;
+    let r = opt.tell(&evaluate(&opt, &verify, 0.3)).unwrap();
+    let v = r.verification.clone().expect("reported");
+    assert_eq!(v.episodes, 12);
+    assert!(v.passed);
+    assert!(matches!(r.stop, Some(StopReason::TargetReached { verified: Some(_), .. })));
+    assert_eq!(opt.state().env_steps, steps_before + 120, "verification steps count in the budget");
+    assert_eq!(opt.verification_env_steps(), 120);
+
+    // Every training rollout seed of a long run (all rounds) is disjoint from the verification's.
+    let mut cfg = sequential(6);
+    cfg.termination.target = None;
+    let (proposals, _) = run_rounds(&mut Hdca::new(cfg, vec![0.0; 6], None).unwrap(), &|_, _, _| false);
+    let training: std::collections::HashSet<u64> =
+        proposals.iter().flat_map(|p| p.evals.iter().flat_map(|e| e.seeds.clone())).collect();
+    assert!(seeds.iter().all(|s| !training.contains(s)));
+}
+
+#[test]
+fn failed_verification_continues_the_iteration_and_is_rate_limited() {
+    let mut cfg = sequential(7);
+    cfg.termination.target = Some(-1e9);
+    cfg.verify.interval = 4;
+    let mut opt = Hdca::new(cfg, vec![0.0; 6], None).unwrap();
+    let mut verified_at = Vec::new();
+    for _ in 0..60 {
+        let Ok(p) = opt.ask() else { break };
+        let mut results = evaluate(&opt, &p, 0.3);
+        if p.confirmation && p.evals.iter().all(|e| e.index == 0) {
+            // Make every verification fail: its episodes score below the target.
+            results.iter_mut().for_each(|r| r.returns.iter_mut().for_each(|x| *x = -2e9));
+        }
+        let r = opt.tell(&results).unwrap();
+        if let Some(v) = &r.verification {
+            assert!(!v.passed);
+            verified_at.push(v.iteration);
+        }
+    }
+    assert!(verified_at.len() >= 2, "{verified_at:?}");
+    assert!(verified_at.windows(2).all(|w| w[1] - w[0] >= 4), "at most one check per 4 iterations: {verified_at:?}");
 }

@@ -1,0 +1,77 @@
+//! Augmented Random Search (Mania et al. 2018), V1 and V2-t, as a baseline on the same farm.
+//!
+//! N antithetic Gaussian directions θ ± ν·δ_k (one rollout each, both halves from the same
+//! initial state), the top b directions by max(r⁺, r⁻), and the step
+//! α/(b·σ_R)·Σ(r⁺ − r⁻)·δ_k with σ_R the standard deviation of the 2b returns used. V2 is ARS
+//! with the policy's observation normalisation, whose statistics come from training rollouts
+//! only. Returns are shaped by the run's objective and then by ARS's own per-step shift.
+
+use serde::{Deserialize, Serialize};
+
+use crate::dense::{antithetic_proposal, complete_pairs, dense_noise, mean};
+use crate::proposal::{EvalResult, Proposal};
+use crate::report::IterationReport;
+use crate::state::OptimizerState;
+
+/// `[ars]`: ARS hyperparameters.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ArsConfig {
+    /// Step size α.
+    pub step_size: f64,
+    /// Exploration noise ν.
+    pub noise: f64,
+    /// Directions per iteration N.
+    pub directions: usize,
+    /// Top directions b (b = N is V1/V2 without "-t").
+    pub top: usize,
+    /// Reward shift per step (1 for Hopper in the paper, removing the survival bonus).
+    pub reward_shift: f64,
+}
+
+impl Default for ArsConfig {
+    fn default() -> Self {
+        Self { step_size: 0.02, noise: 0.03, directions: 8, top: 4, reward_shift: 0.0 }
+    }
+}
+
+pub(crate) fn propose(st: &OptimizerState) -> Proposal {
+    antithetic_proposal(st, st.config.ars.directions, st.config.ars.noise)
+}
+
+pub(crate) fn update(
+    st: &mut OptimizerState,
+    proposal: &Proposal,
+    results: &[EvalResult],
+    report: &mut IterationReport,
+) {
+    let a = st.config.ars.clone();
+    let d = st.params.len();
+    let ok = complete_pairs(results);
+    if ok.is_empty() {
+        return;
+    }
+    let noise = |k: usize| dense_noise(&proposal.evals[k].noise.expect("ARS requests carry noise"), d);
+    let shifted = |r: &EvalResult| r.returns[0] - a.reward_shift * r.steps[0] as f64;
+    let rp: Vec<f64> = ok.iter().map(|&k| shifted(&results[1 + 2 * k])).collect();
+    let rm: Vec<f64> = ok.iter().map(|&k| shifted(&results[2 + 2 * k])).collect();
+    let mut step = vec![0.0; d];
+    // Top b directions by max(r+, r-); ties keep the lower index.
+    let mut order: Vec<usize> = (0..ok.len()).collect();
+    order.sort_by(|&x, &y| rp[y].max(rm[y]).partial_cmp(&rp[x].max(rm[x])).unwrap().then(x.cmp(&y)));
+    order.truncate(a.top.clamp(1, ok.len()));
+    let used: Vec<f64> = order.iter().flat_map(|&x| [rp[x], rm[x]]).collect();
+    let mu = mean(&used);
+    let sigma_r = (used.iter().map(|r| (r - mu) * (r - mu)).sum::<f64>() / used.len() as f64).sqrt();
+    let sigma_r = if sigma_r > 0.0 { sigma_r } else { 1.0 };
+    for &x in &order {
+        let delta = noise(1 + 2 * ok[x]);
+        // noise() already carries ν; ARS's update uses the unit direction δ.
+        let w = (rp[x] - rm[x]) / a.noise;
+        step.iter_mut().zip(&delta).for_each(|(s, dv)| *s += w * dv);
+    }
+    let lr = a.step_size / (order.len() as f64 * sigma_r);
+    st.params.iter_mut().zip(&step).for_each(|(p, s)| *p += lr * s);
+    report.accepted = true;
+    st.accepted += 1;
+}

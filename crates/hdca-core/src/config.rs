@@ -1,0 +1,348 @@
+//! The configuration of a run's optimizer: the method, its hyperparameters (one struct per
+//! method), the training objective, the stopping rule and the verified stop.
+
+use serde::{Deserialize, Serialize};
+
+use crate::ars::ArsConfig;
+use crate::error::CoreError;
+use crate::es::EsConfig;
+use crate::gld::GldConfig;
+
+/// The update rule.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Algorithm {
+    /// Hypothesis-test Driven Coordinate Ascent: accept the most significant candidate by a
+    /// one-sided Welch test, only if it is significant (Algorithm 3).
+    Hdca,
+    /// Approximate Block Coordinate Ascent: move to the candidate of highest mean (Algorithm 2).
+    Abca,
+    /// Augmented Random Search (baseline).
+    Ars,
+    /// OpenAI evolution strategies (baseline).
+    Es,
+    /// Gradientless descent with ball sampling (baseline).
+    Gld,
+}
+
+impl Algorithm {
+    /// One of the comparison methods rather than HDCA/ABCA.
+    pub fn is_baseline(self) -> bool {
+        matches!(self, Algorithm::Ars | Algorithm::Es | Algorithm::Gld)
+    }
+}
+
+impl std::fmt::Display for Algorithm {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Algorithm::Hdca => "hdca",
+            Algorithm::Abca => "abca",
+            Algorithm::Ars => "ars",
+            Algorithm::Es => "es",
+            Algorithm::Gld => "gld",
+        })
+    }
+}
+
+/// When to stop; whichever limit is reached first ends the run.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Termination {
+    /// Stop when mean − std of the current policy's returns reaches this (the paper's rule).
+    pub target: Option<f64>,
+    /// Stop after this many iterations.
+    pub max_iterations: Option<u64>,
+    /// Stop once this many environment steps have been spent.
+    pub max_env_steps: Option<u64>,
+}
+
+/// Hyperparameters of a run: HDCA/ABCA's at the top level, the baselines' in their own structs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct HdcaConfig {
+    /// Update rule.
+    pub algorithm: Algorithm,
+    /// Search range s: perturbations are drawn from Uniform(−s, s).
+    pub search_range: f64,
+    /// Candidates per iteration n.
+    pub candidates: usize,
+    /// Coordinates per block c (drawn without replacement).
+    pub block_size: usize,
+    /// Rollouts per evaluation M (>= 2: the Welch test needs a sample variance).
+    pub rollouts: usize,
+    /// Significance level α of the one-sided test (HDCA only).
+    pub alpha: f64,
+    /// Run seed; every random draw derives from it.
+    pub seed: u64,
+    /// Re-measure the current policy with fresh rollouts every iteration (default). When false,
+    /// an accepted candidate's own scores are carried over as the current policy's, which is
+    /// biased upward (winner's curse); offered only to reproduce that variant.
+    pub reevaluate_current: bool,
+    /// Stopping rule.
+    pub termination: Termination,
+    /// Multiple-comparison correction across the n tests of an iteration (HDCA only).
+    #[serde(default)]
+    pub correction: Correction,
+    /// Common random numbers: every candidate and the current policy use the iteration's same
+    /// rollout seeds, and HDCA compares them with a paired test.
+    #[serde(default)]
+    pub common_random_numbers: bool,
+    /// Confirmation: before accepting, re-evaluate the winner with fresh rollouts and accept
+    /// only if that fresh sample is also significantly better (one test at α).
+    #[serde(default)]
+    pub confirm: bool,
+    /// ARS's hyperparameters (`algo = "ars"`).
+    #[serde(default)]
+    pub ars: ArsConfig,
+    /// ES's hyperparameters (`algo = "es"`).
+    #[serde(default)]
+    pub es: EsConfig,
+    /// GLD's hyperparameters (`algo = "gld"`; its candidates and rollouts are the fields above).
+    #[serde(default)]
+    pub gld: GldConfig,
+    /// How HDCA evaluates an iteration's candidates (`fixed` is the paper's).
+    #[serde(default)]
+    pub evaluation: Evaluation,
+    /// Sequential evaluation settings (`evaluation = screen-confirm`).
+    #[serde(default)]
+    pub screen: ScreenConfig,
+    /// Where HDCA/ABCA candidates are drawn (the defaults are the paper's).
+    #[serde(default)]
+    pub geometry: Geometry,
+    /// The training objective, as opposed to the reported return (every method).
+    #[serde(default)]
+    pub objective: Objective,
+    /// The verified stop (every method).
+    #[serde(default)]
+    pub verify: VerifyConfig,
+    /// Observation statistics stop changing once this many iterations have ended (a warm-up),
+    /// so the incumbent's behaviour no longer moves under the test. None: they never freeze.
+    #[serde(default)]
+    pub normalize_until: Option<u64>,
+}
+
+impl Default for HdcaConfig {
+    /// The paper's HDCA with the values of the crate's examples; callers set what they need.
+    fn default() -> Self {
+        Self {
+            algorithm: Algorithm::Hdca,
+            search_range: 0.1,
+            candidates: 32,
+            block_size: 4,
+            rollouts: 4,
+            alpha: 0.05,
+            seed: 1,
+            reevaluate_current: true,
+            termination: Termination::default(),
+            correction: Correction::None,
+            common_random_numbers: false,
+            confirm: false,
+            ars: ArsConfig::default(),
+            es: EsConfig::default(),
+            gld: GldConfig::default(),
+            evaluation: Evaluation::Fixed,
+            screen: ScreenConfig::default(),
+            geometry: Geometry::default(),
+            objective: Objective::default(),
+            verify: VerifyConfig::default(),
+            normalize_until: None,
+        }
+    }
+}
+
+/// How an HDCA iteration evaluates its candidates.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Evaluation {
+    /// Every candidate gets M rollouts and one test against the current policy (Algorithm 3).
+    #[default]
+    Fixed,
+    /// Screen every candidate cheaply on shared seeds, halve the survivors over a few rounds,
+    /// and accept the winner only if a paired test on fresh confirmation seeds passes
+    /// (see [`crate::screen`]).
+    ScreenConfirm,
+}
+
+/// Settings of `evaluation = screen-confirm`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ScreenConfig {
+    /// Rollouts per survivor per screening round, on seeds shared by the whole round.
+    pub rollouts: usize,
+    /// Screening rounds; after each but the last the better half survives.
+    pub rounds: usize,
+    /// Paired rollouts of the winner and the current policy on fresh seeds (>= 2).
+    pub confirm_rollouts: usize,
+}
+
+impl Default for ScreenConfig {
+    fn default() -> Self {
+        Self { rollouts: 1, rounds: 3, confirm_rollouts: 4 }
+    }
+}
+
+/// Search geometry of HDCA/ABCA candidates. The default is the paper's: one radius, one block
+/// shared by every candidate of an iteration, no momentum.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Geometry {
+    /// Radius multipliers: candidate j draws from Uniform(−r·m, r·m) with m = radii[(j−1) mod K]
+    /// and r the current base radius (initially `search_range`).
+    pub radii: Vec<f64>,
+    /// After an acceptance the base radius moves halfway (geometrically) toward the winner's;
+    /// after an iteration whose screen found nothing better it is multiplied by `shrink`. It
+    /// stays within [search_range / 20, search_range · 20].
+    pub adapt_radius: bool,
+    /// Factor applied to the base radius after an iteration without a better candidate (1 = none).
+    pub shrink: f64,
+    /// Each candidate draws its own block instead of sharing the iteration's.
+    pub block_per_candidate: bool,
+    /// The last accepted step is offered again as candidate n + 1.
+    pub momentum: bool,
+    /// Candidates come in mirrored pairs θ + δ, θ − δ (2k−1 and 2k share block and |δ|): when
+    /// every direction is uphill on one side only, one of each pair improves.
+    pub antithetic: bool,
+}
+
+impl Default for Geometry {
+    fn default() -> Self {
+        Self {
+            radii: vec![1.0],
+            adapt_radius: false,
+            shrink: 1.0,
+            block_per_candidate: false,
+            momentum: false,
+            antithetic: false,
+        }
+    }
+}
+
+/// The training objective: what tests and updates see. Reports always use the true return.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Objective {
+    /// Subtracted per environment step (e.g. Hopper's survival bonus of 1): shaped return =
+    /// return − shift × steps. ARS's own `reward-shift` applies on top of it.
+    pub shift_per_step: f64,
+}
+
+/// The verified stop: when mean − std of the current policy's fresh rollouts reaches the target
+/// (the screen), run `episodes` more episodes on seeds no training rollout uses and stop only if
+/// their mean reaches the target.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct VerifyConfig {
+    /// Verification episodes V; 0 stops on the screen alone (the paper's rule).
+    pub episodes: usize,
+    /// At most one verification per this many iterations.
+    pub interval: u64,
+}
+
+impl Default for VerifyConfig {
+    fn default() -> Self {
+        Self { episodes: 0, interval: 5 }
+    }
+}
+
+/// Multiple-comparison correction.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Correction {
+    /// None: each of the n candidates is tested at α (the paper's HDCA).
+    #[default]
+    None,
+    /// Bonferroni: each test at α / n, so the chance of accepting any candidate that is not
+    /// better is at most α per iteration (family-wise). Holm's step-down would reject the same
+    /// smallest p-value first, so for "is any candidate significant" it decides identically.
+    Bonferroni,
+}
+
+impl HdcaConfig {
+    /// Check the hyperparameters against a policy of `dim` parameters.
+    pub fn validate(&self, dim: usize) -> Result<(), CoreError> {
+        let bad = |key: &'static str, why: String| Err(CoreError::Config { key, why });
+        if self.rollouts < 2 {
+            return bad(
+                "rollouts",
+                format!("must be at least 2 (the Welch test needs a sample variance), got {}", self.rollouts),
+            );
+        }
+        if self.candidates == 0 {
+            return bad("candidates", "must be at least 1".into());
+        }
+        if dim == 0 {
+            return bad("policy", "has no parameters".into());
+        }
+        if !self.algorithm.is_baseline() && (self.block_size == 0 || self.block_size > dim) {
+            return bad(
+                "block-size",
+                format!("must be in 1..={dim} (the policy's parameter count), got {}", self.block_size),
+            );
+        }
+        if !(self.search_range.is_finite() && self.search_range > 0.0) {
+            return bad("search-range", format!("must be a positive number, got {}", self.search_range));
+        }
+        if !(self.alpha > 0.0 && self.alpha < 1.0) {
+            return bad("alpha", format!("must lie strictly between 0 and 1, got {}", self.alpha));
+        }
+        let (a, e, g) = (&self.ars, &self.es, &self.gld);
+        if self.algorithm == Algorithm::Ars && (a.directions == 0 || a.top == 0 || a.top > a.directions) {
+            return bad("ars.top", format!("needs 1 <= top <= directions, got top {} of {}", a.top, a.directions));
+        }
+        if self.algorithm == Algorithm::Es && (e.pairs == 0 || e.sigma <= 0.0) {
+            return bad("es.pairs", "ES needs at least one pair and sigma > 0".into());
+        }
+        if self.algorithm == Algorithm::Gld && (g.radii == 0 || g.max_radius <= 0.0) {
+            return bad("gld.radii", "GLD needs at least one radius and max-radius > 0".into());
+        }
+        if self.evaluation == Evaluation::ScreenConfirm {
+            if self.algorithm != Algorithm::Hdca {
+                return bad("evaluation", "screen-confirm is an HDCA mode (algo = \"hdca\")".into());
+            }
+            if self.screen.rollouts == 0 || self.screen.rounds == 0 {
+                return bad("screen.rollouts", "screening needs at least 1 rollout and 1 round".into());
+            }
+            if self.screen.confirm_rollouts < 2 {
+                return bad(
+                    "screen.confirm-rollouts",
+                    format!(
+                        "must be at least 2 (the paired test needs a variance), got {}",
+                        self.screen.confirm_rollouts
+                    ),
+                );
+            }
+        }
+        let g = &self.geometry;
+        if g.radii.is_empty() || g.radii.iter().any(|m| !(m.is_finite() && *m > 0.0)) {
+            return bad("geometry.radii", format!("must be a non-empty list of positive numbers, got {:?}", g.radii));
+        }
+        if !(g.shrink > 0.0 && g.shrink <= 1.0) {
+            return bad("geometry.shrink", format!("must lie in (0, 1], got {}", g.shrink));
+        }
+        if !(self.objective.shift_per_step.is_finite()) {
+            return bad("objective.shift-per-step", "must be finite".into());
+        }
+        if self.objective.shift_per_step != 0.0 && !self.reevaluate_current {
+            return bad(
+                "objective.shift-per-step",
+                "needs reevaluate-current = true (carried returns have no step counts to shape)".into(),
+            );
+        }
+        if self.verify.episodes > 0 && self.verify.episodes < 2 {
+            return bad("verify.episodes", "must be 0 (no verification) or at least 2".into());
+        }
+        if self.verify.episodes > 0 && !self.reevaluate_current {
+            return bad("verify.episodes", "needs reevaluate-current = true (it verifies a fresh measurement)".into());
+        }
+        if self.common_random_numbers && !self.reevaluate_current {
+            return bad(
+                "common-random-numbers",
+                "needs reevaluate-current = true (the paired test compares each candidate with the current policy on the same seeds)".into(),
+            );
+        }
+        if let Some(t) = self.termination.target
+            && !t.is_finite()
+        {
+            return bad("target", format!("must be finite, got {t}"));
+        }
+        Ok(())
+    }
+}

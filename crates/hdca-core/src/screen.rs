@@ -1,0 +1,158 @@
+//! HDCA's sequential evaluation (`evaluation = "screen-confirm"`): screen, halve, confirm.
+//!
+//! One iteration, in ask/tell rounds:
+//! 1. **Screen.** The current policy and every candidate run on the same fresh seeds (common
+//!    random numbers), `screen.rollouts` each. A candidate's score is the mean of its paired
+//!    differences to the current policy over all the screening seeds it has seen.
+//! 2. **Halve.** While rounds remain and more than one candidate survives, the better half (by
+//!    score; ties keep the lower index) runs again on the next round's fresh shared seeds, and
+//!    so does the current policy, for the pairing. This is successive halving (Karnin et al.
+//!    2013) with common random numbers (Kim & Nelson 2001).
+//! 3. **Confirm.** The winner, if its score is positive, and the current policy run on
+//!    `screen.confirm-rollouts` confirmation seeds no screening round used. It is accepted only
+//!    if a one-sided paired t-test at α passes on those data alone.
+//!
+//! Why the guarantee holds for any n: the confirmation data are independent of the selection,
+//! so for a winner that is not better the test rejects with probability at most α, whichever
+//! candidate the screen picked. The screen only decides which candidate is worth the test.
+//!
+//! Every test and score uses the shaped return (the training objective); reports use the true one.
+
+use crate::config::HdcaConfig;
+use crate::draws::{derive, kind};
+use crate::optimizer::Hdca;
+use crate::proposal::{EvalRequest, EvalResult, Proposal, shaped};
+use crate::report::IterationReport;
+use crate::welch::{SampleStats, paired_test};
+
+/// Seeds of screening round `round` of iteration `i`, shared by every evaluation of the round.
+pub(crate) fn round_seeds(cfg: &HdcaConfig, i: u64, round: u64) -> Vec<u64> {
+    (0..cfg.screen.rollouts as u64).map(|m| derive(cfg.seed, &[kind::SCREEN, i, round, m])).collect()
+}
+
+/// An iteration between its rounds.
+#[derive(Clone, Debug)]
+pub(crate) struct Screen {
+    /// The first round: every candidate's request (index, deltas, own block).
+    first: Proposal,
+    /// Positions in `first.evals` of the candidates still in the race.
+    alive: Vec<usize>,
+    /// Paired shaped differences to the current policy, per position in `first.evals`.
+    diffs: Vec<Vec<f64>>,
+    /// Screening rounds done.
+    rounds_done: usize,
+    /// Set once the confirmation round has been asked for: the winner's position.
+    confirming: Option<usize>,
+    /// The report begun in the first round (the current policy's statistics).
+    report: IterationReport,
+}
+
+fn score(d: &[f64]) -> f64 {
+    d.iter().sum::<f64>() / d.len() as f64
+}
+
+/// The first round has been answered (and the stop rule applied): start the race.
+pub(crate) fn start(
+    opt: &mut Hdca,
+    first: Proposal,
+    results: &[EvalResult],
+    report: IterationReport,
+) -> IterationReport {
+    let shift = opt.state.config.objective.shift_per_step;
+    let m0 = opt.state.config.screen.rollouts;
+    let current = shaped(&results[0], shift);
+    let mut diffs = vec![Vec::new(); first.evals.len()];
+    let mut alive = Vec::new();
+    for (pos, r) in results.iter().enumerate().skip(1) {
+        if !r.failed {
+            diffs[pos] = shaped(r, shift).iter().zip(&current[..m0]).map(|(c, u)| c - u).collect();
+            alive.push(pos);
+        }
+    }
+    let s = Screen { first, alive, diffs, rounds_done: 1, confirming: None, report };
+    advance(opt, s)
+}
+
+/// Decide what comes after the rounds done so far: another screening round, the confirmation,
+/// or the end of the iteration.
+fn advance(opt: &mut Hdca, mut s: Screen) -> IterationReport {
+    let cfg = opt.state.config.clone();
+    if s.alive.is_empty() {
+        return opt.finish_iteration(s.report);
+    }
+    // Rank by score, best first; ties keep the lower position (lower candidate index).
+    s.alive.sort_by(|&a, &b| score(&s.diffs[b]).total_cmp(&score(&s.diffs[a])).then(a.cmp(&b)));
+    let i = s.report.iteration;
+    if s.rounds_done < cfg.screen.rounds && s.alive.len() > 1 {
+        s.alive.truncate(s.alive.len().div_ceil(2));
+        s.alive.sort_unstable();
+        let seeds = round_seeds(&cfg, i, s.rounds_done as u64);
+        let mut evals =
+            vec![EvalRequest { index: 0, deltas: vec![], seeds: seeds.clone(), noise: None, block: vec![] }];
+        for &pos in &s.alive {
+            let r = &s.first.evals[pos];
+            evals.push(EvalRequest { seeds: seeds.clone(), block: r.block_in(&s.first).to_vec(), ..r.clone() });
+        }
+        let next = Proposal { iteration: i, block: s.first.block.clone(), evals, confirmation: false };
+        return opt.next_round(next, Some(s));
+    }
+    let winner = s.alive[0];
+    let w = &s.first.evals[winner];
+    s.report.best_candidate = Some(w.index);
+    if score(&s.diffs[winner]) <= 0.0 {
+        // Nothing looked better than the current policy: no confirmation worth its steps, and
+        // (with an adaptive radius) a smaller radius next time.
+        opt.shrink_radius();
+        return opt.finish_iteration(s.report);
+    }
+    let seeds: Vec<u64> =
+        (0..cfg.screen.confirm_rollouts as u64).map(|m| derive(cfg.seed, &[kind::CONFIRM, i, 0, m])).collect();
+    let evals = vec![
+        EvalRequest { index: 0, deltas: vec![], seeds: seeds.clone(), noise: None, block: vec![] },
+        EvalRequest { seeds, block: w.block_in(&s.first).to_vec(), ..w.clone() },
+    ];
+    let next = Proposal { iteration: i, block: s.first.block.clone(), evals, confirmation: true };
+    s.confirming = Some(winner);
+    opt.next_round(next, Some(s))
+}
+
+/// A screening or confirmation round has been answered.
+pub(crate) fn next(opt: &mut Hdca, mut s: Screen, proposal: &Proposal, results: &[EvalResult]) -> IterationReport {
+    let cfg = opt.state.config.clone();
+    let shift = cfg.objective.shift_per_step;
+    if results[0].failed {
+        // The current policy could not be measured on these seeds: no pairing, no update.
+        return opt.finish_iteration(s.report);
+    }
+    let current = shaped(&results[0], shift);
+    if let Some(winner) = s.confirming {
+        let w = &results[1];
+        if w.failed {
+            s.report.confirmation_failed = true;
+            return opt.finish_iteration(s.report);
+        }
+        let test = paired_test(&shaped(w, shift), &current, cfg.alpha);
+        s.report.best_margin = test.margin;
+        s.report.best_mean = SampleStats::of(&w.returns).mean;
+        s.report.accepted = test.margin > 0.0;
+        s.report.confirmation_failed = !s.report.accepted;
+        if s.report.accepted {
+            let req = &s.first.evals[winner];
+            let (block, deltas, index) = (req.block_in(&s.first).to_vec(), req.deltas.clone(), req.index);
+            opt.accept(&block, &deltas, index);
+        }
+        return opt.finish_iteration(s.report);
+    }
+    let mut still = Vec::new();
+    for (k, &pos) in s.alive.iter().enumerate() {
+        let r = &results[k + 1];
+        debug_assert_eq!(proposal.evals[k + 1].index, s.first.evals[pos].index);
+        if !r.failed {
+            s.diffs[pos].extend(shaped(r, shift).iter().zip(&current).map(|(c, u)| c - u));
+            still.push(pos);
+        }
+    }
+    s.alive = still;
+    s.rounds_done += 1;
+    advance(opt, s)
+}
