@@ -54,7 +54,7 @@ pub fn run_loop(task_id: TaskId, seconds: f64, offset: u64) -> anyhow::Result<()
         let r = runner.evaluate_request(
             &mut params,
             &[],
-            &EvalRequest { index: 0, deltas: vec![], seeds, noise: None },
+            &EvalRequest { index: 0, deltas: vec![], seeds, noise: None, block: vec![] },
             None,
         );
         steps += r.steps.iter().sum::<u64>();
@@ -118,6 +118,7 @@ fn farm_steps_per_s(farm: &mut Farm, params: &[f64], seconds: f64, jobs_per_batc
                 deltas: vec![],
                 seeds: (0..ROLLOUTS_PER_JOB as u64).map(|m| derive(99, &[kind::ROLLOUT, iteration, j, m])).collect(),
                 noise: None,
+                block: vec![],
             })
             .collect();
         let p = Proposal { iteration, block: vec![], evals, confirmation: false };
@@ -152,7 +153,7 @@ fn latency(exe: &Path, hidden: usize, jobs: usize) -> anyhow::Result<serde_json:
     let one = |iteration: u64| Proposal {
         iteration,
         block: block.clone(),
-        evals: vec![EvalRequest { index: 1, deltas: vec![0.01; 10], seeds: vec![], noise: None }],
+        evals: vec![EvalRequest { index: 1, deltas: vec![0.01; 10], seeds: vec![], noise: None, block: vec![] }],
         confirmation: false,
     };
     // The first job of a version carries the base policy to the worker once.

@@ -130,7 +130,10 @@ pub fn newest(run_dir: &Path) -> anyhow::Result<(PathBuf, Checkpoint)> {
                 continue;
             }
         }
-        match serde_json::from_str::<Checkpoint>(&text) {
+        match serde_json::from_str::<serde_json::Value>(&text)
+            .map(migrate_flat_baseline)
+            .and_then(serde_json::from_value::<Checkpoint>)
+        {
             Ok(c) => return Ok((path.clone(), c)),
             Err(e) => {
                 tracing::warn!(checkpoint = %path.display(), error = %e, "corrupt checkpoint; using an older one");
@@ -138,6 +141,34 @@ pub fn newest(run_dir: &Path) -> anyhow::Result<(PathBuf, Checkpoint)> {
         }
     }
     Err(UserError(format!("no usable checkpoint in {}", dir(run_dir).display())).into())
+}
+
+/// Checkpoints written before the optimizer config had one section per method keep the
+/// baselines' settings flat in `optimizer.config.baseline` (`ars_step_size`, `es_sigma`, ...):
+/// move them into `ars`, `es` and `gld`. ES then took ARS's reward shift, so it gets that too.
+fn migrate_flat_baseline(mut doc: serde_json::Value) -> serde_json::Value {
+    let Some(config) = doc.pointer_mut("/optimizer/config").and_then(|c| c.as_object_mut()) else {
+        return doc;
+    };
+    let Some(serde_json::Value::Object(flat)) = config.remove("baseline") else {
+        return doc;
+    };
+    let mut sections: [(&str, serde_json::Map<String, serde_json::Value>); 3] =
+        [("ars", Default::default()), ("es", Default::default()), ("gld", Default::default())];
+    for (key, value) in &flat {
+        for (prefix, section) in sections.iter_mut() {
+            if let Some(field) = key.strip_prefix(&format!("{prefix}_")) {
+                section.insert(field.to_string(), value.clone());
+            }
+        }
+    }
+    if let Some(shift) = flat.get("ars_reward_shift") {
+        sections[1].1.insert("reward_shift".into(), shift.clone());
+    }
+    for (prefix, section) in sections {
+        config.insert(prefix.to_string(), serde_json::Value::Object(section));
+    }
+    doc
 }
 
 /// An exclusive lock on a run directory, held while a supervisor owns it. The kernel releases it
@@ -166,5 +197,30 @@ impl RunLock {
     pub fn is_held(run_dir: &Path) -> bool {
         let Ok(f) = File::options().write(true).open(run_dir.join("lock")) else { return false };
         Flock::lock(f, FlockArg::LockExclusiveNonblock).is_err()
+    }
+}
+
+#[cfg(test)]
+mod migration_tests {
+    use super::*;
+
+    #[test]
+    fn flat_baseline_settings_of_older_checkpoints_move_into_their_sections() {
+        let old = serde_json::json!({"optimizer": {"config": {"algorithm": "es", "baseline": {
+            "ars_step_size": 0.01, "ars_reward_shift": 1.0, "es_sigma": 0.05, "gld_radii": 3}}}});
+        let new = migrate_flat_baseline(old);
+        let c = &new["optimizer"]["config"];
+        assert!(c.get("baseline").is_none());
+        assert_eq!(c["ars"]["step_size"], 0.01);
+        assert_eq!(c["es"]["sigma"], 0.05);
+        assert_eq!(c["es"]["reward_shift"], 1.0, "ES took ARS's shift then");
+        assert_eq!(c["gld"]["radii"], 3);
+        let cfg: hdca_core::HdcaConfig = serde_json::from_value(serde_json::json!({
+            "algorithm": "es", "search_range": 0.1, "candidates": 2, "block_size": 1, "rollouts": 2,
+            "alpha": 0.05, "seed": 1, "reevaluate_current": true, "termination": {},
+            "ars": c["ars"], "es": c["es"], "gld": c["gld"]}))
+        .unwrap();
+        assert_eq!(cfg.es.reward_shift, 1.0);
+        assert_eq!(cfg.ars.directions, hdca_core::ArsConfig::default().directions);
     }
 }

@@ -48,7 +48,7 @@ pub fn run(task: &str, policy: &Path, episodes: usize, seed: u64, as_json: bool)
                 worker_args: vec![],
                 depth: 1,
             })?;
-            let evals = vec![EvalRequest { index: 0, deltas: vec![], seeds, noise: None }];
+            let evals = vec![EvalRequest { index: 0, deltas: vec![], seeds, noise: None, block: vec![] }];
             let p = Proposal { iteration: 0, block: vec![], evals, confirmation: false };
             let mut r = farm.evaluate(&p, &params, norm.as_ref())?;
             farm.shutdown();

@@ -518,6 +518,8 @@ fn print_summary(summary: &train::Summary) {
             "last_mean": last.map(|r| r.current.mean),
             "last_std": last.map(|r| r.current.std()),
             "stop": last.and_then(|r| r.stop.as_ref()).map(|s| s.to_string()),
+            "verified": train::verified_json(last.and_then(|r| r.stop.as_ref())),
+            "env_steps": last.map(|r| r.env_steps),
         })
     );
 }

@@ -51,6 +51,62 @@ pub struct ConfigFile {
     pub es: Option<EsSection>,
     /// GLD baseline section.
     pub gld: Option<GldSection>,
+    /// Sequential evaluation (`[hdca] evaluation = "screen-confirm"`).
+    pub screen: Option<ScreenSection>,
+    /// Search geometry of HDCA/ABCA candidates.
+    pub geometry: Option<GeometrySection>,
+    /// The training objective (reward shaping) of every method.
+    pub objective: Option<ObjectiveSection>,
+    /// The verified stop.
+    pub verify: Option<VerifySection>,
+}
+
+/// `[screen]`: screen-confirm settings.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct ScreenSection {
+    /// Rollouts per survivor per screening round.
+    pub rollouts: Option<usize>,
+    /// Screening rounds (the better half survives each but the last).
+    pub rounds: Option<usize>,
+    /// Paired confirmation rollouts (>= 2).
+    pub confirm_rollouts: Option<usize>,
+}
+
+/// `[geometry]`: where candidates are drawn.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct GeometrySection {
+    /// Radius multipliers of the search range, cycled over the candidates.
+    pub radii: Option<Vec<f64>>,
+    /// Move the base radius toward the winner's after an acceptance.
+    pub adapt_radius: Option<bool>,
+    /// Radius factor after an iteration without a better candidate.
+    pub shrink: Option<f64>,
+    /// A block drawn per candidate.
+    pub block_per_candidate: Option<bool>,
+    /// The last accepted step as an extra candidate.
+    pub momentum: Option<bool>,
+    /// Mirrored candidate pairs θ ± δ.
+    pub antithetic: Option<bool>,
+}
+
+/// `[objective]`: what tests and updates see.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct ObjectiveSection {
+    /// Subtracted from the return per environment step.
+    pub shift_per_step: Option<f64>,
+}
+
+/// `[verify]`: the verified stop.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct VerifySection {
+    /// Fresh episodes (0 = stop on mean − std alone, the paper's rule).
+    pub episodes: Option<usize>,
+    /// At most one verification per this many iterations.
+    pub interval: Option<u64>,
 }
 
 /// `[ars]`: Augmented Random Search (Mania et al. 2018).
@@ -81,6 +137,8 @@ pub struct EsSection {
     pub learning_rate: Option<f64>,
     /// L2 weight decay.
     pub weight_decay: Option<f64>,
+    /// Reward shift per step before ranking.
+    pub reward_shift: Option<f64>,
 }
 
 /// `[gld]`: gradientless descent with ball sampling (Golovin et al. 2019).
@@ -105,6 +163,8 @@ pub struct PolicySection {
     pub hidden: Option<usize>,
     /// Observation normalisation (ARS V2).
     pub normalize: Option<bool>,
+    /// Freeze the normalisation statistics after this many iterations.
+    pub normalize_until: Option<u64>,
 }
 
 /// Policy kinds a config can name.
@@ -139,6 +199,8 @@ pub struct HdcaSection {
     pub common_random_numbers: Option<bool>,
     /// Re-evaluate the winner with fresh rollouts before accepting.
     pub confirm: Option<bool>,
+    /// fixed | screen-confirm.
+    pub evaluation: Option<hdca_core::Evaluation>,
 }
 
 /// `[stop]`.
@@ -175,7 +237,7 @@ impl ConfigFile {
         overlay!(self, other, task, algo, seed);
         if let Some(p) = &other.policy {
             let mine = self.policy.get_or_insert_with(Default::default);
-            overlay!(mine, p, kind, bias, hidden, normalize);
+            overlay!(mine, p, kind, bias, hidden, normalize, normalize_until);
         }
         if let Some(h) = &other.hdca {
             let mine = self.hdca.get_or_insert_with(Default::default);
@@ -190,7 +252,8 @@ impl ConfigFile {
                 reevaluate_current,
                 correction,
                 common_random_numbers,
-                confirm
+                confirm,
+                evaluation
             );
         }
         if let Some(s) = &other.stop {
@@ -203,11 +266,27 @@ impl ConfigFile {
         }
         if let Some(e) = &other.es {
             let mine = self.es.get_or_insert_with(Default::default);
-            overlay!(mine, e, sigma, pairs, learning_rate, weight_decay);
+            overlay!(mine, e, sigma, pairs, learning_rate, weight_decay, reward_shift);
         }
         if let Some(g) = &other.gld {
             let mine = self.gld.get_or_insert_with(Default::default);
             overlay!(mine, g, max_radius, radii);
+        }
+        if let Some(x) = &other.screen {
+            let mine = self.screen.get_or_insert_with(Default::default);
+            overlay!(mine, x, rollouts, rounds, confirm_rollouts);
+        }
+        if let Some(x) = &other.geometry {
+            let mine = self.geometry.get_or_insert_with(Default::default);
+            overlay!(mine, x, radii, adapt_radius, shrink, block_per_candidate, momentum, antithetic);
+        }
+        if let Some(x) = &other.objective {
+            let mine = self.objective.get_or_insert_with(Default::default);
+            overlay!(mine, x, shift_per_step);
+        }
+        if let Some(x) = &other.verify {
+            let mine = self.verify.get_or_insert_with(Default::default);
+            overlay!(mine, x, episodes, interval);
         }
     }
 }
@@ -318,25 +397,63 @@ impl Settings {
             correction: h.correction.unwrap_or_default(),
             common_random_numbers: h.common_random_numbers.unwrap_or(false),
             confirm: h.confirm.unwrap_or(false),
-            baseline: {
-                let (a, e, g) = (
-                    cfg.ars.clone().unwrap_or_default(),
-                    cfg.es.clone().unwrap_or_default(),
-                    cfg.gld.clone().unwrap_or_default(),
-                );
-                let d = hdca_core::baselines::BaselineConfig::default();
-                hdca_core::baselines::BaselineConfig {
-                    ars_step_size: a.step_size.unwrap_or(d.ars_step_size),
-                    ars_noise: a.noise.unwrap_or(d.ars_noise),
-                    ars_directions: a.directions.unwrap_or(d.ars_directions),
-                    ars_top: a.top.unwrap_or(d.ars_top),
-                    ars_reward_shift: a.reward_shift.unwrap_or(d.ars_reward_shift),
-                    es_sigma: e.sigma.unwrap_or(d.es_sigma),
-                    es_pairs: e.pairs.unwrap_or(d.es_pairs),
-                    es_learning_rate: e.learning_rate.unwrap_or(d.es_learning_rate),
-                    es_weight_decay: e.weight_decay.unwrap_or(d.es_weight_decay),
-                    gld_max_radius: g.max_radius.unwrap_or(d.gld_max_radius),
-                    gld_radii: g.radii.unwrap_or(d.gld_radii),
+            evaluation: h.evaluation.unwrap_or_default(),
+            screen: {
+                let (x, d) = (cfg.screen.clone().unwrap_or_default(), hdca_core::ScreenConfig::default());
+                hdca_core::ScreenConfig {
+                    rollouts: x.rollouts.unwrap_or(d.rollouts),
+                    rounds: x.rounds.unwrap_or(d.rounds),
+                    confirm_rollouts: x.confirm_rollouts.unwrap_or(d.confirm_rollouts),
+                }
+            },
+            geometry: {
+                let (x, d) = (cfg.geometry.clone().unwrap_or_default(), hdca_core::Geometry::default());
+                hdca_core::Geometry {
+                    radii: x.radii.unwrap_or(d.radii),
+                    adapt_radius: x.adapt_radius.unwrap_or(d.adapt_radius),
+                    shrink: x.shrink.unwrap_or(d.shrink),
+                    block_per_candidate: x.block_per_candidate.unwrap_or(d.block_per_candidate),
+                    momentum: x.momentum.unwrap_or(d.momentum),
+                    antithetic: x.antithetic.unwrap_or(d.antithetic),
+                }
+            },
+            objective: hdca_core::Objective {
+                shift_per_step: cfg.objective.as_ref().and_then(|o| o.shift_per_step).unwrap_or(0.0),
+            },
+            verify: {
+                let (x, d) = (cfg.verify.clone().unwrap_or_default(), hdca_core::VerifyConfig::default());
+                hdca_core::VerifyConfig {
+                    episodes: x.episodes.unwrap_or(d.episodes),
+                    interval: x.interval.unwrap_or(d.interval),
+                }
+            },
+            // 0 means never, so that an overlay can switch a default warm-up off.
+            normalize_until: p.normalize_until.filter(|&n| n > 0),
+            ars: {
+                let (a, d) = (cfg.ars.clone().unwrap_or_default(), hdca_core::ArsConfig::default());
+                hdca_core::ArsConfig {
+                    step_size: a.step_size.unwrap_or(d.step_size),
+                    noise: a.noise.unwrap_or(d.noise),
+                    directions: a.directions.unwrap_or(d.directions),
+                    top: a.top.unwrap_or(d.top),
+                    reward_shift: a.reward_shift.unwrap_or(d.reward_shift),
+                }
+            },
+            es: {
+                let (e, d) = (cfg.es.clone().unwrap_or_default(), hdca_core::EsConfig::default());
+                hdca_core::EsConfig {
+                    sigma: e.sigma.unwrap_or(d.sigma),
+                    pairs: e.pairs.unwrap_or(d.pairs),
+                    learning_rate: e.learning_rate.unwrap_or(d.learning_rate),
+                    weight_decay: e.weight_decay.unwrap_or(d.weight_decay),
+                    reward_shift: e.reward_shift.unwrap_or(d.reward_shift),
+                }
+            },
+            gld: {
+                let (g, d) = (cfg.gld.clone().unwrap_or_default(), hdca_core::GldConfig::default());
+                hdca_core::GldConfig {
+                    max_radius: g.max_radius.unwrap_or(d.max_radius),
+                    radii: g.radii.unwrap_or(d.radii),
                 }
             },
         };

@@ -251,10 +251,17 @@ pub fn run(
     write_live(run_dir, evaluator);
     evaluator.wait_ready()?;
 
+    // Evaluation time and rollouts of the iteration's rounds so far (an iteration may take
+    // several ask/tell rounds: confirmation, screening, verification).
+    let (mut iter_secs, mut iter_rollouts) = (0.0f64, 0usize);
+    let mut round1: Option<(Vec<f64>, Option<Normalizer>, u64)> = None;
     while let Ok(proposal) = s.opt.ask() {
         let norm = s.opt.obs_stats().map(Normalizer::from_stats);
         let params_before = s.opt.params().to_vec();
         let count_before = s.opt.obs_stats().map_or(0, |st| st.count);
+        // θ^i and its normalisation, as of the iteration's first round (they do not change
+        // until the iteration ends).
+        round1.get_or_insert_with(|| (params_before.clone(), norm.clone(), count_before));
         let t0 = Instant::now();
         let results = match evaluator.evaluate(&proposal, &params_before, norm.as_ref()) {
             Ok(r) => r,
@@ -273,13 +280,16 @@ pub fn run(
                 return Err(e);
             }
         };
-        let eval_secs = t0.elapsed().as_secs_f64();
+        iter_secs += t0.elapsed().as_secs_f64();
+        iter_rollouts += proposal.evals.iter().map(|e| e.seeds.len()).sum::<usize>();
         let report = s.opt.tell(&results).context("optimizer rejected the results")?;
-        if report.awaiting_confirmation {
-            // Same iteration, one more round: the winner on fresh rollouts. Nothing is recorded
-            // until the iteration ends (a resume re-runs both rounds identically).
+        if report.round_pending {
+            // Same iteration, one more round. Nothing is recorded until the iteration ends (a
+            // resume re-runs all of its rounds identically).
             continue;
         }
+        let (params_before, norm, count_before) = round1.take().expect("set in the first round");
+        let (eval_secs, rollouts_this) = (std::mem::take(&mut iter_secs), std::mem::take(&mut iter_rollouts) as f64);
         let total_elapsed = s.elapsed_before + started.elapsed().as_secs_f64();
         let score = report.current.mean - report.current.std();
         // θ^i (the policy just measured) is what the score belongs to.
@@ -292,13 +302,17 @@ pub fn run(
         let count_after = s.opt.obs_stats().map_or(0, |st| st.count);
         PolicyFile::from_params(&task_name, spec, s.opt.params(), norm_after.as_ref().map(|n| (n, count_after)))
             .write(&run_dir.join("policy.json"))?;
-        let rollouts_this = (proposal.evals.len() * settings.hdca.rollouts) as f64;
         let (restarts, requeued) = evaluator.fault_counters();
         let line = json!({
             "iteration": report.iteration,
             "mean": report.current.mean,
             "std": report.current.std(),
             "mean_minus_std": score,
+            "shaped_mean": finite_or_null(report.current_shaped.mean),
+            "shaped_std": finite_or_null(report.current_shaped.std()),
+            "radius": report.radius,
+            "rounds": report.rounds,
+            "verification": report.verification,
             "accepted": report.accepted,
             "best_candidate": report.best_candidate,
             "best_mean": finite_or_null(report.best_mean),
@@ -316,6 +330,7 @@ pub fn run(
             "sim_warnings": report.sim_warnings,
             "confirmation_failed": report.confirmation_failed,
             "stop": report.stop.as_ref().map(|r| r.to_string()),
+            "verified": verified_json(report.stop.as_ref()),
         });
         writeln!(metrics, "{line}")?;
         metrics.flush()?;
@@ -347,6 +362,9 @@ pub fn run(
         "state": "finished",
         "iteration": s.opt.iteration(),
         "stop": s.opt.stopped().map(|r| r.to_string()),
+        "verified": verified_json(s.opt.stopped()),
+        "env_steps": s.opt.state().env_steps,
+        "verification_env_steps": s.opt.verification_env_steps(),
         "elapsed_s": s.elapsed_before + started.elapsed().as_secs_f64(),
     });
     write_atomic(&run_dir.join("status.json"), format!("{status:#}\n").as_bytes())?;
@@ -359,6 +377,18 @@ fn write_live(run_dir: &Path, ev: &dyn Evaluator) {
     let doc = json!({"supervisor_pid": std::process::id(), "run_id": ev.run_id(), "worker_pids": ev.worker_pids(),
                      "worker_restarts_this_session": r, "jobs_requeued_this_session": q});
     let _ = write_atomic(&run_dir.join("live.json"), format!("{doc:#}\n").as_bytes());
+}
+
+/// Whether a stop was a verified one: null while not stopped at the target, else `false` (the
+/// paper's unverified rule) or the verification (episodes, mean, std, mean − std).
+pub fn verified_json(stop: Option<&hdca_core::StopReason>) -> serde_json::Value {
+    match stop {
+        Some(hdca_core::StopReason::TargetReached { verified: Some(v), .. }) => json!({
+            "episodes": v.episodes, "mean": v.mean, "std": v.std, "mean_minus_std": v.mean - v.std,
+        }),
+        Some(hdca_core::StopReason::TargetReached { verified: None, .. }) => json!(false),
+        _ => serde_json::Value::Null,
+    }
 }
 
 fn finite_or_null(x: f64) -> serde_json::Value {

@@ -770,7 +770,7 @@ impl Farm {
                         self.policies_sent += 1;
                     }
                     let e = &proposal.evals[req];
-                    let block: &[u32] = if e.deltas.is_empty() { &[] } else { &proposal.block };
+                    let block: &[u32] = e.block_in(proposal);
                     let job_id = self.next_job;
                     self.next_job += 1;
                     let (dense, words) = match &e.noise {

@@ -3,8 +3,8 @@
 
 use std::time::Duration;
 
+use hdca_core::DenseNoise;
 use hdca_core::EvalRequest;
-use hdca_core::baselines::DenseNoise;
 use hdca_policy::{Architecture, Normalizer, PolicySpec};
 use hdca_proto::*;
 use hdca_tasks::{Runner, TaskId, models_dir};
@@ -208,7 +208,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), FarmError> {
                         inject(&f.kind);
                     }
                     let noise = job.dense.map(|(seed, scale, ball)| DenseNoise { seed, scale, ball });
-                    let req = EvalRequest { index: 0, deltas: job.deltas, seeds: job.seeds, noise };
+                    let req = EvalRequest { index: 0, deltas: job.deltas, seeds: job.seeds, noise, block: vec![] };
                     let mut r = runner.evaluate_request(&mut params, &job.block, &req, norm.as_ref());
                     let mut job_id = h.job_id;
                     let mut protocol = PROTOCOL_VERSION;

@@ -1,4 +1,4 @@
-use hdca_core::baselines::dense_noise;
+use hdca_core::dense_noise;
 use hdca_core::{EvalRequest, EvalResult, Proposal, RunningStats};
 use hdca_policy::{Normalizer, PolicySpec, Workspace};
 
@@ -120,6 +120,6 @@ impl Runner {
         proposal: &Proposal,
         norm: Option<&Normalizer>,
     ) -> Vec<EvalResult> {
-        proposal.evals.iter().map(|req| self.evaluate_request(base, &proposal.block, req, norm)).collect()
+        proposal.evals.iter().map(|req| self.evaluate_request(base, req.block_in(proposal), req, norm)).collect()
     }
 }
