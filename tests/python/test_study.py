@@ -1,0 +1,181 @@
+"""Tests of scripts/study.py (stdlib only: runs under plain python3, without the venv)."""
+
+import importlib.util
+import json
+import math
+import pathlib
+import tempfile
+import tomllib
+import unittest
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+_spec = importlib.util.spec_from_file_location("study", ROOT / "scripts" / "study.py")
+study = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(study)
+
+INF = math.inf
+
+
+class MannWhitney(unittest.TestCase):
+    def test_hand_computed(self):
+        # x = [1, 2, inf] vs y = [3, inf, inf]. Pairs won by x: 1 and 2 beat all three (6),
+        # inf vs 3 loses, inf vs inf ties twice (2 x 1/2): U = 7, E[U] = 4.5.
+        # Ties: one group of three infs, t^3 - t = 24; n = 6.
+        # var = 3*3/12 * (7 - 24/30) = 4.65; z = (7 - 4.5 - 0.5) / sqrt(4.65) = 0.927478;
+        # p = 1 - Phi(z) = 0.176839 (scipy.stats.mannwhitneyu(-x, -y, alternative="greater",
+        # method="asymptotic") gives the same).
+        u, z, p = study.mann_whitney_u([1, 2, INF], [3, INF, INF])
+        self.assertEqual(u, 7.0)
+        self.assertAlmostEqual(z, 2.0 / math.sqrt(4.65), places=12)
+        self.assertAlmostEqual(p, 0.176839, places=5)
+
+    def test_direction_and_degenerate(self):
+        _, z_small, p_small = study.mann_whitney_u([1, 2, 3], [4, 5, 6])
+        _, _, p_big = study.mann_whitney_u([4, 5, 6], [1, 2, 3])
+        self.assertGreater(z_small, 0)
+        self.assertLess(p_small, 0.05)
+        self.assertGreater(p_big, 0.9)
+        u, z, p = study.mann_whitney_u([INF, INF], [INF, INF])  # all failed: no evidence
+        self.assertEqual((u, p), (2.0, 1.0))
+        self.assertTrue(math.isnan(z))
+        self.assertIsNone(study.mann_whitney_u([], [1]))
+
+    def test_quantile(self):
+        self.assertEqual(study.quantile([5], 0.25), 5)
+        self.assertEqual(study.quantile([1, 2, 3, 4], 0.25), 1.75)
+        self.assertEqual(study.quantile([4, 1, 3, 2], 0.75), 3.25)
+
+
+class Toml(unittest.TestCase):
+    def test_round_trip(self):
+        doc = {
+            "task": "Hopper",
+            "seed": 3,
+            "hdca": {"evaluation": "screen-confirm", "alpha": 0.1, "search-range": 1e-05, "candidates": 8},
+            "geometry": {"radii": [0.5, 1.0, 2.0], "momentum": False, "adapt-radius": True},
+            "odd": {"a key": 'quote " and \\ backslash\n', "big": 1e300, "neg": -2, "ints": [1, 2]},
+        }
+        self.assertEqual(tomllib.loads(study.toml_dumps(doc)), doc)
+
+    def test_apply_set_on_overlay(self):
+        base = tomllib.loads((ROOT / "configs/study/overlays/screen.toml").read_text())
+        merged = study.apply_set(base, {"geometry.momentum": False, "objective.shift-per-step": 0.0, "verify.new": 1})
+        back = tomllib.loads(study.toml_dumps(merged))
+        self.assertIs(back["geometry"]["momentum"], False)
+        self.assertEqual(back["objective"]["shift-per-step"], 0.0)
+        self.assertEqual(back["hdca"]["evaluation"], "screen-confirm")
+        self.assertEqual(back["verify"], {"episodes": 100, "interval": 5, "new": 1})
+
+
+def write_run(d, *, target, status, means, accepted=(), best_means=None, steps_per_iter=1000):
+    """A fake run folder in the format hdca-farm writes."""
+    d.mkdir(parents=True)
+    (d / "config.toml").write_text(f'task = "Hopper"\nalgo = "hdca"\n[stop]\ntarget = {target}\n')
+    lines = []
+    for i, m in enumerate(means):
+        lines.append(json.dumps({
+            "iteration": i, "mean": m, "std": 1.0, "mean_minus_std": m - 1.0, "accepted": i in accepted,
+            "best_mean": (best_means or {}).get(i), "env_steps": (i + 1) * steps_per_iter, "elapsed_s": float(i + 1),
+        }))
+    (d / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+    if status is not None:
+        (d / "status.json").write_text(json.dumps(status))
+
+
+class Report(unittest.TestCase):
+    def setUp(self):
+        self.tmp = tempfile.TemporaryDirectory()
+        self.dir = pathlib.Path(self.tmp.name)
+        plan_text = f"""
+name = "fake"
+report = "{self.dir}/report.md"
+phase = "tuning"
+tasks = ["Hopper"]
+seeds = [1, 2]
+budget = 5000
+workers = 2
+baseline = "ars"
+out = "{self.dir}/runs"
+[variants.ars]
+algo = "ars"
+[variants.new]
+algo = "hdca"
+config = "configs/study/overlays/screen.toml"
+set = {{ "geometry.momentum" = false }}
+"""
+        (self.dir / "fake.toml").write_text(plan_text)
+        self.plan = study.load_plan(self.dir / "fake.toml")
+        runs = self.dir / "runs" / "Hopper"
+        verified = {"episodes": 100, "mean": 105.0, "std": 3.0, "mean_minus_std": 102.0}
+        # ars seed 1: budget spent, not verified; seed 2: never started.
+        write_run(runs / "ars/seed1", target=100.0, means=[10, 20, 30, 40, 50],
+                  status={"state": "finished", "iteration": 5, "stop": "budget", "verified": None,
+                          "env_steps": 5000, "elapsed_s": 50.0})
+        # new seed 1: verified at 3000 env steps. Accepted at 0 (best 50; next mean 30 < 50 - 10:
+        # a regression) and at 1 (best 35; next 104 is fine).
+        write_run(runs / "new/seed1", target=100.0, means=[20, 30, 104], accepted={0, 1}, best_means={0: 50.0, 1: 35.0},
+                  status={"state": "finished", "iteration": 3, "stop": "target", "verified": verified,
+                          "env_steps": 3000, "elapsed_s": 30.0})
+        # new seed 2: interrupted with a checkpoint (resumed next time; not done).
+        write_run(runs / "new/seed2", target=100.0, means=[5, 6],
+                  status={"state": "interrupted", "iteration": 2, "elapsed_s": 7.0})
+        (runs / "new/seed2/checkpoints").mkdir()
+        (runs / "new/seed2/checkpoints/iter-00000002.json").write_text("{}")
+
+    def tearDown(self):
+        self.tmp.cleanup()
+
+    def test_actions(self):
+        acts = {(v.name, seed): (action, argv) for _, v, seed, _, action, argv in study.plan_runs(self.plan)}
+        self.assertEqual(acts["ars", 1][0], "skip")
+        self.assertEqual(acts["new", 2][0], "resume")
+        self.assertIn("resume", acts["new", 2][1])
+        action, argv = acts["ars", 2]
+        self.assertEqual(action, "start")
+        self.assertNotIn("--config", argv)
+        self.assertEqual(argv[argv.index("--max-env-steps") + 1], "5000")
+        study.write_overlay(self.plan, "Hopper", self.plan.variants[1])
+        overlay = tomllib.loads((self.dir / "runs/Hopper/new/overlay.toml").read_text())
+        self.assertIs(overlay["geometry"]["momentum"], False)
+        self.assertEqual(overlay["screen"]["confirm-rollouts"], 6)
+
+    def test_report(self):
+        report = study.write_report(self.plan, plots=False)
+        text = report.read_text()
+        self.assertTrue(text.startswith("# Tuning study"))
+        rows = {}  # the first table's rows (the rank test's rows also start with a variant)
+        for line in text.splitlines():
+            if line.startswith("| `"):
+                rows.setdefault(line.split(" | ")[0], line)
+        self.assertIn("| `ars` | 1 / 2 | 0 / 1 | – |", text)
+        self.assertIn("| s1: best 49.0 |", rows["| `ars`"])  # seed 2 has no folder
+        new = rows["| `new`"]
+        self.assertIn("| 1 / 2 | 1 / 1 | 3.0k [3.0k–3.0k] | 3 | 30 s |", new)
+        self.assertIn("s1: 105.0 ± 3.0 ✓; s2: best 5.0", new)
+        self.assertIn("| 1/2 (50%) |", new)
+        self.assertTrue(new.endswith("| 5.0k |"))  # 3000 + 2000 env steps
+        # Rank test: new [3000] vs ars [inf] (done runs only): U = 1, var = 1/12 * 3, z = 0, p = 0.5.
+        self.assertEqual(study.mann_whitney_u([3000], [INF]), (1.0, 0.0, 0.5))
+        z, p = 0.0, 0.5
+        self.assertIn(f"| `new` | 1 | 1 | 1 | {z:.3f} | {p:.4f} |", text)
+        self.assertIn("Total env steps spent by this plan: 10,000", text)
+        self.assertIn("scripts/study", text)
+        # A second write replaces the section; another plan's section is kept.
+        report.write_text(text + "\n<!-- study:other:begin -->\nkeep\n<!-- study:other:end -->\n")
+        study.write_report(self.plan, plots=False)
+        again = report.read_text()
+        self.assertEqual(again.count("<!-- study:fake:begin -->"), 1)
+        self.assertEqual(again.count("# Tuning study"), 1)
+        self.assertIn("keep", again)
+
+    def test_curve(self):
+        a = [(0.0, 0.0), (1.0, 10.0)]
+        b = [(0.0, 10.0), (0.5, 20.0)]
+        pts = study.median_curve([a, b], [0.0, 0.5, 1.0])
+        self.assertEqual(pts[0], (0.0, 5.0, 0.0, 10.0))
+        self.assertEqual(pts[1], (0.5, 12.5, 5.0, 20.0))
+        self.assertEqual(pts[2], (1.0, 10.0, 10.0, 10.0))  # b stopped at 0.5
+
+
+if __name__ == "__main__":
+    unittest.main()
