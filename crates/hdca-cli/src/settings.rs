@@ -165,6 +165,8 @@ pub struct PolicySection {
     pub normalize: Option<bool>,
     /// Freeze the normalisation statistics after this many iterations.
     pub normalize_until: Option<u64>,
+    /// Re-express the first layer when the statistics move (needs a bias).
+    pub reexpress: Option<bool>,
 }
 
 /// Policy kinds a config can name.
@@ -237,7 +239,7 @@ impl ConfigFile {
         overlay!(self, other, task, algo, seed);
         if let Some(p) = &other.policy {
             let mine = self.policy.get_or_insert_with(Default::default);
-            overlay!(mine, p, kind, bias, hidden, normalize, normalize_until);
+            overlay!(mine, p, kind, bias, hidden, normalize, normalize_until, reexpress);
         }
         if let Some(h) = &other.hdca {
             let mine = self.hdca.get_or_insert_with(Default::default);
@@ -429,6 +431,21 @@ impl Settings {
             },
             // 0 means never, so that an overlay can switch a default warm-up off.
             normalize_until: p.normalize_until.filter(|&n| n > 0),
+            reexpress: match (p.reexpress.unwrap_or(false) && p.normalize.unwrap_or(false), arch) {
+                (false, _) => None,
+                (true, Architecture::Linear { bias: false }) => {
+                    return Err(UserError(
+                        "policy.reexpress needs a bias to absorb the mean's shift: set [policy] bias = true".into(),
+                    )
+                    .into());
+                }
+                (true, Architecture::Linear { bias: true }) => {
+                    Some(hdca_core::FirstLayer { rows: task.act_dim(), cols: task.obs_dim() })
+                }
+                (true, Architecture::Mlp { hidden }) => {
+                    Some(hdca_core::FirstLayer { rows: hidden, cols: task.obs_dim() })
+                }
+            },
             ars: {
                 let (a, d) = (cfg.ars.clone().unwrap_or_default(), hdca_core::ArsConfig::default());
                 hdca_core::ArsConfig {

@@ -117,6 +117,22 @@ pub struct HdcaConfig {
     /// so the incumbent's behaviour no longer moves under the test. None: they never freeze.
     #[serde(default)]
     pub normalize_until: Option<u64>,
+    /// When the observation statistics move, re-express the policy's first layer so that its
+    /// function is unchanged (see [`FirstLayer`]). None: the statistics change the incumbent.
+    #[serde(default)]
+    pub reexpress: Option<FirstLayer>,
+}
+
+/// Where the first layer sits in the flat parameter vector: `W` (rows × cols, row-major) at
+/// offset 0, then its bias (rows). With z = (o − μ)/s, new statistics (μ′, s′) keep W·z + b
+/// unchanged under W′ = W·diag(s′/s) and b′ = b + W·((μ′ − μ)/s); without a bias the shift of
+/// the mean could not be absorbed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FirstLayer {
+    /// Output units of the first layer (actions of a linear policy, hidden units of an MLP).
+    pub rows: usize,
+    /// Observation size.
+    pub cols: usize,
 }
 
 impl Default for HdcaConfig {
@@ -144,6 +160,7 @@ impl Default for HdcaConfig {
             objective: Objective::default(),
             verify: VerifyConfig::default(),
             normalize_until: None,
+            reexpress: None,
         }
     }
 }
@@ -313,6 +330,14 @@ impl HdcaConfig {
         let g = &self.geometry;
         if g.radii.is_empty() || g.radii.iter().any(|m| !(m.is_finite() && *m > 0.0)) {
             return bad("geometry.radii", format!("must be a non-empty list of positive numbers, got {:?}", g.radii));
+        }
+        if let Some(f) = self.reexpress
+            && f.rows * (f.cols + 1) > dim
+        {
+            return bad(
+                "reexpress",
+                format!("a {}×{} first layer with bias does not fit {dim} parameters", f.rows, f.cols),
+            );
         }
         if !(g.shrink > 0.0 && g.shrink <= 1.0) {
             return bad("geometry.shrink", format!("must lie in (0, 1], got {}", g.shrink));

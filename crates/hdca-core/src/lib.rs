@@ -55,7 +55,8 @@ pub mod welch;
 
 pub use ars::ArsConfig;
 pub use config::{
-    Algorithm, Correction, Evaluation, Geometry, HdcaConfig, Objective, ScreenConfig, Termination, VerifyConfig,
+    Algorithm, Correction, Evaluation, FirstLayer, Geometry, HdcaConfig, Objective, ScreenConfig, Termination,
+    VerifyConfig,
 };
 pub use dense::{DenseNoise, dense_noise};
 pub use error::CoreError;

@@ -276,8 +276,12 @@ impl Hdca {
         if let Some(own) = st.obs_stats.as_mut()
             && !frozen
         {
+            let before = st.config.reexpress.map(|_| (own.mean.clone(), own.std()));
             for r in &spent.stats {
                 own.merge(r);
+            }
+            if let (Some(layer), Some((mean, std))) = (st.config.reexpress, before) {
+                reexpress(&mut st.params, layer, (&mean, &std), (&own.mean, &own.std()));
             }
         }
         report.iteration_env_steps = spent.env_steps;
@@ -428,6 +432,23 @@ impl Hdca {
     }
 }
 
+/// Rewrite the first layer for new normalisation statistics so that W·(o − μ)/s + b is the same
+/// function of o before and after (up to rounding).
+fn reexpress(params: &mut [f64], layer: crate::config::FirstLayer, old: (&[f64], &[f64]), new: (&[f64], &[f64])) {
+    let (rows, cols) = (layer.rows, layer.cols);
+    let (w, rest) = params.split_at_mut(rows * cols);
+    let b = &mut rest[..rows];
+    for r in 0..rows {
+        let row = &mut w[r * cols..(r + 1) * cols];
+        let mut shift = 0.0;
+        for (c, w) in row.iter_mut().enumerate() {
+            shift += *w * (new.0[c] - old.0[c]) / old.1[c];
+            *w *= new.1[c] / old.1[c];
+        }
+        b[r] += shift;
+    }
+}
+
 /// Keep an adapted radius within a factor 20 of the configured search range.
 pub(crate) fn clamp_radius(r: f64, base: f64) -> f64 {
     r.clamp(base / 20.0, base * 20.0)
@@ -500,5 +521,31 @@ impl Optimizer for Hdca {
 
     fn state(&self) -> OptimizerState {
         self.state.clone()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reexpressed_first_layer_computes_the_same_function() {
+        let layer = crate::config::FirstLayer { rows: 2, cols: 3 };
+        let mut params = vec![0.3, -1.2, 0.7, 2.0, 0.1, -0.4, 0.05, -0.6, 9.0];
+        let (m0, s0) = (vec![0.1, -2.0, 5.0], vec![1.0, 0.5, 3.0]);
+        let (m1, s1) = (vec![0.4, -1.0, 4.0], vec![2.0, 0.25, 1.5]);
+        let f = |p: &[f64], m: &[f64], s: &[f64], o: &[f64]| -> Vec<f64> {
+            (0..2).map(|r| (0..3).map(|c| p[r * 3 + c] * (o[c] - m[c]) / s[c]).sum::<f64>() + p[6 + r]).collect()
+        };
+        let obs = [[1.0, 2.0, 3.0], [-4.0, 0.5, 10.0], [0.0, 0.0, 0.0]];
+        let before: Vec<Vec<f64>> = obs.iter().map(|o| f(&params, &m0, &s0, o)).collect();
+        reexpress(&mut params, layer, (&m0, &s0), (&m1, &s1));
+        for (o, want) in obs.iter().zip(&before) {
+            let got = f(&params, &m1, &s1, o);
+            for (g, w) in got.iter().zip(want) {
+                assert!((g - w).abs() < 1e-12, "{g} vs {w}");
+            }
+        }
+        assert_eq!(params[8], 9.0, "parameters after the first layer's bias are untouched");
     }
 }
