@@ -1,168 +1,515 @@
-"""Aggregate the runs of scripts/reproduce into docs/reproduction.md and docs/curve-<task>.png.
+"""Aggregate the runs of scripts/reproduce into docs/reproduction.md and docs/curve-<task>.png,
+and write the merged --config overlays scripts/reproduce passes to its "paper" rows.
 
     python scripts/reproduce_report.py RUNS_DIR DOCS_DIR
+    python scripts/reproduce_report.py --overlay OUT.toml --base A.toml [--base B.toml] [--set KEY=VALUE]
 
-A run reached its task's threshold when its metrics.jsonl has an iteration whose current-policy
-mean - std >= threshold (the run stops there); the number of training iterations is that line's
-`iteration` (updates made before the threshold was met, the paper's count).
+Runs are the folders RUNS_DIR/<Task>-<method>-seed<S> (method: hdca-paper, hdca, ars-paper, ars,
+es, gld, or a variant name starting with the algorithm, e.g. ars-n32). A run SUCCEEDS iff its
+status.json `verified` is an object: a verified stop (the current policy's mean - std over its M
+rollouts reached the target and V fresh episodes then averaged >= the target). Its env steps
+(verification included) and the iteration of its stopping line are the cost of the success (the
+iteration counts the updates made before it, the paper's count). Every other run is a failure
+shown with the 100-episode evaluation of its final policy (RUN/eval-100.json) when there is one.
+Runs from older layouts (no `verified` anywhere) get their own rows, never counted as verified.
+
+The overlay mode needs only the standard library (no matplotlib).
 """
 
+import argparse
 import datetime
 import json
+import os
 import pathlib
 import platform
+import re
+import shlex
 import statistics
 import sys
 import tomllib
+from dataclasses import dataclass, field
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+SCRIPTS = pathlib.Path(__file__).resolve().parent
+ROOT = SCRIPTS.parent
+sys.path.insert(0, str(SCRIPTS))
+import study  # noqa: E402  (toml_dumps, apply_set, quantile, median_curve, fmt_secs)
 
 LUNAR = "gym:LunarLanderContinuous-v3"
-THRESHOLD = {"Swimmer": 325.0, "Hopper": 3120.0, "HalfCheetah": 3430.0, LUNAR: 200.0}
-TITLE = {"Swimmer": "Swimmer-v5", "Hopper": "Hopper-v5", "HalfCheetah": "HalfCheetah-v5", LUNAR: "LunarLanderContinuous-v3"}
-SLUG = {"Swimmer": "swimmer", "Hopper": "hopper", "HalfCheetah": "halfcheetah", LUNAR: "lunarlander"}
+TASKS = ["Swimmer", "Hopper", "HalfCheetah", "Walker2d", LUNAR]
+SHORT = {LUNAR: "LunarLander"}  # the task as the first part of a run folder's name
+THRESHOLD = {"Swimmer": 325.0, "Hopper": 3120.0, "HalfCheetah": 3430.0, "Walker2d": 4390.0, LUNAR: 200.0}
+TITLE = {"Swimmer": "Swimmer-v5", "Hopper": "Hopper-v5", "HalfCheetah": "HalfCheetah-v5", "Walker2d": "Walker2d-v5",
+         LUNAR: "LunarLanderContinuous-v3"}
+SLUG = {"Swimmer": "swimmer", "Hopper": "hopper", "HalfCheetah": "halfcheetah", "Walker2d": "walker2d", LUNAR: "lunarlander"}
 PAPER = {  # average training iterations (paper Tables 1 and 2); None = not in the paper
     "Swimmer": {"hdca": "2.2 ± 0.75", "ars": "25.6 ± 2.65", "gld": "2.2 ± 0.4", "es": None},
     "Hopper": {"hdca": "80.8 ± 30.9", "ars": "121 ± 34.9", "gld": "393 ± 245", "es": None},
     "HalfCheetah": {"hdca": "116 ± 72.8", "ars": "93.6 ± 11.3", "gld": "did not converge at 500", "es": None},
     LUNAR: {"hdca": "4.4 ± 0.80 (HDCA-10)", "ars": "20.8", "es": "18.4", "gld": None},
 }
-ORDER = ["hdca", "abca", "ars", "es", "gld"]
+LABEL = {"hdca-paper": "HDCA (paper)", "hdca": "HDCA (ours)", "ars-paper": "ARS (paper)", "ars": "ARS", "es": "ES",
+         "gld": "GLD", "abca": "ABCA"}
+ORDER = ["hdca-paper", "hdca", "abca", "ars-paper", "ars", "es", "gld"]
+# The rows scripts/reproduce runs by default (for the "not run yet" list).
+STANDARD = {t: ["hdca-paper", "hdca", "ars", "es", "gld"] for t in TASKS}
+STANDARD[LUNAR] = ["hdca-paper", "hdca", "ars-paper", "ars", "es", "gld"]
+NAME_RE = re.compile(r"^(?P<task>[A-Za-z0-9]+)-(?P<method>.+)-seed(?P<seed>\d+)$")
 
 
-def load(run):
-    cfg = tomllib.loads((run / "config.toml").read_text())
-    lines = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines() if l.strip()]
-    status = json.loads((run / "status.json").read_text()) if (run / "status.json").exists() else {}
-    # `hdca-farm eval RUN --episodes 100 --seed 7 --json > RUN/eval-100.json`, where it was run:
-    # the final policy on 100 fresh episodes (the paper's "averaged over 100 trials").
-    ev = run / "eval-100.json"
-    status["eval"] = json.loads(ev.read_text()) if ev.exists() else None
-    return cfg, lines, status
+# --- overlays ---------------------------------------------------------------------------------
 
 
-def label(run, cfg):
-    """A table row: the method, or the variant the run directory names (TASK-VARIANT-seedN,
-    e.g. "hdca+crn+confirm" or "ars-n32"). Variants are settings beyond the paper's."""
-    middle = run.name.split("-", 1)[1].rsplit("-seed", 1)[0] if "-seed" in run.name else cfg["algo"]
-    return middle if middle.startswith(cfg["algo"]) else cfg["algo"]
+def deep_merge(base, over):
+    """`over`'s keys on top of `base` (tables merged key by key, other values replaced), in place."""
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(base.get(k), dict):
+            deep_merge(base[k], v)
+        else:
+            base[k] = v
+    return base
+
+
+def parse_set(item):
+    """"section.key=VALUE" (VALUE in TOML syntax: 100, 0.5, true, "text") -> (key, value)."""
+    key, sep, text = item.partition("=")
+    if not sep or not key.strip():
+        raise SystemExit(f"reproduce_report: --set {item!r}: expected KEY=VALUE")
+    try:
+        value = tomllib.loads(f"v = {text.strip()}")["v"]
+    except tomllib.TOMLDecodeError as e:
+        raise SystemExit(f"reproduce_report: --set {item!r}: {e}") from None
+    return key.strip(), value
+
+
+def write_overlay(out, bases, settings):
+    """One --config file: the base files merged in order, then the dotted settings."""
+    doc = {}
+    for b in bases:
+        deep_merge(doc, tomllib.loads(pathlib.Path(b).read_text()))
+    pairs = [parse_set(s) for s in settings]
+    study.apply_set(doc, dict(pairs))
+    parts = [rel(b) for b in bases] + [f"{k} = {study._toml_value(v)}" for k, v in pairs]
+    out = pathlib.Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(f"# Written by scripts/reproduce: {' + '.join(parts)}\n" + study.toml_dumps(doc))
+    tmp.replace(out)
+    return out
+
+
+# --- runs -------------------------------------------------------------------------------------
+
+
+def rel(p):
+    """A path as the report shows it: relative to the repository when inside it."""
+    p = pathlib.Path(p)
+    try:
+        return str(p.resolve().relative_to(ROOT))
+    except ValueError:
+        return str(p)
+
+
+def read_json(p):
+    try:
+        return json.loads(p.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+@dataclass
+class Run:
+    path: pathlib.Path
+    task: str
+    method: str  # the row: hdca-paper, hdca, ars, ..., or a variant name
+    algo: str
+    seed: int
+    cfg: dict
+    metrics: list
+    status: dict
+    eval: dict | None
+    command: str | None  # as recorded by scripts/reproduce when it started the run
+    legacy: bool = field(default=False)  # an older layout: nothing says whether it was verified
+
+    @property
+    def finished(self):
+        return self.status.get("state") == "finished"
+
+    @property
+    def verified(self):
+        v = self.status.get("verified")
+        return v if isinstance(v, dict) else None
+
+    @property
+    def success(self):
+        return self.finished and self.verified is not None
+
+    @property
+    def env_steps(self):
+        if self.status.get("env_steps") is not None:
+            return self.status["env_steps"]
+        return self.metrics[-1].get("env_steps", 0) if self.metrics else 0
+
+    @property
+    def elapsed(self):
+        if self.status.get("elapsed_s") is not None:
+            return self.status["elapsed_s"]
+        return self.metrics[-1].get("elapsed_s") if self.metrics else None
+
+    @property
+    def stop_iteration(self):
+        """The iteration of the verified stop: updates made before it (iterations count from 0)."""
+        line = next((m for m in self.metrics if isinstance(m.get("verified"), dict)), None)
+        return line["iteration"] if line is not None else self.status.get("iteration")
+
+    @property
+    def best(self):
+        xs = [m["mean_minus_std"] for m in self.metrics if m.get("mean_minus_std") is not None]
+        return max(xs) if xs else None
+
+    @property
+    def final(self):
+        """(mean, std, episodes, verified?) of the final policy on fresh episodes, or None."""
+        if self.success:
+            v = self.verified
+            return v["mean"], v["std"], v.get("episodes"), True
+        if self.eval and self.eval.get("mean") is not None:
+            return self.eval["mean"], self.eval.get("std", 0.0), self.eval.get("episodes", 100), False
+        return None
+
+    @property
+    def budget(self):
+        return self.cfg.get("stop", {}).get("max-env-steps")
+
+    @property
+    def verify_episodes(self):
+        return self.cfg.get("verify", {}).get("episodes", 0)
+
+
+def load_run(d, commands_dir):
+    """The run in folder d, or None when d is not a run (or never got going)."""
+    m = NAME_RE.match(d.name)
+    if not d.is_dir() or m is None:
+        return None
+    metrics = []
+    if (d / "metrics.jsonl").exists():
+        for line in (d / "metrics.jsonl").read_text().splitlines():
+            try:
+                metrics.append(json.loads(line))
+            except ValueError:
+                pass  # a line cut short by a crash
+    status = read_json(d / "status.json") or {}
+    if not metrics and not status:
+        return None
+    cfg = {}
+    if (d / "config.toml").exists():
+        try:
+            cfg = tomllib.loads((d / "config.toml").read_text())
+        except tomllib.TOMLDecodeError:
+            cfg = {}
+    short = m["task"]
+    task = cfg.get("task") or next((t for t, s in SHORT.items() if s == short), short)
+    middle = m["method"]
+    algo = cfg.get("algo") or re.split(r"[-+]", middle)[0]
+    method = middle if middle.startswith(algo) else algo
+    legacy = bool(metrics) and "verified" not in status and not any("verified" in x for x in metrics)
+    ev = read_json(d / "eval-100.json")
+    cmd_file = commands_dir / f"{d.name}.txt"
+    command = cmd_file.read_text().strip() if cmd_file.exists() else None
+    return Run(d, task, method, algo, int(m["seed"]), cfg, metrics, status, ev if isinstance(ev, dict) else None, command, legacy)
+
+
+def load_runs(runs_dir):
+    """{task: {(method, legacy): [Run, ...]}}"""
+    runs_dir = pathlib.Path(runs_dir)
+    out = {}
+    for d in sorted(runs_dir.iterdir()):
+        r = load_run(d, runs_dir / "commands")
+        if r is not None:
+            out.setdefault(r.task, {}).setdefault((r.method, r.legacy), []).append(r)
+    for rows in out.values():
+        for rs in rows.values():
+            rs.sort(key=lambda r: r.seed)
+    return out
+
+
+# --- cells ------------------------------------------------------------------------------------
+
+
+def fmt_m(x):
+    return f"{x / 1e6:.2f} M"
+
+
+def base_of(method):
+    return re.split(r"[-+]", method)[0]
+
+
+def row_label(method, legacy):
+    name = LABEL.get(method, method.upper())
+    return f"{name} — older run, no verification" if legacy else name
+
+
+def paper_cell(task, method, legacy, methods_present):
+    algo = base_of(method)
+    fig = PAPER.get(task, {}).get(algo)
+    if legacy:
+        return "–"
+    if method == f"{algo}-paper":
+        return fig or "–"
+    if method != algo:
+        return "– (our variant)"
+    if fig and (algo == "hdca" or f"{algo}-paper" in methods_present):
+        return f"{fig} (paper's {algo.upper()})"
+    return fig or "–"
+
+
+def final_cell(rs):
+    parts, means = [], []
+    for r in rs:
+        f = r.final
+        if f is None:
+            parts.append(f"s{r.seed}: {'–' if r.finished else 'unfinished'}")
+            continue
+        mean, std, episodes, ok = f
+        means.append(mean)
+        extra = f" ({episodes} ep.)" if episodes not in (None, 100) else ""
+        parts.append(f"s{r.seed}: {mean:.1f} ± {std:.1f}{extra}{' ✓' if ok else ''}")
+    head = f"median of means {statistics.median(means):.1f}; " if len(means) > 1 else ""
+    return head + ", ".join(parts)
+
+
+def row_cells(task, method, legacy, rs, methods_present):
+    """The table cells of one row, and whether its runs could not verify (no [verify] episodes)."""
+    done = [r for r in rs if r.finished]
+    succ = [r for r in done if r.success]
+    unfinished = len(rs) - len(done)
+    no_verify = not legacy and any(r.cfg and r.verify_episodes == 0 for r in rs)
+    count = f"{len(succ)} / {len(done)}" + (f" (+{unfinished} unfinished)" if unfinished else "") + (" †" if no_verify else "")
+    if succ:
+        steps = [r.env_steps for r in succ]
+        if len(steps) == 1:
+            to_hit = f"{fmt_m(steps[0])} (one run)"
+        else:
+            to_hit = f"{fmt_m(statistics.median(steps))} ({study.quantile(steps, 0.25) / 1e6:.2f}–{fmt_m(study.quantile(steps, 0.75))})"
+        its = [r.stop_iteration for r in succ if r.stop_iteration is not None]
+        iters = f"{statistics.median(its):g}" if its else "–"
+    else:
+        to_hit = iters = "–"
+    walls = [r.elapsed for r in (done or rs) if r.elapsed is not None]
+    wall = study.fmt_secs(statistics.median(walls)) if walls else "–"
+    bests = [r.best for r in rs if r.best is not None]
+    best = f"{max(bests):.1f}" if bests else "–"
+    cells = [row_label(method, legacy), count, to_hit, iters, paper_cell(task, method, legacy, methods_present), wall,
+             final_cell(rs), best]
+    return cells, no_verify
+
+
+# --- commands ---------------------------------------------------------------------------------
+
+
+def show_path(token):
+    """Absolute paths inside the repository, relative (the report is read from the repository)."""
+    root = str(ROOT) + os.sep
+    return token.replace(root, "") if root in token else token
+
+
+def command_templates(rs):
+    """[(template, seeds)] of the recorded start commands of a row, with the seed written S."""
+    groups = {}
+    for r in rs:
+        if not r.command:
+            continue
+        try:
+            argv = shlex.split(r.command)
+        except ValueError:
+            argv = r.command.split()
+        out = []
+        for i, tok in enumerate(argv):
+            if i > 0 and argv[i - 1] == "--seed" and tok == str(r.seed):
+                tok = "S"
+            tok = re.sub(rf"-seed{r.seed}(?=$|/)", "-seedS", tok)
+            out.append(show_path(tok))
+        groups.setdefault(shlex.join(out).replace("seedS", "seed$S").replace("--seed S", "--seed $S"), []).append(r.seed)
+    return list(groups.items())
+
+
+def overlay_note(template):
+    """The first line of a scripts/reproduce overlay the command passes with --config."""
+    argv = template.split()
+    if "--config" not in argv:
+        return None
+    p = pathlib.Path(argv[argv.index("--config") + 1])
+    p = p if p.is_absolute() else ROOT / p
+    try:
+        first = p.read_text().splitlines()[0]
+    except (OSError, IndexError):
+        return None
+    prefix = "# Written by scripts/reproduce: "
+    return first[len(prefix):] if first.startswith(prefix) else None
+
+
+# --- curves -----------------------------------------------------------------------------------
+
+
+def plot_task(task, rows, png):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves_of = {}
+    for (method, legacy), rs in rows:
+        cs = [[(m["env_steps"] / 1e6, m["mean"]) for m in r.metrics if m.get("env_steps") is not None and m.get("mean") is not None]
+              for r in rs]
+        curves_of[row_label(method, legacy)] = [c for c in cs if c]
+    xmax = max((c[-1][0] for cs in curves_of.values() for c in cs), default=0.0)
+    grid = [xmax * i / 200 for i in range(201)]
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    for name, curves in curves_of.items():
+        pts = study.median_curve(curves, grid) if curves else []
+        if not pts:
+            continue
+        xs, med, lo, hi = zip(*pts)
+        (line,) = ax.plot(xs, med, marker="o" if len(xs) <= 2 else None, label=f"{name} ({len(curves)} seed{'s' if len(curves) != 1 else ''})")
+        ax.fill_between(xs, lo, hi, alpha=0.15, color=line.get_color())
+    thr = THRESHOLD.get(task)
+    if thr is not None:
+        ax.axhline(thr, color="grey", linestyle="--", linewidth=1, label=f"target {thr:g}")
+    ax.set_xlabel("env steps (millions)")
+    ax.set_ylabel("mean return of the current policy")
+    ax.set_title(f"{TITLE.get(task, task)}: median and min–max over seeds")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+# --- report -----------------------------------------------------------------------------------
+
+HEAD = "| method | verified success / runs | median env steps to a verified threshold (IQR) | training iterations to it (ours: median) | paper's iterations | median wall time per run | final policy, 100 fresh episodes (mean ± std) | best mean − std reached |"
+
+SUCCESS_RULE = (
+    "**Success rule.** A run succeeds only on a *verified stop*: when the current policy's mean − std over "
+    "its M training rollouts reaches the task's target (the screen), the policy runs 100 fresh episodes on "
+    "seeds no training rollout used, and the run stops only if their mean is ≥ the target — the paper's "
+    "\"averaged over 100 trials\" and the way ARS (Mania et al. 2018) counts a run as having reached a "
+    "threshold. Every method below, \"HDCA (paper)\" included, stops by this rule; a run without a verified "
+    "stop ends at its env-step budget and counts as a failure. Unverified runs (budget spent, or older runs "
+    "recorded before verification existed) are shown with the 100-episode evaluation of their final policy "
+    "(`hdca-farm eval RUN --episodes 100 --seed 7 --json > RUN/eval-100.json`); for a verified run the "
+    "verification itself is that evaluation (marked ✓). Env steps include the verification episodes; "
+    "iterations count the updates made before the stopping iteration (the paper's count)."
+)
+
+METHODS_NOTE = (
+    "Methods: **HDCA (paper)** is `configs/paper/<task>.toml` (HDCA as in the paper's Algorithm 3 with fixed "
+    "evaluation; the values the paper does not give are ours) with `[verify] episodes = 100` added, merged "
+    "into one `--config` overlay in the runs folder. **HDCA (ours)** and **ARS**, **ES**, **GLD** run with the "
+    "task defaults (`configs/<task>.toml`, no `--config`): HDCA with screen-confirm evaluation and the settings "
+    "of docs/tuning.md, ARS with the published settings, ES and GLD with generic values. The \"paper's "
+    "iterations\" of HDCA (ours) is the paper's HDCA figure, for reference."
+)
+
+LUNAR_NOTE = (
+    "Python workers (spawned by the supervisor). HDCA (paper): `configs/paper/lunarlander.toml` + verified "
+    "stop with `--candidates 5000` (the paper's HDCA-10 with 5000 perturbations on the MLP with one tanh "
+    "layer of 100 units, 1102 parameters; M = 4 is ours). ARS (paper): the same file on a linear policy "
+    "(`configs/lunarlander-linear.toml`, 16 parameters, 5000 directions) + verified stop. HDCA (ours), ARS, "
+    "ES, GLD: the task defaults."
+)
 
 
 def main(runs_dir, docs_dir):
-    runs = {}
-    for run in sorted(pathlib.Path(runs_dir).iterdir()):
-        if not (run / "metrics.jsonl").exists():
-            continue
-        cfg, lines, status = load(run)
-        if not lines:
-            continue
-        runs.setdefault(cfg["task"], {}).setdefault(label(run, cfg), []).append((cfg, lines, status))
-    out = []
-    out.append("# Reproduction of the paper's Table 2 on this machine\n")
+    runs_dir, docs_dir = pathlib.Path(runs_dir), pathlib.Path(docs_dir)
+    runs = load_runs(runs_dir)
+    docs_dir.mkdir(parents=True, exist_ok=True)
+    cpus = os.cpu_count()
+    out = ["# Reproduction of the paper's Table 2 on this machine", ""]
     out.append(
-        "Command: `scripts/reproduce` (defaults: Swimmer 3 seeds with a 2M env-step budget, Hopper 2 "
-        "seeds with 3M, HalfCheetah 1 seed with 3M; every method on the farm with 2 workers). "
-        "Report: `scripts/reproduce_report.py`. Generated "
-        f"{datetime.date.today().isoformat()} on {platform.node() or 'this machine'} "
-        "(2-core shared VM). Each run stops when mean − std of the current policy's fresh returns "
-        "reaches the threshold (the paper's rule) or when its env-step budget is spent.\n"
+        f"Generated {datetime.date.today().isoformat()} on {platform.node() or 'this machine'} "
+        f"({cpus} CPU{'s' if cpus != 1 else ''}) from the runs in `{rel(runs_dir)}` by `scripts/reproduce_report.py`. "
+        "`scripts/reproduce` runs (or resumes) every run and regenerates this page; `scripts/reproduce --report-only` "
+        "only regenerates it; `scripts/reproduce --dry-run` prints the commands without running anything. Tasks, "
+        "methods, seeds and budgets are environment variables (`TASKS`, `METHODS`, `SEEDS_<Task>`, `BUDGET_<Task>`, "
+        "`SEEDS_PAPER_<Task>`, `BUDGET_PAPER_<Task>`, `WORKERS`, `OUT`; defaults at the top of scripts/reproduce). "
+        "The exact command of every row is listed under its table."
     )
-    out.append(
-        "Settings: each method's per-task default config (`configs/<task>.toml`). The HDCA values of "
-        "s, n, c, M and α are our untuned guesses (the paper does not give them, except n = 500 for "
-        "HalfCheetah); ARS uses the published settings (NOTES.md §4); ES and GLD use generic values. "
-        "The budgets are far below what the paper's Hopper and HalfCheetah figures need: those rows "
-        "report how far each method got, not a converged comparison. HDCA and GLD evaluate n = 500 "
-        "candidates per iteration on HalfCheetah (about 1M env steps each), so a 3M budget buys them "
-        "3 iterations.\n"
-    )
-    for task in ["Swimmer", "Hopper", "HalfCheetah", LUNAR]:
-        if task not in runs:
-            continue
-        thr = THRESHOLD[task]
-        out.append(f"\n## {TITLE[task]} (threshold {thr:g})\n")
+    out += ["", SUCCESS_RULE, "", METHODS_NOTE]
+    tasks = [t for t in TASKS if t in runs] + sorted(t for t in runs if t not in TASKS)
+    for task in tasks:
+        thr = THRESHOLD.get(task)
+        out += ["", f"## {TITLE.get(task, task)}" + (f" (target {thr:g})" if thr is not None else ""), ""]
         if task == LUNAR:
-            out.append(
-                "Python workers (2, spawned by the supervisor). The paper's settings: HDCA-10 (blocks of 10 "
-                "coordinates) with 5000 candidates per iteration on the MLP with one tanh layer of 100 units "
-                "(1102 parameters), M = 4 rollouts each (M is ours); ARS with 5000 directions on a linear "
-                "policy (16 parameters); ES with 5000 perturbations on the MLP.\n\n"
-                "Commands. HDCA: `scripts/bench-lunar` (linked into the runs folder as LunarLander-hdca-seed1). "
-                "ARS, ES: `TASKS=LunarLander METHODS=\"ars es\" scripts/reproduce` (40M env steps each). Our "
-                "variants, run by hand into the runs folder: HDCA+CRN+CONFIRM is `hdca-farm start --env "
-                "gym:LunarLanderContinuous-v3 --workers 2 --candidates 5000 --rollouts 4 --config "
-                "configs/lunarlander-crn-confirm.toml`; ARS-N32 is `hdca-farm start --env gym:LunarLanderContinuous-v3 "
-                "--algo ars --workers 2 --seed S --config configs/lunarlander-ars-n32.toml --max-env-steps 30000000` "
-                "for S = 1, 2, 3 (32 directions, top 8, state normalisation, α = 0.02, ν = 0.03).\n"
-            )
-        evals = any(st.get("eval") for a in runs[task].values() for _, _, st in a)
-        head = "| method | reached / runs | training iterations (ours) | paper | iterations run | env steps per run | wall time per run | best mean − std reached |"
-        out.append(head + (" final policy, 100 fresh episodes |" if evals else ""))
-        out.append("|---|---|---|---|---|---|---|---|" + ("---|" if evals else ""))
-        fig, ax = plt.subplots(figsize=(7, 4))
-        base = lambda a: a.split("+")[0].split("-")[0]  # noqa: E731
-        for algo in sorted(runs[task], key=lambda a: (ORDER.index(base(a)) if base(a) in ORDER else 99, a)):
-            rs = runs[task][algo]
-            reached, steps, walls, bests, ran = [], [], [], [], []
-            # A run stopped with Ctrl-C/SIGINT (for lack of session time) says so in the table.
-            by_hand = any(status.get("state") == "interrupted" for _, _, status in rs)
-            for cfg, lines, status in rs:
-                ran.append(len(lines))
-                hit = next((l for l in lines if l["mean_minus_std"] >= thr), None)
-                if hit is not None:
-                    reached.append(hit["iteration"])
-                steps.append(lines[-1]["env_steps"])
-                walls.append(lines[-1]["elapsed_s"])
-                bests.append(max(l["mean_minus_std"] for l in lines))
-            if reached:
-                its = f"{statistics.mean(reached):.1f} ± {statistics.pstdev(reached):.1f}" if len(reached) > 1 else f"{reached[0]}"
-            else:
-                its = "not reached"
-            paper = (PAPER.get(task, {}).get(algo) or "–") if algo == base(algo) else "– (our variant)"
-            out.append(
-                f"| {algo.upper()} | {len(reached)} / {len(rs)} | {its} | {paper} | {min(ran)}–{max(ran)}"
-                f"{' (stopped by hand)' if by_hand else ''} | "
-                f"{statistics.mean(steps) / 1e6:.2f} M | {statistics.mean(walls):.0f} s | {max(bests):.1f} |"
-                + (" " + ", ".join(f"{st['eval']['mean']:.1f} ± {st['eval']['std']:.1f}" for _, _, st in rs if st.get("eval")) + " |" if evals else "")
-            )
-            # Learning curve: min / mean / max over seeds of the current policy's mean return.
-            n = max(len(lines) for _, lines, _ in rs)
-            xs, lo, mid, hi = [], [], [], []
-            for i in range(n):
-                vals = [lines[i]["mean"] for _, lines, _ in rs if i < len(lines)]
-                xs.append(i)
-                lo.append(min(vals))
-                mid.append(statistics.mean(vals))
-                hi.append(max(vals))
-            line, = ax.plot(xs, mid, label=f"{algo.upper()} ({len(rs)} seeds)")
-            ax.fill_between(xs, lo, hi, alpha=0.2, color=line.get_color())
-        ax.axhline(thr, color="grey", linestyle="--", linewidth=1, label=f"threshold {thr:g}")
-        ax.set_xlabel("iteration")
-        ax.set_ylabel("mean return of the current policy")
-        ax.set_title(f"{TITLE[task]}: mean and min-max over seeds")
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        png = pathlib.Path(docs_dir) / f"curve-{SLUG[task]}.png"
-        fig.savefig(png, dpi=110)
-        plt.close(fig)
-        if evals:
-            out.append(
-                "\nThe last column runs each final policy on 100 fresh episodes (`hdca-farm eval RUN --episodes 100 "
-                "--seed 7`, saved as `RUN/eval-100.json`), as the paper averages over 100 trials. The stop rule sees "
-                "only the M rollouts of one iteration: a policy that passes it on M = 4 episodes can be far from "
-                "solving the task on 100.\n"
-            )
-        out.append(f"\n![{TITLE[task]} learning curves](curve-{SLUG[task]}.png)\n")
-        out.append("Curves: mean return of the current policy per iteration; the line is the mean and the band the min–max over the seeds still running at that iteration (a run stops at the threshold or its budget).\n")
-    missing = [f"{TITLE[t]} × {a.upper()}" for t in PAPER for a, p in PAPER[t].items() if p and a not in runs.get(t, {})]  # noqa: E501
+            out += [LUNAR_NOTE, ""]
+        key = lambda k: (k[1], ORDER.index(k[0]) if k[0] in ORDER else len(ORDER), k[0])  # noqa: E731
+        rows = sorted(runs[task].items(), key=lambda kv: key(kv[0]))
+        present = {m for (m, legacy) in runs[task] if not legacy}
+        budgets = []
+        for (method, legacy), rs in rows:
+            bs = sorted({r.budget for r in rs if r.budget})
+            seeds = " ".join(str(r.seed) for r in rs)
+            btxt = "/".join(fmt_m(b).replace(" M", "M") for b in bs) if bs else "?"
+            budgets.append(f"{row_label(method, legacy)} seed{'s' if len(rs) != 1 else ''} {seeds}, {btxt} env steps")
+        out += ["Runs: " + "; ".join(budgets) + ".", "", HEAD, "|---|---|---|---|---|---|---|---|"]
+        footnote = False
+        for (method, legacy), rs in rows:
+            cells, no_verify = row_cells(task, method, legacy, rs, present)
+            footnote |= no_verify
+            out.append("| " + " | ".join(cells) + " |")
+        if footnote:
+            out += ["", "† These runs had no verified stop configured (`[verify] episodes = 0` in their config.toml): "
+                    "they could not succeed by the rule above."]
+        if any(legacy for (_, legacy) in runs[task]):
+            out += ["", "Rows marked \"older run\" come from an earlier layout of the runs folder (before the verified "
+                    "stop); they are shown for reference and never count as verified."]
+        if any(r.metrics for _, rs in rows for r in rs):
+            png = docs_dir / f"curve-{SLUG.get(task, study.slug(task).lower())}.png"
+            plot_task(task, rows, png)
+            out += ["", f"![{TITLE.get(task, task)} learning curves]({png.name})", "",
+                    "Curves: x = env steps (millions), y = mean return of the current policy; line = median over the "
+                    "seeds still running there (linear interpolation on a common grid; a run drops out where it "
+                    "stopped), band = min–max over them, dashed = target."]
+        cmds = ["", "Commands (`$S` = seed; run from the repository root):", "", "```sh"]
+        for (method, legacy), rs in rows:
+            temps = command_templates(rs)
+            name = row_label(method, legacy)
+            if not temps:
+                cmds.append(f"# {name}: command not recorded (an older run, or one started by hand)")
+            for template, seeds in temps:
+                cmds.append(f"# {name}, S = {' '.join(map(str, seeds))}")
+                note = overlay_note(template)
+                if note:
+                    cmds.append(f"#   --config overlay = {note}")
+                cmds.append(template)
+        cmds.append("# every finished run without a verified stop, afterwards:")
+        cmds.append("target/release/hdca-farm eval RUN --episodes 100 --seed 7 --json > RUN/eval-100.json")
+        out += cmds + ["```"]
+    missing = [f"{TITLE[t]} × {LABEL[m]}" for t in TASKS for m in STANDARD[t] if (m, False) not in runs.get(t, {})]
     if missing:
-        out.append("\n## Not run within this session's budget\n\n" + ", ".join(missing) + ".\n")
-    (pathlib.Path(docs_dir) / "reproduction.md").write_text("\n".join(out) + "\n")
-    print("\n".join(out))
+        out += ["", "## Not run yet", "", ", ".join(missing) + "."]
+    text = "\n".join(out) + "\n"
+    (docs_dir / "reproduction.md").write_text(text)
+    return text
+
+
+def cli(argv=None):
+    ap = argparse.ArgumentParser(description="Write docs/reproduction.md from scripts/reproduce's runs, or a merged overlay.")
+    ap.add_argument("runs_dir", nargs="?")
+    ap.add_argument("docs_dir", nargs="?")
+    ap.add_argument("--overlay", metavar="OUT.toml", help="write a merged --config overlay instead of the report")
+    ap.add_argument("--base", action="append", default=[], help="TOML file merged into the overlay (in order)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="dotted setting, TOML value")
+    ap.add_argument("--quiet", action="store_true", help="do not print the report")
+    args = ap.parse_args(argv)
+    if args.overlay:
+        write_overlay(args.overlay, args.base, args.set)
+        return 0
+    if not args.runs_dir or not args.docs_dir:
+        ap.error("give RUNS_DIR and DOCS_DIR (or --overlay)")
+    text = main(args.runs_dir, args.docs_dir)
+    if not args.quiet:
+        print(text, end="")
+    return 0
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2])
+    sys.exit(cli())

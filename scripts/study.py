@@ -4,7 +4,7 @@ another on the farm, then a Markdown section with tables and learning curves in 
     python scripts/study.py PLAN.toml [--report-only] [--dry-run]
 
 Use it through scripts/study, which provisions and builds first. The plan format is described in
-configs/study/hopper-ablation.toml. A run succeeds iff its status.json `verified` is an object
+configs/study/hopper-tuning.toml. A run succeeds iff its status.json `verified` is an object
 (a verified stop); every other finished run is censored at its budget.
 """
 
@@ -12,6 +12,7 @@ import argparse
 import datetime
 import json
 import math
+import os
 import pathlib
 import re
 import shlex
@@ -24,7 +25,8 @@ import tomllib
 from dataclasses import dataclass, field
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-BIN = ROOT / "target" / "release" / "hdca-farm"
+# STUDY_BIN: a copy of the binary to run (so a rebuild during a long study cannot change it).
+BIN = pathlib.Path(os.environ["STUDY_BIN"]) if os.environ.get("STUDY_BIN") else ROOT / "target" / "release" / "hdca-farm"
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")  # plan and variant names become paths
 
 

@@ -58,7 +58,7 @@ class Toml(unittest.TestCase):
         self.assertEqual(tomllib.loads(study.toml_dumps(doc)), doc)
 
     def test_apply_set_on_overlay(self):
-        base = tomllib.loads((ROOT / "configs/study/overlays/screen.toml").read_text())
+        base = tomllib.loads((ROOT / "configs/study/overlays/hopper-screen.toml").read_text())
         merged = study.apply_set(base, {"geometry.momentum": False, "objective.shift-per-step": 0.0, "verify.new": 1})
         back = tomllib.loads(study.toml_dumps(merged))
         self.assertIs(back["geometry"]["momentum"], False)
@@ -100,7 +100,7 @@ out = "{self.dir}/runs"
 algo = "ars"
 [variants.new]
 algo = "hdca"
-config = "configs/study/overlays/screen.toml"
+config = "configs/study/overlays/hopper-screen.toml"
 set = {{ "geometry.momentum" = false }}
 """
         (self.dir / "fake.toml").write_text(plan_text)

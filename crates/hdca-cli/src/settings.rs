@@ -163,10 +163,6 @@ pub struct PolicySection {
     pub hidden: Option<usize>,
     /// Observation normalisation (ARS V2).
     pub normalize: Option<bool>,
-    /// Freeze the normalisation statistics after this many iterations.
-    pub normalize_until: Option<u64>,
-    /// Re-express the first layer when the statistics move (needs a bias).
-    pub reexpress: Option<bool>,
 }
 
 /// Policy kinds a config can name.
@@ -203,6 +199,10 @@ pub struct HdcaSection {
     pub confirm: Option<bool>,
     /// fixed | screen-confirm.
     pub evaluation: Option<hdca_core::Evaluation>,
+    /// HDCA/ABCA: freeze the normalisation statistics after this many iterations (0 = never).
+    pub normalize_until: Option<u64>,
+    /// HDCA/ABCA: re-express the first layer when the statistics move (needs a bias).
+    pub reexpress: Option<bool>,
 }
 
 /// `[stop]`.
@@ -239,7 +239,7 @@ impl ConfigFile {
         overlay!(self, other, task, algo, seed);
         if let Some(p) = &other.policy {
             let mine = self.policy.get_or_insert_with(Default::default);
-            overlay!(mine, p, kind, bias, hidden, normalize, normalize_until, reexpress);
+            overlay!(mine, p, kind, bias, hidden, normalize);
         }
         if let Some(h) = &other.hdca {
             let mine = self.hdca.get_or_insert_with(Default::default);
@@ -255,7 +255,9 @@ impl ConfigFile {
                 correction,
                 common_random_numbers,
                 confirm,
-                evaluation
+                evaluation,
+                normalize_until,
+                reexpress
             );
         }
         if let Some(s) = &other.stop {
@@ -430,12 +432,12 @@ impl Settings {
                 }
             },
             // 0 means never, so that an overlay can switch a default warm-up off.
-            normalize_until: p.normalize_until.filter(|&n| n > 0),
-            reexpress: match (p.reexpress.unwrap_or(false) && p.normalize.unwrap_or(false), arch) {
+            normalize_until: h.normalize_until.filter(|&n| n > 0),
+            reexpress: match (h.reexpress.unwrap_or(false) && p.normalize.unwrap_or(false), arch) {
                 (false, _) => None,
                 (true, Architecture::Linear { bias: false }) => {
                     return Err(UserError(
-                        "policy.reexpress needs a bias to absorb the mean's shift: set [policy] bias = true".into(),
+                        "hdca.reexpress needs a bias to absorb the mean's shift: set [policy] bias = true".into(),
                     )
                     .into());
                 }

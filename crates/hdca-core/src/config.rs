@@ -113,12 +113,14 @@ pub struct HdcaConfig {
     /// The verified stop (every method).
     #[serde(default)]
     pub verify: VerifyConfig,
-    /// Observation statistics stop changing once this many iterations have ended (a warm-up),
-    /// so the incumbent's behaviour no longer moves under the test. None: they never freeze.
+    /// HDCA/ABCA: observation statistics stop changing once this many iterations have ended (a
+    /// warm-up), so the incumbent's behaviour no longer moves under the test. None: they never
+    /// freeze. The baselines ignore it (ARS V2 updates its statistics throughout).
     #[serde(default)]
     pub normalize_until: Option<u64>,
-    /// When the observation statistics move, re-express the policy's first layer so that its
-    /// function is unchanged (see [`FirstLayer`]). None: the statistics change the incumbent.
+    /// HDCA/ABCA: when the observation statistics move, re-express the policy's first layer so
+    /// that its function is unchanged (see [`FirstLayer`]). None: the statistics change the
+    /// incumbent. The baselines ignore it.
     #[serde(default)]
     pub reexpress: Option<FirstLayer>,
 }

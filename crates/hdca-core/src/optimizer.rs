@@ -272,15 +272,17 @@ impl Hdca {
     fn fill_spent(&mut self, report: &mut IterationReport) {
         let spent = std::mem::take(&mut self.spent);
         let st = &mut self.state;
-        let frozen = st.config.normalize_until.is_some_and(|n| st.iteration >= n);
+        let hdca = matches!(st.config.algorithm, Algorithm::Hdca | Algorithm::Abca);
+        let frozen = hdca && st.config.normalize_until.is_some_and(|n| st.iteration >= n);
         if let Some(own) = st.obs_stats.as_mut()
             && !frozen
         {
-            let before = st.config.reexpress.map(|_| (own.mean.clone(), own.std()));
+            let layer = st.config.reexpress.filter(|_| hdca);
+            let before = layer.map(|_| (own.mean.clone(), own.std()));
             for r in &spent.stats {
                 own.merge(r);
             }
-            if let (Some(layer), Some((mean, std))) = (st.config.reexpress, before) {
+            if let (Some(layer), Some((mean, std))) = (layer, before) {
                 reexpress(&mut st.params, layer, (&mean, &std), (&own.mean, &own.std()));
             }
         }
