@@ -89,6 +89,8 @@ pub struct GeometrySection {
     pub momentum: Option<bool>,
     /// Mirrored candidate pairs θ ± δ.
     pub antithetic: Option<bool>,
+    /// A candidate built from the first screening round's mirrored pairs.
+    pub gradient_candidate: Option<bool>,
 }
 
 /// `[objective]`: what tests and updates see.
@@ -163,6 +165,13 @@ pub struct PolicySection {
     pub hidden: Option<usize>,
     /// Observation normalisation (ARS V2).
     pub normalize: Option<bool>,
+    /// Deprecated spelling of `[hdca] normalize-until` (run directories of the first tuning
+    /// study were written with it; they must still resume).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub normalize_until: Option<u64>,
+    /// Deprecated spelling of `[hdca] reexpress` (as `normalize-until`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reexpress: Option<bool>,
 }
 
 /// Policy kinds a config can name.
@@ -239,7 +248,7 @@ impl ConfigFile {
         overlay!(self, other, task, algo, seed);
         if let Some(p) = &other.policy {
             let mine = self.policy.get_or_insert_with(Default::default);
-            overlay!(mine, p, kind, bias, hidden, normalize);
+            overlay!(mine, p, kind, bias, hidden, normalize, normalize_until, reexpress);
         }
         if let Some(h) = &other.hdca {
             let mine = self.hdca.get_or_insert_with(Default::default);
@@ -282,7 +291,17 @@ impl ConfigFile {
         }
         if let Some(x) = &other.geometry {
             let mine = self.geometry.get_or_insert_with(Default::default);
-            overlay!(mine, x, radii, adapt_radius, shrink, block_per_candidate, momentum, antithetic);
+            overlay!(
+                mine,
+                x,
+                radii,
+                adapt_radius,
+                shrink,
+                block_per_candidate,
+                momentum,
+                antithetic,
+                gradient_candidate
+            );
         }
         if let Some(x) = &other.objective {
             let mine = self.objective.get_or_insert_with(Default::default);
@@ -419,6 +438,7 @@ impl Settings {
                     block_per_candidate: x.block_per_candidate.unwrap_or(d.block_per_candidate),
                     momentum: x.momentum.unwrap_or(d.momentum),
                     antithetic: x.antithetic.unwrap_or(d.antithetic),
+                    gradient_candidate: x.gradient_candidate.unwrap_or(d.gradient_candidate),
                 }
             },
             objective: hdca_core::Objective {
@@ -432,8 +452,8 @@ impl Settings {
                 }
             },
             // 0 means never, so that an overlay can switch a default warm-up off.
-            normalize_until: h.normalize_until.filter(|&n| n > 0),
-            reexpress: match (h.reexpress.unwrap_or(false) && p.normalize.unwrap_or(false), arch) {
+            normalize_until: h.normalize_until.or(p.normalize_until).filter(|&n| n > 0),
+            reexpress: match (h.reexpress.or(p.reexpress).unwrap_or(false) && p.normalize.unwrap_or(false), arch) {
                 (false, _) => None,
                 (true, Architecture::Linear { bias: false }) => {
                     return Err(UserError(

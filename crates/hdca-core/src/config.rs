@@ -219,6 +219,11 @@ pub struct Geometry {
     /// Candidates come in mirrored pairs θ + δ, θ − δ (2k−1 and 2k share block and |δ|): when
     /// every direction is uphill on one side only, one of each pair improves.
     pub antithetic: bool,
+    /// Screen-confirm with mirrored pairs: after the first screening round, one more candidate
+    /// is built from it, a step along Σ_k (d⁺_k − d⁻_k)·δ_k (the pairs' paired differences, as ARS
+    /// would combine them) with the norm of a radius-1 candidate. It joins the race in the
+    /// second round and must pass the same confirmation; nothing is accepted untested.
+    pub gradient_candidate: bool,
 }
 
 impl Default for Geometry {
@@ -230,6 +235,7 @@ impl Default for Geometry {
             block_per_candidate: false,
             momentum: false,
             antithetic: false,
+            gradient_candidate: false,
         }
     }
 }
@@ -330,6 +336,20 @@ impl HdcaConfig {
             }
         }
         let g = &self.geometry;
+        if g.gradient_candidate
+            && !(g.antithetic && self.evaluation == Evaluation::ScreenConfirm && self.screen.rounds >= 2)
+        {
+            return bad(
+                "geometry.gradient-candidate",
+                "needs antithetic = true, evaluation = \"screen-confirm\" and screen.rounds >= 2".into(),
+            );
+        }
+        if self.evaluation == Evaluation::ScreenConfirm && !self.reevaluate_current {
+            return bad(
+                "evaluation",
+                "screen-confirm pairs every candidate with a fresh measurement: needs reevaluate-current = true".into(),
+            );
+        }
         if g.radii.is_empty() || g.radii.iter().any(|m| !(m.is_finite() && *m > 0.0)) {
             return bad("geometry.radii", format!("must be a non-empty list of positive numbers, got {:?}", g.radii));
         }

@@ -45,6 +45,9 @@ pub(crate) struct Screen {
     confirming: Option<usize>,
     /// The report begun in the first round (the current policy's statistics).
     report: IterationReport,
+    /// A candidate built from the first round's data: it runs in the second round whatever the
+    /// ranking (it has no first-round score).
+    newcomer: Option<usize>,
 }
 
 fn score(d: &[f64]) -> f64 {
@@ -69,8 +72,47 @@ pub(crate) fn start(
             alive.push(pos);
         }
     }
-    let s = Screen { first, alive, diffs, rounds_done: 1, confirming: None, report };
+    let mut s = Screen { first, alive, diffs, rounds_done: 1, confirming: None, report, newcomer: None };
+    if opt.state.config.geometry.gradient_candidate
+        && let Some(req) = gradient_candidate(opt, &s)
+    {
+        s.newcomer = Some(s.first.evals.len());
+        s.first.evals.push(req);
+        s.diffs.push(Vec::new());
+    }
     advance(opt, s)
+}
+
+/// The step Σ_k (d⁺_k − d⁻_k)/2 · δ_k over the mirrored pairs of the first round (candidates 2k−1
+/// and 2k at positions 2k−1 and 2k), scaled to the norm r·√(d/3) of a Uniform(−r, r) step in all
+/// d coordinates at the base radius. None when no pair ran or the pairs cancel out.
+fn gradient_candidate(opt: &Hdca, s: &Screen) -> Option<EvalRequest> {
+    let cfg = &opt.state.config;
+    let d = opt.state.params.len();
+    let mut g = vec![0.0; d];
+    for k in 1..=cfg.candidates / 2 {
+        let (plus, minus) = (2 * k - 1, 2 * k);
+        if s.diffs[plus].is_empty() || s.diffs[minus].is_empty() {
+            continue;
+        }
+        let slope = (score(&s.diffs[plus]) - score(&s.diffs[minus])) / 2.0;
+        let req = &s.first.evals[plus];
+        for (&b, &delta) in req.block_in(&s.first).iter().zip(&req.deltas) {
+            g[b as usize] += slope * delta;
+        }
+    }
+    let norm = g.iter().map(|x| x * x).sum::<f64>().sqrt();
+    if !(norm.is_finite() && norm > 0.0) {
+        return None;
+    }
+    let scale = opt.radius() * (d as f64 / 3.0).sqrt() / norm;
+    Some(EvalRequest {
+        index: cfg.candidates as u32 + 2,
+        deltas: g.iter().map(|x| x * scale).collect(),
+        seeds: Vec::new(),
+        noise: None,
+        block: (0..d as u32).collect(),
+    })
 }
 
 /// Decide what comes after the rounds done so far: another screening round, the confirmation,
@@ -83,8 +125,9 @@ fn advance(opt: &mut Hdca, mut s: Screen) -> IterationReport {
     // Rank by score, best first; ties keep the lower position (lower candidate index).
     s.alive.sort_by(|&a, &b| score(&s.diffs[b]).total_cmp(&score(&s.diffs[a])).then(a.cmp(&b)));
     let i = s.report.iteration;
-    if s.rounds_done < cfg.screen.rounds && s.alive.len() > 1 {
+    if s.rounds_done < cfg.screen.rounds && (s.alive.len() > 1 || s.newcomer.is_some()) {
         s.alive.truncate(s.alive.len().div_ceil(2));
+        s.alive.extend(s.newcomer.take());
         s.alive.sort_unstable();
         let seeds = round_seeds(&cfg, i, s.rounds_done as u64);
         let mut evals =

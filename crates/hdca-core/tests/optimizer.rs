@@ -279,6 +279,7 @@ fn sequential(seed: u64) -> HdcaConfig {
             block_per_candidate: true,
             momentum: true,
             antithetic: true,
+            gradient_candidate: true,
         },
         objective: Objective { shift_per_step: 0.5 },
         verify: VerifyConfig { episodes: 12, interval: 3 },
