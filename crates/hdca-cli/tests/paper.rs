@@ -143,3 +143,20 @@ fn metrics_carry_the_shaped_and_the_true_return() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// One task config serves every method: screen-confirm and its geometry are HDCA's, and the
+/// others ignore them. (Regression: `--algo ars` was refused and ABCA panicked on the new
+/// defaults.)
+#[test]
+fn every_method_runs_an_iteration_on_the_default_configs() {
+    for task in ["Hopper", "Swimmer"] {
+        for algo in ["hdca", "abca", "ars", "es", "gld"] {
+            let dir = tmp(&format!("defaults-{task}-{algo}"));
+            run(bin()
+                .args(["train", "--env", task, "--algo", algo, "--max-iterations", "1", "--run-dir"])
+                .arg(&dir));
+            assert_eq!(metrics(&dir).len(), 1, "{task}/{algo}");
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+    }
+}

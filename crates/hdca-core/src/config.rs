@@ -281,6 +281,12 @@ pub enum Correction {
 }
 
 impl HdcaConfig {
+    /// This run uses the screen-confirm mode: HDCA with `evaluation = "screen-confirm"`. The
+    /// other methods ignore the mode and its settings, so one task config serves every `--algo`.
+    pub fn screening(&self) -> bool {
+        self.evaluation == Evaluation::ScreenConfirm && self.algorithm == Algorithm::Hdca
+    }
+
     /// Check the hyperparameters against a policy of `dim` parameters.
     pub fn validate(&self, dim: usize) -> Result<(), CoreError> {
         let bad = |key: &'static str, why: String| Err(CoreError::Config { key, why });
@@ -318,10 +324,10 @@ impl HdcaConfig {
         if self.algorithm == Algorithm::Gld && (g.radii == 0 || g.max_radius <= 0.0) {
             return bad("gld.radii", "GLD needs at least one radius and max-radius > 0".into());
         }
-        if self.evaluation == Evaluation::ScreenConfirm {
-            if self.algorithm != Algorithm::Hdca {
-                return bad("evaluation", "screen-confirm is an HDCA mode (algo = \"hdca\")".into());
-            }
+        // Screen-confirm and its geometry are HDCA's; the other methods ignore them, so one task
+        // config serves every `--algo`.
+        let screening = self.screening();
+        if screening {
             if self.screen.rollouts == 0 || self.screen.rounds == 0 {
                 return bad("screen.rollouts", "screening needs at least 1 rollout and 1 round".into());
             }
@@ -336,15 +342,10 @@ impl HdcaConfig {
             }
         }
         let g = &self.geometry;
-        if g.gradient_candidate
-            && !(g.antithetic && self.evaluation == Evaluation::ScreenConfirm && self.screen.rounds >= 2)
-        {
-            return bad(
-                "geometry.gradient-candidate",
-                "needs antithetic = true, evaluation = \"screen-confirm\" and screen.rounds >= 2".into(),
-            );
+        if screening && g.gradient_candidate && !(g.antithetic && self.screen.rounds >= 2) {
+            return bad("geometry.gradient-candidate", "needs antithetic = true and screen.rounds >= 2".into());
         }
-        if self.evaluation == Evaluation::ScreenConfirm && !self.reevaluate_current {
+        if screening && !self.reevaluate_current {
             return bad(
                 "evaluation",
                 "screen-confirm pairs every candidate with a fresh measurement: needs reevaluate-current = true".into(),

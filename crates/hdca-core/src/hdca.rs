@@ -7,7 +7,7 @@
 //! optionally in mirrored pairs, and optionally with the last accepted step as candidate n + 1
 //! ([`crate::Geometry`]). The defaults reproduce the paper's draws exactly.
 
-use crate::config::{Algorithm, Correction, Evaluation};
+use crate::config::{Algorithm, Correction};
 use crate::draws::{Stream, derive, kind};
 use crate::optimizer::{Hdca, Stage};
 use crate::proposal::{EvalRequest, EvalResult, Proposal, shaped};
@@ -75,7 +75,7 @@ impl Hdca {
         let cfg = &self.state.config;
         let i = self.state.iteration;
         let block = Stream::new(cfg.seed, &[kind::BLOCK, i]).choose_distinct(self.state.params.len(), cfg.block_size);
-        let screen = cfg.evaluation == Evaluation::ScreenConfirm;
+        let screen = cfg.screening();
         let m = cfg.rollouts as u64;
         let mut evals = Vec::with_capacity(cfg.candidates + 2);
         // Screen-confirm: the candidates share the round's screening seeds, and the current

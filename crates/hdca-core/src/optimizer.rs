@@ -14,7 +14,7 @@
 //! the iteration, so the proposal of iteration i is a pure function of (config, seed, θ^i), and a
 //! serialised [`OptimizerState`] restores an optimizer that continues bit for bit.
 
-use crate::config::{Algorithm, Evaluation, HdcaConfig, Termination};
+use crate::config::{Algorithm, HdcaConfig, Termination};
 use crate::draws::{derive, kind};
 use crate::error::CoreError;
 use crate::proposal::{EvalRequest, EvalResult, Proposal, shaped};
@@ -395,9 +395,7 @@ impl Hdca {
                 }
                 self.finish_iteration(report)
             }
-            Algorithm::Hdca if cfg.evaluation == Evaluation::ScreenConfirm => {
-                crate::screen::start(self, proposal, &results, report)
-            }
+            Algorithm::Hdca if cfg.screening() => crate::screen::start(self, proposal, &results, report),
             Algorithm::Hdca | Algorithm::Abca => crate::hdca::update(
                 self,
                 crate::hdca::FirstRound { proposal, results, report, current_returns, current_shaped, cand_offset },
