@@ -152,9 +152,7 @@ fn every_method_runs_an_iteration_on_the_default_configs() {
     for task in ["Hopper", "Swimmer"] {
         for algo in ["hdca", "abca", "ars", "es", "gld"] {
             let dir = tmp(&format!("defaults-{task}-{algo}"));
-            run(bin()
-                .args(["train", "--env", task, "--algo", algo, "--max-iterations", "1", "--run-dir"])
-                .arg(&dir));
+            run(bin().args(["train", "--env", task, "--algo", algo, "--max-iterations", "1", "--run-dir"]).arg(&dir));
             assert_eq!(metrics(&dir).len(), 1, "{task}/{algo}");
             let _ = std::fs::remove_dir_all(&dir);
         }
