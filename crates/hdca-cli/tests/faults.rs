@@ -1,6 +1,7 @@
 //! Crash isolation and checkpoint/resume, with real worker processes and injected faults
 //! (HDCA_FARM_FAULT, see crates/hdca-farm/src/worker.rs). The reference for every check is the
-//! fault-free run of the same seed: faults may cost time, never change a policy byte.
+//! fault-free run of the same seed: faults may cost time, never change a policy byte. The runs
+//! use the default HDCA (screen-confirm), so faults land in screening and confirmation rounds.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
@@ -89,7 +90,9 @@ fn malformed_results_are_refused_and_redone() {
 
 #[test]
 fn a_poisoned_request_is_recorded_as_failed_and_the_run_goes_on() {
-    // Request 2 of iteration 1 crashes every worker that runs it.
+    // Request 2 of iteration 1 crashes every worker that runs it. The default HDCA screens in
+    // rounds, so position 2 is poisoned in each of iteration 1's rounds: its first-round
+    // candidate 2, then whichever survivor sits there.
     let dir = tmp("poison");
     let o = start(&dir, Some("segv@iter=1:req=2"), ITERS);
     let e = String::from_utf8_lossy(&o.stderr);
@@ -101,9 +104,10 @@ fn a_poisoned_request_is_recorded_as_failed_and_the_run_goes_on() {
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
     assert_eq!(lines.len(), 4, "the run went on to its iteration limit");
-    assert_eq!(lines[1]["failed_evaluations"], 1);
+    let failed = lines[1]["failed_evaluations"].as_u64().unwrap();
+    assert!(failed >= 1, "{}", lines[1]);
     assert_ne!(lines[1]["best_candidate"], 2, "a failed candidate must never be chosen");
-    assert_eq!(lines[1]["worker_restarts"], 3);
+    assert_eq!(lines[1]["worker_restarts"], 3 * failed, "each poisoned job took 3 workers with it");
     let status: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("status.json")).unwrap()).unwrap();
     assert_eq!(status["state"], "finished");
