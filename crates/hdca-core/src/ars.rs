@@ -8,7 +8,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::dense::{antithetic_proposal, complete_pairs, dense_noise, mean};
+use crate::dense::{Pairs, antithetic_proposal, complete_pairs, dense_noise, mean};
 use crate::proposal::{EvalResult, Proposal};
 use crate::report::IterationReport;
 use crate::state::OptimizerState;
@@ -47,14 +47,11 @@ pub(crate) fn update(
 ) {
     let a = st.config.ars.clone();
     let d = st.params.len();
-    let ok = complete_pairs(results);
+    let Pairs { ok, plus: rp, minus: rm } = complete_pairs(results, a.reward_shift);
     if ok.is_empty() {
         return;
     }
     let noise = |k: usize| dense_noise(&proposal.evals[k].noise.expect("ARS requests carry noise"), d);
-    let shifted = |r: &EvalResult| r.returns[0] - a.reward_shift * r.steps[0] as f64;
-    let rp: Vec<f64> = ok.iter().map(|&k| shifted(&results[1 + 2 * k])).collect();
-    let rm: Vec<f64> = ok.iter().map(|&k| shifted(&results[2 + 2 * k])).collect();
     let mut step = vec![0.0; d];
     // Top b directions by max(r+, r-); ties keep the lower index.
     let mut order: Vec<usize> = (0..ok.len()).collect();

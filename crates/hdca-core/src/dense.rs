@@ -65,10 +65,24 @@ pub(crate) fn antithetic_proposal(st: &OptimizerState, pairs: usize, scale: f64)
     Proposal { iteration: i, block: vec![], evals, confirmation: false }
 }
 
-/// Pairs whose two halves both ran (a failed evaluation drops its whole pair: never used).
-pub(crate) fn complete_pairs(results: &[crate::proposal::EvalResult]) -> Vec<usize> {
+/// The pairs whose two halves both ran (a failed evaluation drops its whole pair: never used),
+/// with the returns r⁺ and r⁻ of each, less `shift` per step.
+pub(crate) struct Pairs {
+    /// Pair numbers k (request 1 + 2k is θ + δ_k, request 2 + 2k is θ − δ_k).
+    pub ok: Vec<usize>,
+    /// r⁺ per pair in `ok`.
+    pub plus: Vec<f64>,
+    /// r⁻ per pair in `ok`.
+    pub minus: Vec<f64>,
+}
+
+pub(crate) fn complete_pairs(results: &[crate::proposal::EvalResult], shift: f64) -> Pairs {
     let pairs = (results.len() - 1) / 2;
-    (0..pairs).filter(|&k| !results[1 + 2 * k].failed && !results[2 + 2 * k].failed).collect()
+    let ok: Vec<usize> = (0..pairs).filter(|&k| !results[1 + 2 * k].failed && !results[2 + 2 * k].failed).collect();
+    let shifted = |r: &crate::proposal::EvalResult| r.returns[0] - shift * r.steps[0] as f64;
+    let plus = ok.iter().map(|&k| shifted(&results[1 + 2 * k])).collect();
+    let minus = ok.iter().map(|&k| shifted(&results[2 + 2 * k])).collect();
+    Pairs { ok, plus, minus }
 }
 
 pub(crate) fn mean(xs: &[f64]) -> f64 {

@@ -5,7 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::dense::{antithetic_proposal, complete_pairs, dense_noise};
+use crate::dense::{Pairs, antithetic_proposal, complete_pairs, dense_noise};
 use crate::proposal::{EvalResult, Proposal};
 use crate::report::IterationReport;
 use crate::state::OptimizerState;
@@ -55,14 +55,11 @@ pub(crate) fn update(
 ) {
     let e = st.config.es.clone();
     let d = st.params.len();
-    let ok = complete_pairs(results);
+    let Pairs { ok, plus: rp, minus: rm } = complete_pairs(results, e.reward_shift);
     if ok.is_empty() {
         return;
     }
     let noise = |k: usize| dense_noise(&proposal.evals[k].noise.expect("ES requests carry noise"), d);
-    let shifted = |r: &EvalResult| r.returns[0] - e.reward_shift * r.steps[0] as f64;
-    let rp: Vec<f64> = ok.iter().map(|&k| shifted(&results[1 + 2 * k])).collect();
-    let rm: Vec<f64> = ok.iter().map(|&k| shifted(&results[2 + 2 * k])).collect();
     let mut step = vec![0.0; d];
     // Centred ranks over all 2P returns, in [-0.5, 0.5].
     let all: Vec<f64> = rp.iter().chain(&rm).copied().collect();
