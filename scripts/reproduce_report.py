@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 SCRIPTS = pathlib.Path(__file__).resolve().parent
 ROOT = SCRIPTS.parent
 sys.path.insert(0, str(SCRIPTS))
-import study  # noqa: E402  (toml_dumps, apply_set, quantile, median_curve, fmt_secs)
+import study  # noqa: E402  (toml_dumps, apply_set, quantile, median_curve, fmt_secs, read_json, read_metrics)
 
 LUNAR = "gym:LunarLanderContinuous-v3"
 TASKS = ["Swimmer", "Hopper", "HalfCheetah", "Walker2d", LUNAR]
@@ -109,13 +109,6 @@ def rel(p):
         return str(p)
 
 
-def read_json(p):
-    try:
-        return json.loads(p.read_text())
-    except (OSError, ValueError):
-        return None
-
-
 @dataclass
 class Run:
     path: pathlib.Path
@@ -190,14 +183,8 @@ def load_run(d, commands_dir):
     m = NAME_RE.match(d.name)
     if not d.is_dir() or m is None:
         return None
-    metrics = []
-    if (d / "metrics.jsonl").exists():
-        for line in (d / "metrics.jsonl").read_text().splitlines():
-            try:
-                metrics.append(json.loads(line))
-            except ValueError:
-                pass  # a line cut short by a crash
-    status = read_json(d / "status.json") or {}
+    metrics = study.read_metrics(d)
+    status = study.read_json(d / "status.json") or {}
     if not metrics and not status:
         return None
     cfg = {}
@@ -212,7 +199,7 @@ def load_run(d, commands_dir):
     algo = cfg.get("algo") or re.split(r"[-+]", middle)[0]
     method = middle if middle.startswith(algo) else algo
     legacy = bool(metrics) and "verified" not in status and not any("verified" in x for x in metrics)
-    ev = read_json(d / "eval-100.json")
+    ev = study.read_json(d / "eval-100.json")
     cmd_file = commands_dir / f"{d.name}.txt"
     command = cmd_file.read_text().strip() if cmd_file.exists() else None
     return Run(d, task, method, algo, int(m["seed"]), cfg, metrics, status, ev if isinstance(ev, dict) else None, command, legacy)

@@ -237,6 +237,18 @@ def read_json(p):
         return None
 
 
+def read_metrics(d):
+    """The iterations of run folder d's metrics.jsonl (none if it has none)."""
+    metrics = []
+    if (d / "metrics.jsonl").exists():
+        for line in (d / "metrics.jsonl").read_text().splitlines():
+            try:
+                metrics.append(json.loads(line))
+            except ValueError:
+                pass  # a line cut short by a crash
+    return metrics
+
+
 def overlay_path(plan, task, variant):
     """The --config file of a variant: its config as is, or (with `set`) a merged overlay written
     next to its seed folders, so the exact file each run used stays with the runs."""
@@ -377,13 +389,7 @@ def read_run(d, seed):
     """The run in folder d, or None when it never got going."""
     if not d.is_dir():
         return None
-    metrics = []
-    if (d / "metrics.jsonl").exists():
-        for line in (d / "metrics.jsonl").read_text().splitlines():
-            try:
-                metrics.append(json.loads(line))
-            except ValueError:
-                pass  # a line cut short by a crash
+    metrics = read_metrics(d)
     status = read_json(d / "status.json") or {}
     if not metrics and not status:
         return None
