@@ -18,7 +18,6 @@ The overlay mode needs only the standard library (no matplotlib).
 
 import argparse
 import datetime
-import json
 import os
 import pathlib
 import platform
