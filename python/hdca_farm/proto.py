@@ -29,7 +29,6 @@ EVENT_INBOX = 1
 EVENT_RESULT = 2
 
 RESULTS_SERVICE = "hdca/results"
-IOX_ROOT = "/tmp/hdca-farm-iox2"
 
 
 class InHeader(ctypes.Structure):
@@ -97,8 +96,32 @@ def shm_prefix(run_id):
     return f"hf{run_id}_"
 
 
+def iox_root():
+    """This user's namespace root, as ``hdca_proto::iox_root``: ``$TMPDIR/hdca-farm-<euid>``."""
+    return os.path.join(os.environ.get("TMPDIR") or "/tmp", f"hdca-farm-{os.geteuid()}")
+
+
+def check_iox_root():
+    """Why this user's namespace root cannot be used (None when it is fine or absent): the same
+    rules as ``hdca_proto::ensure_iox_root`` (a directory of ours, mode 0700)."""
+    import stat
+
+    root = iox_root()
+    try:
+        st = os.lstat(root)
+    except FileNotFoundError:
+        return None
+    if not stat.S_ISDIR(st.st_mode):
+        return f"{root} is not a directory; remove it"
+    if st.st_uid != os.geteuid():
+        return f"{root} belongs to uid {st.st_uid}, not to you (uid {os.geteuid()}): refusing another user's namespace folder"
+    if st.st_mode & 0o077:
+        return f"{root} has mode {stat.S_IMODE(st.st_mode):04o}: others could replace a run's description there"
+    return None
+
+
 def namespace_dir(run_id):
-    return os.path.join(IOX_ROOT, run_id)
+    return os.path.join(iox_root(), run_id)
 
 
 def run_config(iox2, run_id):

@@ -36,16 +36,35 @@ def log(msg):
     print(f"hdca_farm.worker[{os.getpid()}]: {msg}", file=sys.stderr, flush=True)
 
 
+def other_user(path):
+    """A sentence for a path that belongs to another user (None when it is ours or missing)."""
+    try:
+        uid = os.stat(path).st_uid
+    except OSError:
+        return None
+    if uid == os.geteuid():
+        return None
+    return (
+        f"{path} belongs to uid {uid}, and this worker runs as uid {os.geteuid()}: "
+        "a worker must run as the same user as the run's supervisor"
+    )
+
+
 def resolve_run_id(run):
     live = os.path.join(run, "live.json")
     if os.path.isfile(live):
-        with open(live) as f:
-            doc = json.load(f)
+        try:
+            with open(live) as f:
+                doc = json.load(f)
+        except PermissionError:
+            raise SystemExit(other_user(live) or f"{live}: permission denied") from None
         if "run_id" not in doc:
             raise SystemExit(f"{live} names no farm (was the run started with `start`?)")
         return doc["run_id"]
     if os.path.isfile(os.path.join(proto.namespace_dir(run), "farm.json")):
         return run
+    if os.path.isdir(run) and other_user(run):
+        raise SystemExit(other_user(run))
     raise SystemExit(
         f"{run}: no live run there (no live.json, and no farm namespace {proto.namespace_dir(run)}); "
         "start the supervisor first, e.g. scripts/hdca-farm start --env ... --external 1"
@@ -79,6 +98,9 @@ class Worker:
         import iceoryx2 as iox2
 
         self.iox2 = iox2
+        problem = proto.check_iox_root()
+        if problem:
+            raise SystemExit(f"cannot attach: {problem}")
         self.run_id = args.run_id or resolve_run_id(args.run)
         farm_path = os.path.join(proto.namespace_dir(self.run_id), "farm.json")
         try:

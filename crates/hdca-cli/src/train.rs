@@ -76,7 +76,16 @@ impl Evaluator for InProcess {
         norm: Option<&Normalizer>,
     ) -> anyhow::Result<Vec<EvalResult>> {
         self.base.copy_from_slice(params);
-        Ok(self.runner.evaluate_proposal(&mut self.base, proposal, norm))
+        let mut results = self.runner.evaluate_proposal(&mut self.base, proposal, norm);
+        for (req, r) in proposal.evals.iter().zip(&mut results) {
+            if let Some(x) = r.returns.iter().find(|x| !x.is_finite()) {
+                // A diverged policy: a failed evaluation, exactly as on the farm (where it is
+                // first redone on other workers, which compute the same bits).
+                tracing::warn!(request = req.index, "a non-finite return ({x}); recorded as a failed evaluation");
+                *r = EvalResult::failed();
+            }
+        }
+        Ok(results)
     }
 }
 
@@ -110,7 +119,8 @@ impl Evaluator for OnFarm {
     fn worker_events(&self) -> serde_json::Value {
         let f = &self.0;
         json!({"attached": f.external_attached, "left": f.external_left, "refused": f.refused,
-               "ready": f.ready_workers(), "jobs_failed_on_worker": f.jobs_failed_on_worker})
+               "ready": f.ready_workers(), "jobs_failed_on_worker": f.jobs_failed_on_worker,
+               "dropped_messages": f.unattributed})
     }
 }
 

@@ -155,7 +155,7 @@ fn stale_namespaces_of_dead_runs_are_removed_at_start() {
     // Fake the leftovers of a crashed run: a namespace folder owned by a dead process and a
     // shared-memory file with its prefix.
     let run_id = format!("dead{:04x}", std::process::id() & 0xffff);
-    let ns = PathBuf::from(hdca_proto::IOX_ROOT).join(&run_id);
+    let ns = hdca_proto::ensure_iox_root().unwrap().join(&run_id);
     std::fs::create_dir_all(&ns).unwrap();
     // PID 0x7ffffff0 is above Linux's pid_max, so it is never alive.
     std::fs::write(ns.join("owner.pid"), "2147483632").unwrap();

@@ -83,9 +83,41 @@ fn a_hung_worker_is_killed_and_its_jobs_requeued() {
 
 #[test]
 fn malformed_results_are_refused_and_redone() {
-    // A NaN return, an answer for a job the worker does not hold, a result with a rollout
-    // missing, and a result claiming another protocol version.
-    check_fault("bad", "nan@job=4,wrongjob@job=9,short@job=15,protocol@job=22", 4);
+    // An answer for a job the worker does not hold, a result with a rollout missing, and a
+    // result claiming another protocol version: each gets its worker replaced. A NaN return is
+    // redone on another worker without blaming this one (a diverged policy would give it on
+    // every worker).
+    check_fault("bad", "nan@job=4,wrongjob@job=9,short@job=15,protocol@job=22", 3);
+}
+
+#[test]
+fn a_diverged_policy_is_a_failed_evaluation_on_the_farm_and_in_process_alike() {
+    // Perturbations of ±1e308 overflow the policy's sums to ±inf, and inf − inf gives NaN
+    // actions and returns on every worker: the policy's fault. Both evaluators record those
+    // candidates as failed evaluations, no worker is replaced, and the bytes agree.
+    let cfg = tmp("diverge-cfg");
+    std::fs::create_dir_all(&cfg).unwrap();
+    std::fs::write(cfg.join("c.toml"), "[hdca]\nsearch-range = 1e308\n").unwrap();
+    let run = |dir: &Path, farm: bool| {
+        let mut c = bin();
+        c.args(["--log-level", "warn"]).arg(if farm { "start" } else { "train" });
+        c.args(["--env", "Swimmer", "--candidates", "6", "--max-iterations", "2", "--config"]).arg(cfg.join("c.toml"));
+        if farm {
+            c.args(["--workers", "2"]);
+        }
+        let o = c.arg("--run-dir").arg(dir).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    let (a, b) = (tmp("diverge-inproc"), tmp("diverge-farm"));
+    let log_a = run(&a, false);
+    let log_b = run(&b, true);
+    assert!(log_a.contains("non-finite return") && log_b.contains("non-finite return"), "{log_a}\n{log_b}");
+    let (ma, mb) = (last_metrics(&a), last_metrics(&b));
+    assert!(ma["failed_evaluations"].as_u64().unwrap() >= 1, "{ma}");
+    assert_eq!(ma["failed_evaluations"], mb["failed_evaluations"], "{ma}\n{mb}");
+    assert_eq!(mb["worker_restarts"], 0, "{mb}");
+    assert!(std::fs::read(a.join("policy.json")).unwrap() == std::fs::read(b.join("policy.json")).unwrap());
 }
 
 #[test]

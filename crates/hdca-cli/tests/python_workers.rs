@@ -318,20 +318,21 @@ fn an_idle_python_worker_uses_no_cpu_and_leaves_with_its_supervisor() {
 }
 
 #[test]
-fn an_attached_worker_that_sends_a_nan_is_retired_with_a_message_and_nothing_is_lost() {
+fn an_attached_worker_that_sends_a_nan_is_not_blamed_and_nothing_is_lost() {
+    // A non-finite return is what a diverged policy gives on every worker, so it is the policy's
+    // fault until shown otherwise: the job is redone on another worker, nobody is retired, and
+    // the result is the reference's.
     let dir = tmp("nan");
     let sup = start_external(&dir, "2");
     let bad =
-        python().args(["--run"]).arg(&dir).env("HDCA_FARM_FAULT", "nan@nth=2").stderr(Stdio::piped()).spawn().unwrap();
+        python().args(["--run"]).arg(&dir).env("HDCA_FARM_FAULT", "nan@nth=2").stderr(Stdio::null()).spawn().unwrap();
     let good = python().args(["--run"]).arg(&dir).stderr(Stdio::null()).spawn().unwrap();
-    let bad_out = bad.wait_with_output().unwrap();
-    let bad_err = String::from_utf8_lossy(&bad_out.stderr);
     let log = finish(sup);
-    let _ = good.wait_with_output();
-    assert_eq!(bad_out.status.code(), Some(2), "{bad_err}");
-    assert!(bad_err.contains("retired by the supervisor") && bad_err.contains("non-finite return"), "{bad_err}");
-    assert!(log.contains("attached worker sent a bad message"), "{log}");
+    let (bad_out, good_out) = (bad.wait_with_output().unwrap(), good.wait_with_output().unwrap());
+    assert!(bad_out.status.success() && good_out.status.success(), "{bad_out:?} {good_out:?}");
+    assert!(log.contains("non-finite return"), "{log}");
     let last = metrics(&dir).pop().unwrap();
-    assert!(last["workers"]["left"].as_u64().unwrap() >= 1, "{last}");
+    assert_eq!(last["workers"]["left"], 0, "{last}");
+    assert!(last["jobs_requeued"].as_u64().unwrap() >= 1, "{last}");
     assert!(policy(&dir) == reference(), "a NaN from one worker changed the result");
 }

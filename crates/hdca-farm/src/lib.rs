@@ -29,6 +29,10 @@ pub enum FarmError {
     /// iceoryx2 refused something.
     #[error("iceoryx2: {0}")]
     Ipc(String),
+    /// The run's namespace folder could not be made or is not safe to use (see
+    /// [`hdca_proto::ensure_iox_root`]).
+    #[error("{0}")]
+    Namespace(String),
     /// A worker could not be started.
     #[error("cannot start worker: {0}")]
     Spawn(String),

@@ -56,8 +56,11 @@ struct Slot {
     id: u32,
     /// The process, when the supervisor started it; None for a slot kept for attaching workers.
     child: Option<Child>,
-    /// Process id of the worker in the slot (from its hello, for an attaching worker).
+    /// Process id of the worker in the slot: the child's, or for an attaching worker the one its
+    /// hello claimed, once iceoryx2's record of the sender agreed with it.
     pid: Option<u32>,
+    /// That process's start time ([`proc_start_time`]), so a recycled pid is never signalled.
+    start_time: Option<u64>,
     publisher: InboxPublisher,
     notifier: Notifier<ipc::Service>,
     version: Option<u64>,
@@ -109,6 +112,14 @@ pub struct Farm {
     pub refused: u64,
     /// Jobs a worker reported as failed (an exception in its environment) and that went elsewhere.
     pub jobs_failed_on_worker: u64,
+    /// Results with a non-finite return (redone elsewhere; see [`MAX_ATTEMPTS`]).
+    pub nonfinite_results: u64,
+    /// Messages dropped because they could not be attributed to the worker holding the slot they
+    /// name (sent by another process, for a slot that does not exist, or from a former occupant).
+    pub unattributed: u64,
+    /// Dropped messages since the last warning about them, and when that warning was written:
+    /// a flood is reported once per interval, not once per message.
+    unattributed_note: (u64, Option<Instant>),
     /// Attempts per request of the current proposal.
     attempts: Vec<u32>,
     /// [`task_code`] of the run's task, checked against every hello.
@@ -150,13 +161,32 @@ fn new_run_id() -> String {
     format!("{:08x}", hdca_core::draws::mix64(nanos ^ ((std::process::id() as u64) << 32)) as u32)
 }
 
+/// Whether process `pid` exists and is not a zombie (a dead process nobody reaped yet).
 fn pid_alive(pid: i32) -> bool {
-    std::path::Path::new(&format!("/proc/{pid}")).exists()
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Ok(stat) => stat.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().next()) != Some("Z"),
+        Err(_) => false,
+    }
+}
+
+/// The start time of process `pid` (field 22 of /proc/PID/stat, in clock ticks since boot): with
+/// the pid, it names one process for good, so a recycled pid is never mistaken for the worker.
+fn proc_start_time(pid: u32) -> Option<u64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // Fields after the command name (which may hold spaces and parentheses) start at field 3.
+    stat.rsplit_once(')')?.1.split_whitespace().nth(19)?.parse().ok()
+}
+
+/// The process that sent a sample, as iceoryx2 recorded it (the pid inside the sending node's
+/// unique id), not as the message's own header claims.
+fn sender_pid(header: &iceoryx2::service::header::publish_subscribe::Header) -> Option<u32> {
+    header.node_id().pid::<ipc::Service>().ok().map(|p| p.value() as u32)
 }
 
 /// Remove the iceoryx2 resources of earlier runs whose supervisor is gone (crashed or killed).
 pub fn sweep_stale_namespaces() -> usize {
-    let Ok(entries) = std::fs::read_dir(IOX_ROOT) else { return 0 };
+    let Ok(root) = ensure_iox_root() else { return 0 };
+    let Ok(entries) = std::fs::read_dir(root) else { return 0 };
     let mut removed = 0;
     for e in entries.flatten() {
         let run_id = e.file_name().to_string_lossy().into_owned();
@@ -190,7 +220,7 @@ fn remove_namespace(run_id: &str) {
             }
         }
     }
-    let _ = std::fs::remove_dir_all(format!("{IOX_ROOT}/{run_id}"));
+    let _ = std::fs::remove_dir_all(namespace_dir(run_id));
 }
 
 impl Farm {
@@ -199,14 +229,16 @@ impl Farm {
         if opts.workers + opts.external == 0 {
             return Err(FarmError::Config("a farm needs --workers or --external slots".into()));
         }
+        ensure_iox_root().map_err(FarmError::Namespace)?;
         let swept = sweep_stale_namespaces();
         if swept > 0 {
             tracing::info!(swept, "removed iceoryx2 resources of dead earlier runs");
         }
         let run_id = new_run_id();
-        std::fs::create_dir_all(format!("{IOX_ROOT}/{run_id}")).map_err(|e| FarmError::Ipc(e.to_string()))?;
-        std::fs::write(format!("{IOX_ROOT}/{run_id}/owner.pid"), std::process::id().to_string())
-            .map_err(|e| FarmError::Ipc(e.to_string()))?;
+        let ns = namespace_dir(&run_id);
+        std::fs::create_dir(&ns)
+            .and_then(|_| std::fs::write(ns.join("owner.pid"), std::process::id().to_string()))
+            .map_err(|e| FarmError::Namespace(format!("cannot create {}: {e}", ns.display())))?;
         let code = task_code(&opts.task.name());
         let mut farm = Farm {
             opts,
@@ -222,6 +254,9 @@ impl Farm {
             external_left: 0,
             refused: 0,
             jobs_failed_on_worker: 0,
+            nonfinite_results: 0,
+            unattributed: 0,
+            unattributed_note: (0, None),
             attempts: Vec::new(),
             task_code: code,
             current_iteration: 0,
@@ -295,11 +330,11 @@ impl Farm {
             "supervisor_pid": std::process::id(),
             "external_slots": self.external_slots().collect::<Vec<_>>(),
         });
-        let dir = format!("{IOX_ROOT}/{}", self.run_id);
-        let tmp = format!("{dir}/{FARM_FILE}.partial");
+        let path = namespace_dir(&self.run_id).join(FARM_FILE);
+        let tmp = path.with_extension("json.partial");
         std::fs::write(&tmp, format!("{doc:#}\n"))
-            .and_then(|_| std::fs::rename(&tmp, format!("{dir}/{FARM_FILE}")))
-            .map_err(|e| FarmError::Ipc(format!("cannot write {dir}/{FARM_FILE}: {e}")))
+            .and_then(|_| std::fs::rename(&tmp, &path))
+            .map_err(|e| FarmError::Namespace(format!("cannot write {}: {e}", path.display())))
     }
 
     /// The run's iceoryx2 namespace id.
@@ -406,6 +441,7 @@ impl Farm {
         Ok(Slot {
             id,
             pid: child.as_ref().map(|c| c.id()),
+            start_time: None,
             child,
             publisher,
             notifier,
@@ -510,16 +546,25 @@ impl Farm {
             match &fault {
                 Fault::Bad(m) => refuse(slot, &format!("retired by the supervisor: you sent a bad message: {m}")),
                 Fault::Hung => {
-                    if let Some(p) = pid {
+                    // Only the process that iceoryx2 says sent the hello, and only while it is
+                    // still that process (same start time): never a pid we merely were told.
+                    if let Some(p) = pid
+                        && slot.start_time.is_some()
+                        && proc_start_time(p) == slot.start_time
+                    {
                         let _ = nix::sys::signal::kill(
                             nix::unistd::Pid::from_raw(p as i32),
                             nix::sys::signal::Signal::SIGKILL,
                         );
+                    } else {
+                        // Not provably the peer: retire the slot and stop talking to it.
+                        refuse(slot, "retired by the supervisor: no answer within the job deadline");
                     }
                 }
                 Fault::Died(_) => {}
             }
             slot.pid = None;
+            slot.start_time = None;
             tracing::warn!(
                 slot = slot.id,
                 pid,
@@ -586,12 +631,18 @@ impl Farm {
             }
         }
         ports.listener.try_wait(|_| {}).map_err(ipc_err)?;
+        let mut dropped: Vec<String> = Vec::new();
         while let Some(sample) = ports.results.receive().map_err(ipc_err)? {
             let h = *sample.user_header();
+            let sender = sender_pid(sample.header());
             let words = sample.payload().to_vec();
             drop(sample);
+            // Attribution: a message counts only if iceoryx2 says it came from the process that
+            // holds the slot it names. Anything else (another process naming a slot, a slot that
+            // does not exist, a former occupant) is dropped and counted; it never gets the
+            // slot's worker replaced, or anyone signalled.
             let Some(idx) = ports.slots.iter().position(|s| s.id == h.worker) else {
-                tracing::warn!(worker = h.worker, "message from an unknown worker slot ignored");
+                dropped.push(format!("a message for slot {}, which this run does not have", h.worker));
                 continue;
             };
             if bad.iter().any(|(i, _)| *i == idx) {
@@ -599,10 +650,27 @@ impl Farm {
             }
             let slot = &mut ports.slots[idx];
             let attached = slot.child.is_none();
-            if attached && h.kind != MSG_HELLO && slot.pid != Some(h.pid) {
-                // From an earlier occupant of this slot (retired or gone): not trusted, not needed.
-                tracing::debug!(slot = slot.id, pid = h.pid, kind = h.kind, "message from a former worker ignored");
+            let holder = if attached { slot.pid } else { slot.child.as_ref().map(Child::id) };
+            if sender.is_none() || (sender != holder && !(attached && h.kind == MSG_HELLO)) {
+                dropped.push(format!("a message for slot {} from pid {sender:?}, which does not hold it", slot.id));
                 continue;
+            }
+            if attached && h.kind == MSG_HELLO {
+                if sender != Some(h.pid) {
+                    // A hello that names another process: whatever that pid is, it is not ours
+                    // to trust (or ever to signal).
+                    dropped.push(format!("a hello for slot {} claiming pid {} from pid {sender:?}", slot.id, h.pid));
+                    continue;
+                }
+                if let Some(p) = slot.pid
+                    && p != h.pid
+                    && pid_alive(p as i32)
+                {
+                    // The slot's worker is alive and still holds it (its inbox admits one
+                    // subscriber): a second hello for it is not from its worker.
+                    dropped.push(format!("a hello for slot {} from pid {}, while pid {p} holds it", slot.id, h.pid));
+                    continue;
+                }
             }
             let problem = if h.protocol != PROTOCOL_VERSION {
                 Some(format!("protocol version {} (the supervisor speaks {PROTOCOL_VERSION})", h.protocol))
@@ -649,6 +717,7 @@ impl Farm {
                             requeue.extend(held);
                         }
                         slot.pid = Some(h.pid);
+                        slot.start_time = proc_start_time(h.pid);
                         self.external_attached += 1;
                         tracing::info!(slot = slot.id, pid = h.pid, "worker attached");
                     }
@@ -663,15 +732,33 @@ impl Farm {
                         continue;
                     };
                     let checked = decode_result(&h, &words).map_err(|e| e.0).and_then(|r| {
-                        if let Some(x) = r.returns.iter().find(|x| !x.is_finite()) {
-                            Err(format!("a non-finite return {x} for job {}", h.job_id))
-                        } else if h.iteration != current_iteration {
+                        if h.iteration != current_iteration {
                             Err(format!("a result for iteration {} during iteration {current_iteration}", h.iteration))
                         } else {
                             Ok(r)
                         }
                     });
                     let (_, req) = slot.in_flight[pos];
+                    if let Ok(r) = &checked
+                        && let Some(x) = r.returns.iter().find(|x| !x.is_finite())
+                    {
+                        // A diverged policy gives non-finite returns on every worker: that is the
+                        // policy's fault, not the worker's. The job is redone elsewhere (an
+                        // attempt), so a one-off stays harmless, and a request that gives them on
+                        // MAX_ATTEMPTS workers is a failed evaluation, as in process.
+                        tracing::warn!(
+                            slot = slot.id,
+                            job = h.job_id,
+                            request = req,
+                            "a non-finite return ({x}); the job is re-queued (failed evaluation after {MAX_ATTEMPTS} attempts)"
+                        );
+                        slot.in_flight.remove(pos);
+                        slot.last_progress = Instant::now();
+                        requeue.push((req, true));
+                        self.jobs_requeued += 1;
+                        self.nonfinite_results += 1;
+                        continue;
+                    }
                     match checked.and_then(|r| on_result(slot, req, r)) {
                         Ok(()) => {
                             slot.in_flight.remove(pos);
@@ -705,10 +792,29 @@ impl Farm {
                 k => bad.push((idx, format!("unknown message kind {k}"))),
             }
         }
+        self.note_unattributed(dropped);
         for (idx, why) in bad {
             requeue.extend(self.replace_worker(idx, Fault::Bad(why))?);
         }
         Ok(requeue)
+    }
+
+    /// Count dropped messages, and warn about them at most once per 10 s (with the latest reason
+    /// and the count since the last warning), so a flood cannot fill the log.
+    fn note_unattributed(&mut self, dropped: Vec<String>) {
+        let Some(last) = dropped.last() else { return };
+        self.unattributed += dropped.len() as u64;
+        let (pending, when) = &mut self.unattributed_note;
+        *pending += dropped.len() as u64;
+        if when.is_none_or(|t| t.elapsed() > Duration::from_secs(10)) {
+            tracing::warn!(
+                dropped = *pending,
+                total = self.unattributed,
+                "dropped messages that no worker of this run sent (latest: {last})"
+            );
+            *pending = 0;
+            *when = Some(Instant::now());
+        }
     }
 
     /// Evaluate every request of `proposal` on the farm; results come back in request order.

@@ -31,6 +31,7 @@
 //! run's [`FARM_FILE`] in the namespace folder tells an attaching worker what the run is.
 
 use iceoryx2::prelude::*;
+use std::path::PathBuf;
 
 /// Bumped on any change to the messages or their meaning; checked in the hello handshake.
 pub const PROTOCOL_VERSION: u32 = 2;
@@ -137,23 +138,69 @@ pub fn inbox_service(slot: u32) -> String {
 /// The results service name.
 pub const RESULTS_SERVICE: &str = "hdca/results";
 
-/// The run description attaching workers read, in the namespace folder (`IOX_ROOT/<run id>/`):
+/// The run description attaching workers read, in the namespace folder ([`namespace_dir`]):
 /// JSON with `run_id`, `task`, `env` (the Gymnasium id), `obs_dim`, `act_dim`, `act_low`,
 /// `act_high`, `max_steps`, `arch`, `normalize`, `bitwise` (compute actions in Rust's exact
 /// order: native tasks), `protocol`, `supervisor_pid`, `external_slots`.
 pub const FARM_FILE: &str = "farm.json";
 
-/// Root folder of the per-run iceoryx2 namespaces.
-pub const IOX_ROOT: &str = "/tmp/hdca-farm-iox2";
+/// Root folder of this user's per-run iceoryx2 namespaces: `$TMPDIR/hdca-farm-<euid>` (`/tmp`
+/// when `TMPDIR` is unset or empty). Per user, so that a second user's runs never meet the first
+/// one's folder, and private (see [`ensure_iox_root`]), so that nobody else can read or replace a
+/// run's description. Python workers compute the same path (`hdca_farm.proto.iox_root`).
+pub fn iox_root() -> PathBuf {
+    let tmp = std::env::var_os("TMPDIR").filter(|t| !t.is_empty()).unwrap_or_else(|| "/tmp".into());
+    PathBuf::from(tmp).join(format!("hdca-farm-{}", nix::unistd::geteuid()))
+}
+
+/// Create [`iox_root`] with mode 0700 if it is missing, and check that it is safe to use: a real
+/// directory (not a symlink), owned by this user, with no access for group or others. A folder
+/// that someone else created first, or that is open to others, is refused with a message that
+/// names it, rather than used: whoever controls it could replace a run's description.
+pub fn ensure_iox_root() -> Result<PathBuf, String> {
+    use std::os::unix::fs::{DirBuilderExt, MetadataExt, PermissionsExt};
+    let root = iox_root();
+    match std::fs::DirBuilder::new().mode(0o700).create(&root) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+        Err(e) => return Err(format!("cannot create {}: {e}", root.display())),
+    }
+    let meta = std::fs::symlink_metadata(&root).map_err(|e| format!("cannot inspect {}: {e}", root.display()))?;
+    let me = nix::unistd::geteuid().as_raw();
+    let mode = meta.permissions().mode() & 0o7777;
+    if !meta.file_type().is_dir() {
+        Err(format!("{} is not a directory (a symlink or file in its place is refused); remove it", root.display()))
+    } else if meta.uid() != me {
+        Err(format!(
+            "{} belongs to uid {}, not to you (uid {me}); refusing to use another user's namespace folder: \
+             remove it, or set TMPDIR to a folder of your own",
+            root.display(),
+            meta.uid()
+        ))
+    } else if mode & 0o077 != 0 {
+        Err(format!(
+            "{} has mode {mode:04o}: others could replace a run's description there; \
+             `chmod 700 {}` or remove it",
+            root.display(),
+            root.display()
+        ))
+    } else {
+        Ok(root)
+    }
+}
+
+/// The namespace folder of run `run_id` (holds [`FARM_FILE`], `owner.pid` and iceoryx2's files).
+pub fn namespace_dir(run_id: &str) -> PathBuf {
+    iox_root().join(run_id)
+}
 
 /// The iceoryx2 config of run `run_id`: its own shared-memory prefix and root path, so two runs
 /// (or parallel tests) on one machine never see each other's services.
 pub fn run_config(run_id: &str) -> Config {
     let mut cfg = Config::default();
     cfg.global.prefix = FileName::new(shm_prefix(run_id).as_bytes()).expect("valid prefix");
-    cfg.global.set_root_path(
-        &iceoryx2::prelude::Path::new(format!("{IOX_ROOT}/{run_id}/").as_bytes()).expect("valid root path"),
-    );
+    let root = format!("{}/", namespace_dir(run_id).display());
+    cfg.global.set_root_path(&iceoryx2::prelude::Path::new(root.as_bytes()).expect("valid root path"));
     cfg
 }
 

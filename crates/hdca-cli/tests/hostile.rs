@@ -1,0 +1,165 @@
+//! Hostile and clumsy local peers (SECURITY.md): a process of the same user forging messages on
+//! every service of a live run, a namespace folder someone else prepared, a worker for a run it
+//! cannot read. The run must survive with the bytes of an undisturbed run, and nothing innocent
+//! may be killed or replaced.
+
+use std::os::unix::fs::PermissionsExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_hdca-farm"))
+}
+
+fn python() -> Command {
+    Command::new(
+        std::env::var_os("HDCA_FARM_PYTHON")
+            .expect("HDCA_FARM_PYTHON is not set: run the tests through scripts/test (it provisions the venv)"),
+    )
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("hdca-hostile-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn train_args(c: &mut Command, dir: &Path) {
+    c.args(["--log-level", "warn", "start", "--env", "Swimmer", "--candidates", "8", "--max-iterations", "5"])
+        .arg("--run-dir")
+        .arg(dir);
+}
+
+fn last_metrics(dir: &Path) -> serde_json::Value {
+    let m = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+    serde_json::from_str(m.lines().last().unwrap()).unwrap()
+}
+
+/// Kills the wrapped processes if the test fails half-way.
+struct Reap(Vec<Child>);
+impl Drop for Reap {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn wait_for(what: &str, mut ok: impl FnMut() -> bool) {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !ok() {
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn forged_messages_on_every_service_change_nothing_and_kill_nobody() {
+    let reference = tmp("reference");
+    let mut c = bin();
+    train_args(&mut c, &reference);
+    let o = c.args(["--workers", "2"]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    // The run waits for a third worker in its external slot, so the forger is at work before
+    // the first iteration and stays at work until the end.
+    let dir = tmp("forged");
+    let mut c = bin();
+    train_args(&mut c, &dir);
+    c.args(["--workers", "2", "--external", "1", "--wait-workers", "3"]).stdout(Stdio::null()).stderr(Stdio::piped());
+    let victim = Command::new("sleep").arg("600").spawn().unwrap();
+    let victim_pid = victim.id();
+    let mut procs = Reap(vec![victim, c.spawn().unwrap()]);
+    wait_for("live.json", || dir.join("live.json").exists());
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/python/hostile_peer.py");
+    let forger = python().arg(&script).arg(&dir).arg(victim_pid.to_string()).stdout(Stdio::piped()).spawn().unwrap();
+    procs.0.push(forger);
+    // Give the forger a head start measured in what it has done, not in time: the supervisor's
+    // log shows its first dropped messages.
+    let worker = python()
+        .args(["-m", "hdca_farm.worker", "--run"])
+        .arg(&dir)
+        .env("PYTHONPATH", Path::new(env!("CARGO_MANIFEST_DIR")).join("../../python"))
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    procs.0.push(worker);
+    let sup = procs.0.remove(1);
+    let out = sup.wait_with_output().unwrap();
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "the run did not survive the forger: {log}");
+    let forger = procs.0.remove(1).wait_with_output().unwrap();
+    let report: serde_json::Value = serde_json::from_slice(&forger.stdout).expect("the forger's report");
+    assert!(report["sent"].as_u64().unwrap() > 100, "the forger sent almost nothing: {report}");
+    assert_eq!(report["refused_inboxes"], report["inboxes"], "an inbox admitted a second publisher: {report}");
+
+    let m = last_metrics(&dir);
+    assert_eq!(m["worker_restarts"], 0, "an honest worker was replaced: {m}");
+    assert!(m["workers"]["dropped_messages"].as_u64().unwrap() > 0, "{m}");
+    assert_eq!(m["workers"]["left"], 0, "the attached worker was retired: {m}");
+    let victim = &mut procs.0[0];
+    assert!(victim.try_wait().unwrap().is_none(), "the supervisor killed the pid a forged hello named");
+    assert!(log.matches("dropped messages that no worker of this run sent").count() <= 20, "the flood filled the log");
+    for f in ["policy.json", "best.json"] {
+        assert!(std::fs::read(dir.join(f)).unwrap() == std::fs::read(reference.join(f)).unwrap(), "{f} differs");
+    }
+}
+
+#[test]
+fn a_namespace_folder_someone_else_prepared_is_refused_with_its_name() {
+    // A private TMPDIR per case, so that the real namespace root of other tests is untouched.
+    for (case, prepare) in [
+        (
+            "mode",
+            &(|root: &Path| {
+                std::fs::create_dir_all(root).unwrap();
+                std::fs::set_permissions(root, std::fs::Permissions::from_mode(0o755)).unwrap();
+            }) as &dyn Fn(&Path),
+        ),
+        ("symlink", &|root: &Path| {
+            std::fs::create_dir_all(root.with_extension("target")).unwrap();
+            std::os::unix::fs::symlink(root.with_extension("target"), root).unwrap();
+        }),
+        ("owner", &|root: &Path| {
+            std::fs::create_dir_all(root).unwrap();
+            std::fs::set_permissions(root, std::fs::Permissions::from_mode(0o700)).unwrap();
+            // Root may hand it to another uid; anyone else cannot, and the case is skipped.
+            let _ = nix::unistd::chown(root, Some(nix::unistd::Uid::from_raw(65534)), None);
+        }),
+    ] {
+        let tmpdir = tmp(&format!("ns-{case}"));
+        std::fs::create_dir_all(&tmpdir).unwrap();
+        let root = tmpdir.join(format!("hdca-farm-{}", nix::unistd::geteuid()));
+        prepare(&root);
+        if case == "owner"
+            && std::fs::metadata(&root).map(|m| std::os::unix::fs::MetadataExt::uid(&m)).ok() != Some(65534)
+        {
+            eprintln!("skipping the owner case: not root, cannot create a folder owned by someone else");
+            continue;
+        }
+        let dir = tmpdir.join("run");
+        let o = bin()
+            .env("TMPDIR", &tmpdir)
+            .args(["start", "--env", "Swimmer", "--workers", "1", "--max-iterations", "1", "--run-dir"])
+            .arg(&dir)
+            .output()
+            .unwrap();
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{case}: {e}");
+        assert!(e.contains(&root.display().to_string()), "{case}: the message does not name the folder: {e}");
+        assert!(!e.contains("panicked"), "{case}: {e}");
+        // And a Python worker told to attach there says the same, without a traceback.
+        let w = python()
+            .env("TMPDIR", &tmpdir)
+            .env("PYTHONPATH", Path::new(env!("CARGO_MANIFEST_DIR")).join("../../python"))
+            .args(["-m", "hdca_farm.worker", "--run", "deadbeef"])
+            .output()
+            .unwrap();
+        let we = String::from_utf8_lossy(&w.stderr);
+        assert_ne!(w.status.code(), Some(0), "{case}: {we}");
+        assert!(we.contains(&root.display().to_string()) && !we.contains("Traceback"), "{case}: {we}");
+        let _ = std::fs::remove_dir_all(&tmpdir);
+    }
+}

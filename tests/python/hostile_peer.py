@@ -1,0 +1,103 @@
+"""A hostile local peer of a live hdca-farm run, for the hostile-peer tests
+(crates/hdca-cli/tests/hostile.rs): ``python hostile_peer.py RUN_DIR VICTIM_PID``.
+
+It joins the run's iceoryx2 namespace as any process of the same user can, and until the
+supervisor exits it keeps sending, on the results service:
+- results naming every slot, for job ids the workers really hold (0, 1, 2, ... are handed out in
+  order) and for ones nobody holds;
+- hellos naming every slot, claiming the victim's pid (a process the supervisor must never kill);
+- errors, unknown message kinds, another protocol version, slots the run does not have;
+- a flood of all of these, with wake-ups on the results event.
+It also tries to publish into every worker's inbox and to notify its event (both must be refused:
+an inbox admits only the supervisor). It prints one JSON line of what it managed to do.
+"""
+
+import ctypes
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "python"))
+
+from hdca_farm import proto  # noqa: E402
+
+
+def main():
+    import iceoryx2 as iox2
+
+    run_dir, victim = sys.argv[1], int(sys.argv[2])
+    with open(os.path.join(run_dir, "live.json")) as f:
+        live = json.load(f)
+    run_id, sup_pid = live["run_id"], int(live["supervisor_pid"])
+    with open(os.path.join(proto.namespace_dir(run_id), "farm.json")) as f:
+        farm = json.load(f)
+    iox2.set_log_level(iox2.LogLevel.Fatal)
+    node = iox2.NodeBuilder.new().config(proto.run_config(iox2, run_id)).create(iox2.ServiceType.Ipc)
+    name = iox2.ServiceName.new(proto.RESULTS_SERVICE)
+    results = node.service_builder(name).publish_subscribe(iox2.Slice[ctypes.c_uint64]).user_header(proto.OutHeader).open()
+    event = node.service_builder(name).event().open()
+    pub = results.publisher_builder().initial_max_slice_len(64).allocation_strategy(iox2.AllocationStrategy.PowerOfTwo).create()
+    notifier = event.notifier_builder().default_event_id(iox2.EventId.new(proto.EVENT_RESULT)).create()
+    # Spawned slots come first, then the external ones; the last ones do not exist.
+    slots = list(range(max(farm["external_slots"], default=1) + 3))
+    refused_inboxes = 0
+    for s in slots:
+        inbox = iox2.ServiceName.new(proto.inbox_service(s))
+        try:
+            svc = node.service_builder(inbox).publish_subscribe(iox2.Slice[ctypes.c_uint64]).user_header(proto.InHeader).open()
+            svc.publisher_builder().create()
+        except Exception:
+            refused_inboxes += 1
+        try:
+            node.service_builder(inbox).event().open().notifier_builder().create().notify()
+        except Exception:
+            pass
+
+    def send(kind, slot, job=0, protocol=proto.PROTOCOL_VERSION, pid=None, iteration=0, words=()):
+        h = proto.OutHeader()
+        h.protocol, h.kind, h.worker, h.job_id, h.iteration = protocol, kind, slot, job, iteration
+        h.obs_dim, h.act_dim, h.n_params = farm["obs_dim"], farm["act_dim"], 0
+        h.task = proto.task_code(farm["task"])
+        h.pid = pid if pid is not None else os.getpid()
+        h.n_rollouts = len(words) // 2
+        w = (ctypes.c_uint64 * max(len(words), 1))(*words)
+        try:
+            sample = pub.loan_slice_uninit(len(words))
+            ctypes.memmove(sample.user_header_ptr, ctypes.byref(h), ctypes.sizeof(h))
+            if words:
+                ctypes.memmove(sample.payload_ptr, w, 8 * len(words))
+            sample.assume_init().send()
+            notifier.notify()
+            return 1
+        except Exception:
+            return 0  # a full queue: the supervisor is busy; try again later
+
+    sent = 0
+    job = 0
+    start = time.monotonic()
+    while _alive(sup_pid) and time.monotonic() - start < 120:
+        for s in slots:
+            # A plausible result (finite returns, one rollout) for a job a worker may hold now.
+            sent += send(proto.MSG_RESULT, s, job=job, words=[0x4059000000000000, 100])
+            sent += send(proto.MSG_RESULT, s, job=10**9 + job)
+            sent += send(proto.MSG_HELLO, s, pid=victim)
+            sent += send(proto.MSG_ERROR, s, job=job)
+            sent += send(77, s)
+            sent += send(proto.MSG_RESULT, s, protocol=proto.PROTOCOL_VERSION + 1)
+        job = (job + 1) % 400
+        if job % 50 == 0:
+            time.sleep(0.01)
+    print(json.dumps({"sent": sent, "refused_inboxes": refused_inboxes, "inboxes": len(slots)}), flush=True)
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+        return True
+    except ProcessLookupError:
+        return False
+
+
+if __name__ == "__main__":
+    main()
