@@ -183,7 +183,18 @@ impl RunLock {
         std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
         let f = File::options().create(true).truncate(false).write(true).open(run_dir.join("lock"))?;
         match Flock::lock(f, FlockArg::LockExclusiveNonblock) {
-            Ok(l) => Ok(RunLock { _lock: l }),
+            Ok(l) => {
+                // Files half-written by a session that was killed mid-write are never read
+                // (every write goes to NAME.partial, then is renamed): remove them now.
+                for dir in [run_dir.to_path_buf(), run_dir.join("checkpoints")] {
+                    for e in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
+                        if e.file_name().to_string_lossy().ends_with(".partial") {
+                            let _ = std::fs::remove_file(e.path());
+                        }
+                    }
+                }
+                Ok(RunLock { _lock: l })
+            }
             Err((_, _)) => Err(UserError(format!(
                 "{} is in use by another live hdca-farm supervisor (see `hdca-farm status {}`)",
                 run_dir.display(),
@@ -193,10 +204,22 @@ impl RunLock {
         }
     }
 
-    /// Whether some live process holds the lock.
-    pub fn is_held(run_dir: &Path) -> bool {
-        let Ok(f) = File::options().write(true).open(run_dir.join("lock")) else { return false };
-        Flock::lock(f, FlockArg::LockExclusiveNonblock).is_err()
+    /// Whether some live process holds the lock: `Ok(false)` when there is no lock file (no
+    /// session ever ran) or nobody holds it, and an error naming the file when this caller
+    /// cannot tell (it may not open the file: a run of another user).
+    pub fn is_held(run_dir: &Path) -> Result<bool, String> {
+        let path = run_dir.join("lock");
+        // Read access is enough for flock, so a reader of the run can tell too.
+        let f = match File::options().read(true).open(&path) {
+            Ok(f) => f,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(false),
+            Err(e) => return Err(format!("cannot open {}: {e}", path.display())),
+        };
+        match Flock::lock(f, FlockArg::LockExclusiveNonblock) {
+            Ok(_) => Ok(false),
+            Err((_, nix::errno::Errno::EWOULDBLOCK)) => Ok(true),
+            Err((_, e)) => Err(format!("cannot test the lock on {}: {e}", path.display())),
+        }
     }
 }
 

@@ -14,10 +14,20 @@ use crate::UserError;
 /// Episode returns of a policy file on a task.
 pub fn run(task: &str, policy: &Path, episodes: usize, seed: u64, as_json: bool) -> anyhow::Result<()> {
     let task_ref = crate::settings::resolve_task(task)?;
-    if episodes == 0 {
-        return Err(UserError("--episodes must be at least 1".into()).into());
+    if episodes == 0 || episodes > hdca_core::config::limits::MAX_ROLLOUTS {
+        let max = hdca_core::config::limits::MAX_ROLLOUTS;
+        return Err(UserError(format!("--episodes must lie in 1..={max}, got {episodes}")).into());
     }
     let doc = PolicyFile::read(policy).map_err(|e| UserError(e.to_string()))?;
+    if gym_name(&doc.task) != task_ref.gym_id() {
+        return Err(UserError(format!(
+            "policy file {} was trained on {}, not on {} (--env)",
+            policy.display(),
+            doc.task,
+            task_ref.name()
+        ))
+        .into());
+    }
     let (spec, params, norm) = doc
         .into_parts(task_ref.obs_dim(), task_ref.act_dim())
         .map_err(|why| UserError(format!("policy file {}: {why}", policy.display())))?;
@@ -76,4 +86,13 @@ pub fn run(task: &str, policy: &Path, episodes: usize, seed: u64, as_json: bool)
         }
     }
     Ok(())
+}
+
+/// The Gymnasium id a task name stands for: a native task and its `gym:` twin ("Hopper" and
+/// "gym:Hopper-v5") are one task, with the same dynamics and the same policy.
+fn gym_name(name: &str) -> String {
+    match name.parse::<hdca_tasks::TaskId>() {
+        Ok(t) => t.info().gym_id.to_string(),
+        Err(_) => name.strip_prefix("gym:").unwrap_or(name).to_string(),
+    }
 }

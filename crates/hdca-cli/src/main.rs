@@ -35,8 +35,9 @@ impl std::error::Error for UserError {}
 #[derive(Parser)]
 #[command(name = "hdca-farm", version, about = "Train control policies with Hypothesis-test Driven Coordinate Ascent")]
 struct Cli {
-    /// Log level (error, warn, info, debug, trace); RUST_LOG takes precedence when set.
-    #[arg(long, global = true, default_value = "info")]
+    /// Log level; RUST_LOG takes precedence when set.
+    #[arg(long, global = true, default_value = "info",
+          value_parser = ["error", "warn", "info", "debug", "trace", "off"], ignore_case = true)]
     log_level: String,
     #[command(subcommand)]
     command: Command,
@@ -63,8 +64,8 @@ struct RunArgs {
     /// Stop once this many environment steps are spent.
     #[arg(long)]
     max_env_steps: Option<u64>,
-    /// Stop when mean − std of the current policy reaches this.
-    #[arg(long)]
+    /// Stop when mean − std of the current policy reaches this (may be negative, e.g. Pendulum).
+    #[arg(long, allow_negative_numbers = true)]
     target: Option<f64>,
     /// Candidates per iteration (n).
     #[arg(long)]
@@ -418,8 +419,23 @@ struct Shape {
     wait_workers: usize,
 }
 
+/// Worker slots (spawned plus external) a farm may have: each is a process with a MuJoCo model
+/// (tens of MB) and a pair of iceoryx2 services, and a 2-core machine is full at 2.
+pub const MAX_WORKER_SLOTS: usize = 256;
+
 impl Shape {
     fn check(&self) -> Result<(), UserError> {
+        for (flag, n) in [("--workers", self.workers), ("--external", self.external)] {
+            if n > MAX_WORKER_SLOTS {
+                return Err(UserError(format!("{flag} {n} is above the limit of {MAX_WORKER_SLOTS} worker slots")));
+            }
+        }
+        if self.workers + self.external > MAX_WORKER_SLOTS {
+            return Err(UserError(format!(
+                "--workers {} + --external {} is above the limit of {MAX_WORKER_SLOTS} worker slots",
+                self.workers, self.external
+            )));
+        }
         if self.wait_workers > self.workers + self.external {
             return Err(UserError(format!(
                 "--wait-workers {} exceeds the {} worker slots (--workers {} + --external {})",
@@ -525,6 +541,9 @@ fn print_summary(summary: &train::Summary) {
 }
 
 fn main() -> ExitCode {
+    // Run files (configs, policies, metrics, checkpoints, logs) are the user's own: nobody else
+    // on the machine reads them, and workers inherit the same mask.
+    nix::sys::stat::umask(nix::sys::stat::Mode::from_bits_truncate(0o077));
     let cli = Cli::parse();
     if let Err(e) = init_logging(&cli.log_level) {
         eprintln!("error: {e}");

@@ -498,7 +498,22 @@ impl Settings {
         };
         let settings = Settings { task, hdca, arch, normalize: p.normalize.unwrap_or(false), resolved: cfg };
         let spec = settings.policy_spec_unbounded();
-        settings.hdca.validate(spec.num_params()).map_err(|e| UserError(e.to_string()))?;
+        let max = hdca_core::config::limits::MAX_PARAMS;
+        let n = match spec.checked_num_params() {
+            Some(n) if n <= max => n,
+            n => {
+                let n = n.map_or("more than usize can count".to_string(), |n| n.to_string());
+                return Err(UserError(format!(
+                    "policy: {arch:?} on {} has {n} parameters; the limit is {max} (policy.hidden is too large)",
+                    settings.task
+                ))
+                .into());
+            }
+        };
+        if let Architecture::Mlp { hidden: 0 } = arch {
+            return Err(UserError("policy.hidden must be at least 1".into()).into());
+        }
+        settings.hdca.validate(n).map_err(|e| UserError(e.to_string()))?;
         Ok(settings)
     }
 

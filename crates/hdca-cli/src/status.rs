@@ -26,7 +26,9 @@ pub fn run(run_dir: &Path, as_json: bool) -> anyhow::Result<()> {
         .iter()
         .filter_map(|m| m["mean_minus_std"].as_f64().map(|s| (s, m)))
         .max_by(|a, b| a.0.partial_cmp(&b.0).unwrap_or(std::cmp::Ordering::Equal));
-    let live = RunLock::is_held(run_dir);
+    // "Can't tell" is not "stopped": a lock we cannot test is reported as unknown.
+    let held = RunLock::is_held(run_dir);
+    let live = held == Ok(true);
     let live_doc = read_json(&run_dir.join("live.json"));
     let workers_alive = if live {
         live_doc
@@ -46,7 +48,12 @@ pub fn run(run_dir: &Path, as_json: bool) -> anyhow::Result<()> {
         "live": live,
         "supervisor_pid": if live { live_doc.as_ref().map(|d| d["supervisor_pid"].clone()) } else { None },
         "workers_alive": workers_alive,
-        "state": if live { json!("running") } else { status.as_ref().map_or(json!("stopped"), |s| s["state"].clone()) },
+        "state": match &held {
+            Ok(true) => json!("running"),
+            Ok(false) => status.as_ref().map_or(json!("stopped"), |s| s["state"].clone()),
+            Err(_) => json!("unknown"),
+        },
+        "state_unknown_because": held.as_ref().err(),
         "iterations_done": metrics.len(),
         "current_mean": last.map(|m| m["mean"].clone()),
         "current_std": last.map(|m| m["std"].clone()),
@@ -75,6 +82,8 @@ pub fn run(run_dir: &Path, as_json: bool) -> anyhow::Result<()> {
         f("state"),
         if live {
             format!(" (supervisor pid {}, {} workers alive)", f("supervisor_pid"), workers_alive)
+        } else if let Err(why) = &held {
+            format!(" (whether a supervisor is live cannot be told: {why})")
         } else {
             String::new()
         }

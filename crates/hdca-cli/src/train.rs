@@ -351,12 +351,13 @@ pub fn run(
         }
         let _ = writeln!(
             crate::Tee,
-            "iter {:>4} | return {:>9.2} ± {:<8.2} | {} | margin {:>+8.3} | {:>6.2}M steps | {:>7.0} rollouts/s | {}",
+            "iter {:>4} | return {:>9.2} ± {:<8.2} | {} | margin {:>8} | {:>6.2}M steps | {:>7.0} rollouts/s | {}",
             report.iteration,
             report.current.mean,
             report.current.std(),
             if report.accepted { "accepted" } else { "kept    " },
-            report.best_margin,
+            // No test ran (nothing to confirm), or every sample had zero variance: no number.
+            if report.best_margin.is_finite() { format!("{:+.3}", report.best_margin) } else { "n/a".into() },
             report.env_steps as f64 / 1e6,
             rollouts_this / eval_secs.max(1e-9),
             hms(total_elapsed),

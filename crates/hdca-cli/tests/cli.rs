@@ -108,7 +108,13 @@ fn policy_of_wrong_dimensions_or_format_is_refused() {
         .arg(&dir));
     assert!(o.status.success(), "{}", stderr(&o));
     let pol = dir.join("policy.json");
-    assert_user_error(&run(bin().args(["eval", "--env", "Hopper", "--policy"]).arg(&pol)), &["obs_dim 8", "needs 11"]);
+    assert_user_error(&run(bin().args(["eval", "--env", "Hopper", "--policy"]).arg(&pol)), &["trained on Swimmer"]);
+    // A file that claims the right task but has the wrong shape is refused for its shape.
+    let mut doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&pol).unwrap()).unwrap();
+    doc["task"] = serde_json::json!("Hopper");
+    let liar = dir.join("liar.json");
+    std::fs::write(&liar, doc.to_string()).unwrap();
+    assert_user_error(&run(bin().args(["eval", "--env", "Hopper", "--policy"]).arg(&liar)), &["obs_dim 8", "needs 11"]);
     let junk = dir.join("junk.json");
     std::fs::write(&junk, "{\"format\": \"something-else\"}").unwrap();
     assert_user_error(&run(bin().args(["eval", "--env", "Swimmer", "--policy"]).arg(&junk)), &["junk.json"]);
@@ -145,4 +151,139 @@ fn resume_of_a_missing_run_directory_is_refused_without_creating_it() {
     let _ = std::fs::remove_dir_all(&dir);
     assert_user_error(&run(bin().arg("resume").arg(&dir)), &["is not a run directory", "hdca-cli-no-such-run"]);
     assert!(!dir.exists(), "resume created {}", dir.display());
+}
+
+/// Every size and value a user sets, out of range: exit 2, a message that names it, and no run
+/// directory left behind (nothing starts before the input is checked).
+#[test]
+fn out_of_range_flags_config_keys_and_policy_fields_are_refused_by_name() {
+    let d = tmp("table");
+    // (what, args after the subcommand's --env/--run-dir, config text, words the message must hold)
+    let start = |extra: &[&str]| -> Vec<String> {
+        ["start", "--env", "Swimmer"].iter().chain(extra).map(|s| s.to_string()).collect()
+    };
+    let cases: Vec<(&str, Vec<String>, &str, Vec<&str>)> = vec![
+        ("workers", start(&["--workers", "100000"]), "", vec!["--workers", "256"]),
+        ("external", start(&["--workers", "1", "--external", "20000"]), "", vec!["--external", "256"]),
+        ("slots", start(&["--workers", "200", "--external", "100"]), "", vec!["--workers", "256"]),
+        ("wait", start(&["--workers", "1", "--wait-workers", "5"]), "", vec!["--wait-workers"]),
+        ("candidates", start(&["--candidates", "10000000"]), "", vec!["candidates", "100000"]),
+        ("candidates-zero", start(&["--candidates", "0"]), "", vec!["candidates"]),
+        ("rollouts", start(&["--rollouts", "1000000"]), "", vec!["rollouts", "10000"]),
+        ("rollouts-one", start(&["--rollouts", "1"]), "", vec!["rollouts", "at least 2"]),
+        ("per-round", start(&["--candidates", "90000", "--rollouts", "9000"]), "", vec!["candidates", "rollouts"]),
+        ("iterations", start(&["--max-iterations", "0"]), "", vec!["max-iterations"]),
+        (
+            "hidden",
+            start(&[]),
+            "[policy]\nkind = \"mlp\"\nhidden = 18446744073709551615\n",
+            vec!["parameters", "hidden"],
+        ),
+        ("hidden-big", start(&[]), "[policy]\nkind = \"mlp\"\nhidden = 10000000\n", vec!["parameters", "hidden"]),
+        ("hidden-zero", start(&[]), "[policy]\nkind = \"mlp\"\nhidden = 0\n", vec!["policy.hidden"]),
+        ("verify", start(&[]), "[verify]\nepisodes = 1000000\n", vec!["verify.episodes"]),
+        ("screen", start(&[]), "[screen]\nrounds = 1000\n", vec!["screen.rounds"]),
+        ("radii", start(&[]), "[geometry]\nradii = []\n", vec!["geometry.radii"]),
+        ("alpha", start(&[]), "[hdca]\nalpha = 1.5\n", vec!["alpha"]),
+        ("range", start(&[]), "[hdca]\nsearch-range = -1.0\n", vec!["search-range"]),
+        ("block", start(&[]), "[hdca]\nblock-size = 99\n", vec!["block-size"]),
+        ("ars", start(&["--algo", "ars"]), "[ars]\ndirections = 1000000\n", vec!["ars.directions"]),
+        ("es", start(&["--algo", "es"]), "[es]\npairs = 1000000\n", vec!["es.pairs"]),
+        ("key", start(&[]), "[hdca]\ncandidatez = 3\n", vec!["candidatez"]),
+        ("algo", start(&["--algo", "sgd"]), "", vec!["sgd"]),
+        (
+            "log-level",
+            vec!["--log-level".into(), "verbose".into(), "start".into(), "--env".into(), "Swimmer".into()],
+            "",
+            vec!["verbose", "--log-level"],
+        ),
+        ("env", vec!["start".into(), "--env".into(), "Hoper".into()], "", vec!["Hoper"]),
+        (
+            "eval-episodes",
+            vec![
+                "eval".into(),
+                "--env".into(),
+                "Swimmer".into(),
+                "--episodes".into(),
+                "100000000".into(),
+                "--policy".into(),
+                "x.json".into(),
+            ],
+            "",
+            vec!["--episodes"],
+        ),
+    ];
+    for (name, args, config, words) in cases {
+        let dir = d.join(format!("run-{name}"));
+        let mut c = bin();
+        c.args(&args);
+        if args[0] != "eval" && args[0] != "--log-level" && name != "env" {
+            c.arg("--run-dir").arg(&dir);
+        }
+        if !config.is_empty() {
+            let f = d.join(format!("{name}.toml"));
+            std::fs::write(&f, config).unwrap();
+            c.arg("--config").arg(f);
+        }
+        let o = run(&mut c);
+        let e = stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{name}: {args:?} gave {:?}: {e}", o.status);
+        for w in &words {
+            assert!(e.contains(w), "{name}: the message does not name {w:?}: {e}");
+        }
+        assert!(!e.contains("panicked"), "{name}: {e}");
+        assert!(!dir.exists(), "{name}: a refused run left {} behind", dir.display());
+    }
+    // A negative target is a number, not a flag (Pendulum's returns are negative).
+    let dir = d.join("negative-target");
+    let o = run(bin()
+        .args(["train", "--env", "Swimmer", "--max-iterations", "1", "--candidates", "2", "--target", "-200"])
+        .arg("--run-dir")
+        .arg(&dir));
+    assert!(o.status.success(), "{}", stderr(&o));
+}
+
+#[test]
+fn every_field_of_a_policy_file_is_checked_and_the_task_compared() {
+    let dir = tmp("polfields");
+    let o = run(bin()
+        .args(["train", "--env", "Swimmer", "--max-iterations", "1", "--candidates", "2"])
+        .arg("--run-dir")
+        .arg(&dir));
+    assert!(o.status.success(), "{}", stderr(&o));
+    let good: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("policy.json")).unwrap()).unwrap();
+    let with_norm = |mut d: serde_json::Value| {
+        d["obs_norm"] = serde_json::json!({"mean": vec![0.0; 8], "std": vec![1.0; 8], "count": 10});
+        d
+    };
+    type Edit = fn(&mut serde_json::Value);
+    let cases: [(&str, Edit, &str); 5] = [
+        ("bounds", |d| d["action_low"][0] = serde_json::json!(2.0), "action_low[0]"),
+        ("std-zero", |d| d["obs_norm"]["std"][3] = serde_json::json!(0.0), "obs_norm.std[3]"),
+        ("std-negative", |d| d["obs_norm"]["std"][0] = serde_json::json!(-1.0), "obs_norm.std[0]"),
+        ("task", |d| d["task"] = serde_json::json!("Walker2d"), "trained on Walker2d"),
+        ("version", |d| d["version"] = serde_json::json!(99), "version 99"),
+    ];
+    for (name, edit, words) in cases {
+        let mut doc = with_norm(good.clone());
+        edit(&mut doc);
+        let f = dir.join(format!("{name}.json"));
+        std::fs::write(&f, doc.to_string()).unwrap();
+        assert_user_error(
+            &run(bin().args(["eval", "--env", "Swimmer", "--episodes", "1", "--policy"]).arg(&f)),
+            &[words],
+        );
+    }
+    // The Gymnasium twin of a native task is the same task.
+    let mut doc = good.clone();
+    doc["task"] = serde_json::json!("gym:Swimmer-v5");
+    let f = dir.join("twin.json");
+    std::fs::write(&f, doc.to_string()).unwrap();
+    let o = run(bin().args(["eval", "--env", "Swimmer", "--episodes", "1", "--policy"]).arg(&f));
+    assert!(o.status.success(), "{}", stderr(&o));
+    // A file above the size limit is refused without being read whole.
+    let big = dir.join("big.json");
+    let f = std::fs::File::create(&big).unwrap();
+    f.set_len(hdca_policy::MAX_POLICY_FILE_BYTES + 1).unwrap();
+    assert_user_error(&run(bin().args(["eval", "--env", "Swimmer", "--policy"]).arg(&big)), &["big.json", "limit"]);
 }

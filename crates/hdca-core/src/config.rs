@@ -391,6 +391,66 @@ impl HdcaConfig {
         {
             return bad("target", format!("must be finite, got {t}"));
         }
+        if self.termination.max_iterations == Some(0) {
+            return bad("max-iterations", "must be at least 1 (leave it out for no limit)".into());
+        }
+        self.check_sizes()
+    }
+
+    /// Every size a user sets, against the documented [`limits`]: refused with the key's name
+    /// before a run starts, rather than an allocation failure or an overflow inside one.
+    fn check_sizes(&self) -> Result<(), CoreError> {
+        use limits::*;
+        let sizes: [(&'static str, usize, usize); 11] = [
+            ("candidates", self.candidates, MAX_CANDIDATES),
+            ("rollouts", self.rollouts, MAX_ROLLOUTS),
+            ("screen.rollouts", self.screen.rollouts, MAX_ROLLOUTS),
+            ("screen.rounds", self.screen.rounds, MAX_ROUNDS),
+            ("screen.confirm-rollouts", self.screen.confirm_rollouts, MAX_ROLLOUTS),
+            ("verify.episodes", self.verify.episodes, MAX_ROLLOUTS),
+            ("geometry.radii", self.geometry.radii.len(), MAX_RADII),
+            ("ars.directions", self.ars.directions, MAX_CANDIDATES),
+            ("es.pairs", self.es.pairs, MAX_CANDIDATES),
+            ("gld.radii", self.gld.radii, MAX_RADII),
+            ("block-size", self.block_size, MAX_PARAMS),
+        ];
+        for (key, value, max) in sizes {
+            if value > max {
+                return Err(CoreError::Config { key, why: format!("must be at most {max}, got {value}") });
+            }
+        }
+        // The rollouts of one iteration's largest round, which the supervisor holds at once.
+        let per_round = [
+            self.candidates.saturating_add(1).saturating_mul(self.rollouts),
+            self.ars.directions.saturating_mul(2).saturating_mul(self.rollouts),
+            self.es.pairs.saturating_mul(2).saturating_mul(self.rollouts),
+        ];
+        if let Some(&n) = per_round.iter().find(|&&n| n > MAX_ROLLOUTS_PER_ITERATION) {
+            return Err(CoreError::Config {
+                key: "candidates",
+                why: format!(
+                    "candidates × rollouts asks for {n} rollouts in one round; the limit is {MAX_ROLLOUTS_PER_ITERATION}"
+                ),
+            });
+        }
         Ok(())
     }
+}
+
+/// Upper bounds on what a config may ask for (documented in the README's config section). They
+/// are far above any published setting (the paper's largest is 5,000 perturbations), and low
+/// enough that one iteration's bookkeeping fits in memory.
+pub mod limits {
+    /// Candidates (and ARS directions, ES pairs) per iteration.
+    pub const MAX_CANDIDATES: usize = 100_000;
+    /// Rollouts per evaluation (also screening, confirmation and verification episodes).
+    pub const MAX_ROLLOUTS: usize = 10_000;
+    /// Screening rounds.
+    pub const MAX_ROUNDS: usize = 64;
+    /// Radii (geometry.radii entries, gld.radii).
+    pub const MAX_RADII: usize = 64;
+    /// Rollouts of one round of one iteration.
+    pub const MAX_ROLLOUTS_PER_ITERATION: usize = 10_000_000;
+    /// Policy parameters.
+    pub const MAX_PARAMS: usize = 10_000_000;
 }

@@ -475,12 +475,13 @@ impl Optimizer for Hdca {
             return Err(e);
         }
         let st = &mut self.state;
-        let steps: u64 = results.iter().flat_map(|r| &r.steps).sum();
-        st.env_steps += steps;
-        st.rollouts += proposal.evals.iter().map(|e| e.seeds.len() as u64).sum::<u64>();
+        // Saturating: the counts come from workers, and a wrapped budget would never run out.
+        let steps: u64 = results.iter().flat_map(|r| &r.steps).fold(0u64, |a, &b| a.saturating_add(b));
+        st.env_steps = st.env_steps.saturating_add(steps);
+        st.rollouts = st.rollouts.saturating_add(proposal.evals.iter().map(|e| e.seeds.len() as u64).sum::<u64>());
         let verifying = matches!(self.stage, Stage::Verify { .. });
         if verifying {
-            st.verification_env_steps += steps;
+            st.verification_env_steps = st.verification_env_steps.saturating_add(steps);
         }
         // Merge in proposal order, never arrival order: the floats must not depend on scheduling.
         // Verification episodes are not training data and add no statistics.
@@ -498,7 +499,7 @@ impl Optimizer for Hdca {
             }
             self.spent.stats.push(acc);
         }
-        self.spent.env_steps += steps;
+        self.spent.env_steps = self.spent.env_steps.saturating_add(steps);
         self.spent.failed += results.iter().filter(|r| r.failed).count() as u32;
         self.spent.sim_warnings += results.iter().map(|r| r.sim_warnings).sum::<u64>();
         self.spent.rounds += 1;

@@ -839,6 +839,11 @@ impl Farm {
         let m = proposal.evals.first().map_or(0, |e| e.seeds.len());
         let obs_dim = self.opts.spec.obs_dim;
         let normalize = self.opts.normalize;
+        // 0: a Gymnasium env without a time limit of its own (its worker picks one).
+        let max_steps = match self.opts.task.max_steps() {
+            0 => u64::MAX,
+            m => m as u64,
+        };
         self.current_iteration = proposal.iteration;
         self.attempts = vec![0; proposal.evals.len()];
         let mut queue: VecDeque<usize> = (0..proposal.evals.len()).collect();
@@ -930,6 +935,9 @@ impl Farm {
                 if r.returns.len() != want || r.steps.len() != want {
                     return Err(format!("{} rollouts for a job of {want}", r.returns.len()));
                 }
+                if let Some(s) = r.steps.iter().find(|&&s| s > max_steps) {
+                    return Err(format!("an episode of {s} steps (the task's episodes end at {max_steps})"));
+                }
                 if results[req].is_some() {
                     return Err(format!("a second result for request {req}"));
                 }
@@ -990,7 +998,11 @@ impl Farm {
 
     /// Stop the workers and remove every iceoryx2 resource of the run.
     pub fn shutdown(&mut self) {
-        let Some(mut ports) = self.ports.take() else { return };
+        let Some(mut ports) = self.ports.take() else {
+            // Start failed before the services existed: the namespace folder may still be there.
+            remove_namespace(&self.run_id);
+            return;
+        };
         for s in &ports.slots {
             let h = InHeader { protocol: PROTOCOL_VERSION, kind: MSG_SHUTDOWN, ..Default::default() };
             if send_words(&s.publisher, h, &[]).is_ok() {

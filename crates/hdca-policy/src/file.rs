@@ -21,6 +21,10 @@ pub const POLICY_FORMAT: &str = "hdca-farm-policy";
 /// The `version` field's value this build writes and reads.
 pub const POLICY_FORMAT_VERSION: u32 = 1;
 
+/// The largest policy file read (256 MiB: a 10-million-parameter policy, the run limit, is about
+/// 250 MB of JSON).
+pub const MAX_POLICY_FILE_BYTES: u64 = 256 << 20;
+
 /// One affine layer.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -152,8 +156,18 @@ impl PolicyFile {
 
     /// Read and structurally validate a policy file.
     pub fn read(path: &Path) -> Result<Self, PolicyFileError> {
+        use std::io::Read;
         let p = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| PolicyFileError::Io { path: p.clone(), source })?;
+        let io = |source| PolicyFileError::Io { path: p.clone(), source };
+        // Bounded before anything is read: a huge file (or a device) is refused, not loaded.
+        let mut text = String::new();
+        std::fs::File::open(path).map_err(io)?.take(MAX_POLICY_FILE_BYTES + 1).read_to_string(&mut text).map_err(io)?;
+        if text.len() as u64 > MAX_POLICY_FILE_BYTES {
+            return Err(PolicyFileError::Invalid {
+                path: p,
+                why: format!("is larger than the limit of {MAX_POLICY_FILE_BYTES} bytes"),
+            });
+        }
         let doc: PolicyFile =
             serde_json::from_str(&text).map_err(|e| PolicyFileError::Parse { path: p.clone(), why: e.to_string() })?;
         doc.check().map_err(|why| PolicyFileError::Invalid { path: p, why })?;
@@ -203,10 +217,22 @@ impl PolicyFile {
         if self.action_low.len() != self.act_dim || self.action_high.len() != self.act_dim {
             return Err(format!("action bounds must have act_dim = {} entries", self.act_dim));
         }
-        if let Some(n) = &self.obs_norm
-            && (n.mean.len() != self.obs_dim || n.std.len() != self.obs_dim)
-        {
-            return Err(format!("obs_norm must have obs_dim = {} entries", self.obs_dim));
+        for (i, (lo, hi)) in self.action_low.iter().zip(&self.action_high).enumerate() {
+            // NaN fails both comparisons; infinite bounds (an unbounded action) are allowed.
+            if !(lo <= hi) || lo.is_nan() || hi.is_nan() {
+                return Err(format!("action_low[{i}] = {lo} must not exceed action_high[{i}] = {hi}"));
+            }
+        }
+        if let Some(n) = &self.obs_norm {
+            if n.mean.len() != self.obs_dim || n.std.len() != self.obs_dim {
+                return Err(format!("obs_norm must have obs_dim = {} entries", self.obs_dim));
+            }
+            if let Some(i) = n.mean.iter().position(|m| !m.is_finite()) {
+                return Err(format!("obs_norm.mean[{i}] = {} is not finite", n.mean[i]));
+            }
+            if let Some(i) = n.std.iter().position(|s| !(s.is_finite() && *s > 0.0)) {
+                return Err(format!("obs_norm.std[{i}] = {} must be positive and finite", n.std[i]));
+            }
         }
         Ok(())
     }

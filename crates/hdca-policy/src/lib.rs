@@ -22,7 +22,9 @@
 
 mod file;
 
-pub use file::{POLICY_FORMAT, POLICY_FORMAT_VERSION, PolicyFile, PolicyFileError, PolicyLayer, StoredNorm};
+pub use file::{
+    MAX_POLICY_FILE_BYTES, POLICY_FORMAT, POLICY_FORMAT_VERSION, PolicyFile, PolicyFileError, PolicyLayer, StoredNorm,
+};
 
 use hdca_core::RunningStats;
 use hdca_core::draws::{Stream, kind};
@@ -104,9 +106,16 @@ impl PolicySpec {
 
     /// Number of parameters d.
     pub fn num_params(&self) -> usize {
+        self.checked_num_params().expect("parameter count overflows usize: check it with checked_num_params first")
+    }
+
+    /// The parameter count, or None where it would overflow (a huge `hidden`).
+    pub fn checked_num_params(&self) -> Option<usize> {
+        let (o, a) = (self.obs_dim, self.act_dim);
         match self.arch {
-            Architecture::Linear { bias } => self.act_dim * self.obs_dim + if bias { self.act_dim } else { 0 },
-            Architecture::Mlp { hidden } => hidden * self.obs_dim + hidden + self.act_dim * hidden + self.act_dim,
+            Architecture::Linear { bias } => a.checked_mul(o)?.checked_add(if bias { a } else { 0 }),
+            // hidden·(obs + 1 + act) + act
+            Architecture::Mlp { hidden } => hidden.checked_mul(o.checked_add(a)?.checked_add(1)?)?.checked_add(a),
         }
     }
 
