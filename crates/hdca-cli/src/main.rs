@@ -491,6 +491,20 @@ fn run_session(
     shape: Shape,
 ) -> anyhow::Result<()> {
     shape.check_task(&settings.task)?;
+    train::mark_running(dir, session.opt.iteration())?;
+    let summary =
+        farm_or_in_process(settings, spec, dir, session, shape).inspect_err(|e| train::mark_failed(dir, e))?;
+    print_summary(&summary);
+    Ok(())
+}
+
+fn farm_or_in_process(
+    settings: &Settings,
+    spec: &hdca_policy::PolicySpec,
+    dir: &std::path::Path,
+    session: train::Session,
+    shape: Shape,
+) -> anyhow::Result<train::Summary> {
     let Shape { workers, external, wait_workers } = shape;
     let summary = if let (0, 0, Some(task)) = (workers, external, settings.task.native()) {
         let task = task.load(&models_dir())?;
@@ -519,8 +533,7 @@ fn run_session(
         evaluator.0.shutdown();
         summary
     };
-    print_summary(&summary);
-    Ok(())
+    Ok(summary)
 }
 
 /// One JSON line on stdout: where the run is and how it ended.

@@ -50,7 +50,12 @@ pub fn run(run_dir: &Path, as_json: bool) -> anyhow::Result<()> {
         "workers_alive": workers_alive,
         "state": match &held {
             Ok(true) => json!("running"),
-            Ok(false) => status.as_ref().map_or(json!("stopped"), |s| s["state"].clone()),
+            // "running" with nobody holding the lock: the session ended without saying how.
+            Ok(false) => match status.as_ref().map(|s| s["state"].clone()) {
+                Some(s) if s == "running" => json!("unknown"),
+                Some(s) => s,
+                None => json!("stopped"),
+            },
             Err(_) => json!("unknown"),
         },
         "state_unknown_because": held.as_ref().err(),
@@ -84,6 +89,8 @@ pub fn run(run_dir: &Path, as_json: bool) -> anyhow::Result<()> {
             format!(" (supervisor pid {}, {} workers alive)", f("supervisor_pid"), workers_alive)
         } else if let Err(why) = &held {
             format!(" (whether a supervisor is live cannot be told: {why})")
+        } else if doc["state"] == "unknown" {
+            " (the last session ended without recording how: killed, or the machine went down)".to_string()
         } else {
             String::new()
         }

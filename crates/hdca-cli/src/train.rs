@@ -233,6 +233,7 @@ pub fn run(
 ) -> anyhow::Result<Summary> {
     let task_name = settings.task.to_string();
     let started = Instant::now();
+    let identity = RunDirIdentity::of(run_dir).context("the run directory's lock file is gone")?;
     let mut metrics = std::fs::OpenOptions::new().append(true).create(true).open(run_dir.join("metrics.jsonl"))?;
     write_checkpoint(settings, run_dir, &s, s.elapsed_before, evaluator)?;
     let mut last = None;
@@ -298,6 +299,7 @@ pub fn run(
             // resume re-runs all of its rounds identically).
             continue;
         }
+        identity.check(run_dir)?;
         let (params_before, norm, count_before) = round1.take().expect("set in the first round");
         let (eval_secs, rollouts_this) = (std::mem::take(&mut iter_secs), std::mem::take(&mut iter_rollouts) as f64);
         let total_elapsed = s.elapsed_before + started.elapsed().as_secs_f64();
@@ -380,6 +382,62 @@ pub fn run(
     });
     write_atomic(&run_dir.join("status.json"), format!("{status:#}\n").as_bytes())?;
     Ok(Summary { iterations: s.opt.iteration(), last, run_dir: run_dir.to_path_buf() })
+}
+
+/// `status.json` at the start of a session: "running", until the session records how it ended.
+/// A session that never gets to say (SIGKILL, power loss) leaves "running" without a live lock,
+/// which `status` reports as unknown, not as the previous session's state.
+pub fn mark_running(run_dir: &Path, iteration: u64) -> anyhow::Result<()> {
+    let status = json!({"state": "running", "iteration": iteration, "pid": std::process::id()});
+    write_atomic(&run_dir.join("status.json"), format!("{status:#}\n").as_bytes())
+}
+
+/// Record how a session that failed ended, unless it already did (an evaluation that failed
+/// writes its own status, with the iteration). Best effort: the disk may be what failed.
+pub fn mark_failed(run_dir: &Path, e: &anyhow::Error) {
+    let path = run_dir.join("status.json");
+    let current: Option<serde_json::Value> =
+        std::fs::read_to_string(&path).ok().and_then(|t| serde_json::from_str(&t).ok());
+    if current.as_ref().is_some_and(|c| c["state"] != "running") {
+        return;
+    }
+    let interrupted =
+        e.downcast_ref::<hdca_farm::FarmError>().is_some_and(|f| matches!(f, hdca_farm::FarmError::Interrupted));
+    let status = json!({
+        "state": if interrupted { "interrupted" } else { "failed" },
+        "iteration": current.as_ref().map(|c| c["iteration"].clone()),
+        "note": "`hdca-farm resume` continues from the last checkpoint",
+        "error": format!("{e:#}"),
+    });
+    if let Err(w) = write_atomic(&path, format!("{status:#}\n").as_bytes()) {
+        tracing::error!("cannot record the failure in {}: {w:#}", path.display());
+    }
+}
+
+/// The identity (device, inode) of a run directory's lock file when the session took it: a
+/// directory deleted and recreated under a live run (and maybe locked by a second supervisor)
+/// has another one, and this session must stop rather than write into it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RunDirIdentity(u64, u64);
+
+impl RunDirIdentity {
+    /// The identity now.
+    pub fn of(run_dir: &Path) -> Option<RunDirIdentity> {
+        use std::os::unix::fs::MetadataExt;
+        std::fs::metadata(run_dir.join("lock")).ok().map(|m| RunDirIdentity(m.dev(), m.ino()))
+    }
+
+    /// An error unless the directory is still the one this session locked.
+    pub fn check(&self, run_dir: &Path) -> anyhow::Result<()> {
+        if Self::of(run_dir) != Some(*self) {
+            anyhow::bail!(
+                "the run directory {} was removed or replaced while this run was live; stopping without \
+                 writing into it (this session's last checkpoint went with the old directory)",
+                run_dir.display()
+            );
+        }
+        Ok(())
+    }
 }
 
 /// `live.json`: who runs this directory now (read by `status`).

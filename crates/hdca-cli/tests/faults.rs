@@ -306,6 +306,75 @@ fn a_second_supervisor_is_refused_and_status_sees_the_live_one() {
     assert!(o.status.success());
     let o = bin().args(["eval", "--episodes", "2", "--json"]).arg(&dir).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // The killed session never recorded how it ended: status says unknown, not "running" and
+    // not the state of some earlier session.
+    assert_eq!(v["state"], "unknown", "{v}");
+}
+
+#[test]
+fn a_run_directory_replaced_under_a_live_run_stops_that_run_and_is_left_to_the_new_one() {
+    let dir = tmp("replaced");
+    let live = bin()
+        .args(["--log-level", "warn", "start", "--env", "Swimmer", "--workers", "1", "--max-iterations", "1000"])
+        .arg("--run-dir")
+        .arg(&dir)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t = Instant::now();
+    while metrics_lines(&dir) < 1 {
+        assert!(t.elapsed() < Duration::from_secs(120));
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // Delete the directory under the live run and start another run at the same path: the lock
+    // of the new directory is a new file, so the second run gets it.
+    std::fs::remove_dir_all(&dir).unwrap();
+    let o = bin()
+        .args(["--log-level", "warn", "train", "--env", "Swimmer", "--max-iterations", "3", "--candidates", "4"])
+        .arg("--run-dir")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = live.wait_with_output().unwrap();
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{e}");
+    assert!(e.contains("removed or replaced"), "{e}");
+    // The new run's files are its own: 3 iterations, numbered from 0.
+    let its: Vec<u64> = std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["iteration"].as_u64().unwrap())
+        .collect();
+    assert_eq!(its, vec![0, 1, 2]);
+}
+
+#[test]
+fn sigterm_while_waiting_for_workers_is_recorded_in_status_json() {
+    let dir = tmp("wait-term");
+    let mut sup = bin()
+        .args(["--log-level", "warn", "start", "--env", "Swimmer", "--workers", "0", "--external", "1"])
+        .args(["--wait-workers", "1"])
+        .arg("--run-dir")
+        .arg(&dir)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t = Instant::now();
+    while !dir.join("live.json").exists() {
+        assert!(t.elapsed() < Duration::from_secs(60));
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(sup.id() as i32), nix::sys::signal::Signal::SIGTERM);
+    assert_eq!(sup.wait().unwrap().code(), Some(130));
+    let status: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("status.json")).unwrap()).unwrap();
+    assert_eq!(status["state"], "interrupted", "{status}");
+    let o = bin().args(["status", "--json"]).arg(&dir).output().unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["state"], "interrupted", "{v}");
 }
 
 #[test]
