@@ -13,8 +13,25 @@ fn read_json(path: &Path) -> Option<Value> {
 
 /// Print the status of `run_dir`.
 pub fn run(run_dir: &Path, as_json: bool) -> anyhow::Result<()> {
-    if !run_dir.join("config.toml").is_file() {
-        return Err(UserError(format!("{} is not a run directory (no config.toml)", run_dir.display())).into());
+    match std::fs::metadata(run_dir.join("config.toml")) {
+        Ok(m) if m.is_file() => {}
+        Err(e) if e.kind() == std::io::ErrorKind::PermissionDenied => {
+            // Another user's run: whether it is live cannot be told from here, which is not
+            // the same as "stopped".
+            let owner = std::fs::metadata(run_dir).map(|m| std::os::unix::fs::MetadataExt::uid(&m)).ok();
+            let why = format!("cannot read {}: {e} (it belongs to uid {owner:?})", run_dir.display());
+            if as_json {
+                println!(
+                    "{}",
+                    json!({"run_dir": run_dir.display().to_string(), "state": "unknown",
+                                      "state_unknown_because": why})
+                );
+            } else {
+                println!("run         {}\nstate       unknown ({why})", run_dir.display());
+            }
+            return Ok(());
+        }
+        _ => return Err(UserError(format!("{} is not a run directory (no config.toml)", run_dir.display())).into()),
     }
     let metrics: Vec<Value> = std::fs::read_to_string(run_dir.join("metrics.jsonl"))
         .unwrap_or_default()

@@ -163,3 +163,80 @@ fn a_namespace_folder_someone_else_prepared_is_refused_with_its_name() {
         let _ = std::fs::remove_dir_all(&tmpdir);
     }
 }
+
+/// A second Unix user on the machine (an unused uid, entered with setpriv: no account is
+/// created, so nothing needs removing): it runs hdca-farm beside a live run of this user, and
+/// cannot attach to, read or be mistaken for that run. Skipped with a reason when not root.
+#[test]
+fn a_second_unix_user_runs_beside_a_live_run_and_cannot_touch_it() {
+    if !nix::unistd::geteuid().is_root() {
+        eprintln!("skipping: entering another uid needs root");
+        return;
+    }
+    if Command::new("setpriv").arg("--version").output().is_err() {
+        eprintln!("skipping: setpriv (util-linux) is not installed");
+        return;
+    }
+    const UID: u32 = 54_321;
+    let as_other = |program: &std::ffi::OsStr| {
+        let mut c = Command::new("setpriv");
+        c.args([format!("--reuid={UID}"), format!("--regid={UID}"), "--clear-groups".into()]).arg(program);
+        c.env("HOME", std::env::temp_dir()).env_remove("TMPDIR");
+        c
+    };
+    let home = tmp("second-user");
+    std::fs::create_dir_all(&home).unwrap();
+    nix::unistd::chown(&home, Some(nix::unistd::Uid::from_raw(UID)), Some(nix::unistd::Gid::from_raw(UID))).unwrap();
+    let other_root = PathBuf::from(format!("/tmp/hdca-farm-{UID}"));
+    let _ = std::fs::remove_dir_all(&other_root);
+
+    let mine = tmp("first-user");
+    let sup = bin()
+        .args(["--log-level", "warn", "start", "--env", "Swimmer", "--workers", "1", "--max-iterations", "1000"])
+        .arg("--run-dir")
+        .arg(&mine)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut procs = Reap(vec![sup]);
+    wait_for("the first user's live run", || {
+        std::fs::read_to_string(mine.join("metrics.jsonl")).is_ok_and(|m| !m.is_empty())
+    });
+
+    // The second user trains on a farm of its own at the same time.
+    let o = as_other(std::ffi::OsStr::new(env!("CARGO_BIN_EXE_hdca-farm")))
+        .args(["--log-level", "warn", "start", "--env", "Swimmer", "--workers", "1", "--max-iterations", "2"])
+        .arg("--run-dir")
+        .arg(home.join("run"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "the second user cannot run hdca-farm: {}", String::from_utf8_lossy(&o.stderr));
+    let meta = std::fs::symlink_metadata(&other_root).unwrap();
+    assert_eq!(std::os::unix::fs::MetadataExt::uid(&meta), UID);
+    assert_eq!(meta.permissions().mode() & 0o777, 0o700, "the second user's namespace root is not private");
+
+    // It cannot attach a worker to the first user's run: one clear line, no traceback.
+    let w = as_other(std::env::var_os("HDCA_FARM_PYTHON").unwrap().as_os_str())
+        .args(["-m", "hdca_farm.worker", "--run"])
+        .arg(&mine)
+        .env("PYTHONPATH", Path::new(env!("CARGO_MANIFEST_DIR")).join("../../python"))
+        .output()
+        .unwrap();
+    let we = String::from_utf8_lossy(&w.stderr);
+    assert_ne!(w.status.code(), Some(0), "{we}");
+    assert!(we.contains("uid 0") && !we.contains("Traceback"), "{we}");
+    // Nor read it: status cannot tell whether it is live, and says so instead of "stopped".
+    let s = as_other(std::ffi::OsStr::new(env!("CARGO_BIN_EXE_hdca-farm")))
+        .args(["status", "--json"])
+        .arg(&mine)
+        .output()
+        .unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&s.stdout).unwrap_or_default();
+    assert_eq!(v["state"], "unknown", "{v} {}", String::from_utf8_lossy(&s.stderr));
+
+    let sup = &mut procs.0[0];
+    assert!(sup.try_wait().unwrap().is_none(), "the first user's run did not survive");
+    let _ = std::fs::remove_dir_all(&other_root);
+    let _ = std::fs::remove_dir_all(&home);
+}
