@@ -339,8 +339,22 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if max_env_steps.is_some() {
                 termination.max_env_steps = max_env_steps;
             }
+            if max_iterations == Some(0) {
+                return Err(UserError("--max-iterations must be at least 1".into()).into());
+            }
             if force_config {
-                // The edited hyperparameters take over; the seed and counters continue.
+                // The edited hyperparameters take over; the seed and counters continue. A new
+                // seed would silently be ignored (every draw so far came from the old one).
+                if settings.hdca.seed != ckpt.optimizer.config.seed {
+                    return Err(UserError(format!(
+                        "{} sets seed {}, but the run's checkpoints were drawn with seed {}: a run keeps its seed \
+                         (start a new run for another one)",
+                        cfg_path.display(),
+                        settings.hdca.seed,
+                        ckpt.optimizer.config.seed
+                    ))
+                    .into());
+                }
                 let mut c = settings.hdca.clone();
                 c.seed = ckpt.optimizer.config.seed;
                 ckpt.optimizer.config = c;

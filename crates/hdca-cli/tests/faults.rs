@@ -257,6 +257,16 @@ fn incompatible_checkpoints_and_edited_configs_are_refused() {
     let o = bin().arg("resume").arg(&dir).args(["--max-iterations", "2"]).output().unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--force-config"));
+    // A changed seed is refused even when forced: every draw so far came from the old one.
+    let edited = std::fs::read_to_string(&cfg).unwrap();
+    std::fs::write(&cfg, edited.replace("seed = 1", "seed = 2")).unwrap();
+    let o = bin().arg("resume").arg(&dir).args(["--max-iterations", "2", "--force-config"]).output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert!(e.contains("seed 2") && e.contains("seed 1"), "{e}");
+    std::fs::write(&cfg, edited).unwrap();
+    let o = bin().arg("resume").arg(&dir).args(["--max-iterations", "0"]).output().unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", String::from_utf8_lossy(&o.stderr));
     let o = bin().arg("resume").arg(&dir).args(["--max-iterations", "2", "--force-config"]).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     // A checkpoint of another format version is refused, naming the file.

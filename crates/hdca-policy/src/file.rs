@@ -218,8 +218,8 @@ impl PolicyFile {
             return Err(format!("action bounds must have act_dim = {} entries", self.act_dim));
         }
         for (i, (lo, hi)) in self.action_low.iter().zip(&self.action_high).enumerate() {
-            // NaN fails both comparisons; infinite bounds (an unbounded action) are allowed.
-            if !(lo <= hi) || lo.is_nan() || hi.is_nan() {
+            // Infinite bounds (an unbounded action) are allowed; NaN is not.
+            if lo.is_nan() || hi.is_nan() || lo > hi {
                 return Err(format!("action_low[{i}] = {lo} must not exceed action_high[{i}] = {hi}"));
             }
         }
