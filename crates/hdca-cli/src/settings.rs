@@ -91,6 +91,8 @@ pub struct GeometrySection {
     pub antithetic: Option<bool>,
     /// A candidate built from the first screening round's mirrored pairs.
     pub gradient_candidate: Option<bool>,
+    /// Step lengths of those candidates, in multiples of a radius-1 candidate's norm.
+    pub gradient_scales: Option<Vec<f64>>,
 }
 
 /// `[objective]`: what tests and updates see.
@@ -300,7 +302,8 @@ impl ConfigFile {
                 block_per_candidate,
                 momentum,
                 antithetic,
-                gradient_candidate
+                gradient_candidate,
+                gradient_scales
             );
         }
         if let Some(x) = &other.objective {
@@ -439,6 +442,7 @@ impl Settings {
                     momentum: x.momentum.unwrap_or(d.momentum),
                     antithetic: x.antithetic.unwrap_or(d.antithetic),
                     gradient_candidate: x.gradient_candidate.unwrap_or(d.gradient_candidate),
+                    gradient_scales: x.gradient_scales.unwrap_or(d.gradient_scales),
                 }
             },
             objective: hdca_core::Objective {

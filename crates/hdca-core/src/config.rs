@@ -224,6 +224,9 @@ pub struct Geometry {
     /// would combine them) with the norm of a radius-1 candidate. It joins the race in the
     /// second round and must pass the same confirmation; nothing is accepted untested.
     pub gradient_candidate: bool,
+    /// The step lengths tried along that direction, in multiples of a radius-1 candidate's
+    /// norm: one candidate per entry (a line search whose points are tested like the rest).
+    pub gradient_scales: Vec<f64>,
 }
 
 impl Default for Geometry {
@@ -236,6 +239,7 @@ impl Default for Geometry {
             momentum: false,
             antithetic: false,
             gradient_candidate: false,
+            gradient_scales: vec![1.0],
         }
     }
 }
@@ -344,6 +348,16 @@ impl HdcaConfig {
         let g = &self.geometry;
         if screening && g.gradient_candidate && !(g.antithetic && self.screen.rounds >= 2) {
             return bad("geometry.gradient-candidate", "needs antithetic = true and screen.rounds >= 2".into());
+        }
+        if g.gradient_candidate
+            && (g.gradient_scales.is_empty()
+                || g.gradient_scales.len() > limits::MAX_RADII
+                || g.gradient_scales.iter().any(|m| !(m.is_finite() && *m > 0.0)))
+        {
+            return bad(
+                "geometry.gradient-scales",
+                format!("needs 1 to {} positive finite entries, got {:?}", limits::MAX_RADII, g.gradient_scales),
+            );
         }
         if screening && !self.reevaluate_current {
             return bad(

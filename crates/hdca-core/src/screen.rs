@@ -45,9 +45,9 @@ pub(crate) struct Screen {
     confirming: Option<usize>,
     /// The report begun in the first round (the current policy's statistics).
     report: IterationReport,
-    /// A candidate built from the first round's data: it runs in the second round whatever the
-    /// ranking (it has no first-round score).
-    newcomer: Option<usize>,
+    /// Candidates built from the first round's data (positions in `first.evals`): they run in
+    /// the second round whatever the ranking (they have no first-round score).
+    newcomers: Vec<usize>,
 }
 
 fn score(d: &[f64]) -> f64 {
@@ -72,21 +72,46 @@ pub(crate) fn start(
             alive.push(pos);
         }
     }
-    let mut s = Screen { first, alive, diffs, rounds_done: 1, confirming: None, report, newcomer: None };
-    if opt.state.config.geometry.gradient_candidate
-        && let Some(req) = gradient_candidate(opt, &s)
-    {
-        s.newcomer = Some(s.first.evals.len());
-        s.first.evals.push(req);
-        s.diffs.push(Vec::new());
+    let mut s = Screen { first, alive, diffs, rounds_done: 1, confirming: None, report, newcomers: Vec::new() };
+    if opt.state.config.geometry.gradient_candidate {
+        for req in gradient_candidates(opt, &s) {
+            s.newcomers.push(s.first.evals.len());
+            s.first.evals.push(req);
+            s.diffs.push(Vec::new());
+        }
     }
     advance(opt, s)
 }
 
 /// The step Σ_k (d⁺_k − d⁻_k)/2 · δ_k over the mirrored pairs of the first round (candidates 2k−1
-/// and 2k at positions 2k−1 and 2k), scaled to the norm r·√(d/3) of a Uniform(−r, r) step in all
-/// d coordinates at the base radius. None when no pair ran or the pairs cancel out.
-fn gradient_candidate(opt: &Hdca, s: &Screen) -> Option<EvalRequest> {
+/// and 2k at positions 2k−1 and 2k), scaled to m·r·√(d/3) for each m in `gradient-scales`, where
+/// r·√(d/3) is the norm of a Uniform(−r, r) step in all d coordinates at the base radius.
+/// Candidate indices n + 2, n + 3, ... (n + 1 is the momentum candidate). None when no pair ran or
+/// the pairs cancel out.
+fn gradient_candidates(opt: &Hdca, s: &Screen) -> Vec<EvalRequest> {
+    let cfg = &opt.state.config;
+    let Some((g, norm)) = gradient_direction(opt, s) else { return Vec::new() };
+    let d = g.len();
+    cfg.geometry
+        .gradient_scales
+        .iter()
+        .enumerate()
+        .map(|(k, m)| {
+            // m = 1 gives exactly the single gradient candidate of earlier versions.
+            let scale = m * opt.radius() * (d as f64 / 3.0).sqrt() / norm;
+            EvalRequest {
+                index: (cfg.candidates + 2 + k) as u32,
+                deltas: g.iter().map(|x| x * scale).collect(),
+                seeds: Vec::new(),
+                noise: None,
+                block: (0..d as u32).collect(),
+            }
+        })
+        .collect()
+}
+
+/// The pairs' step direction and its norm.
+fn gradient_direction(opt: &Hdca, s: &Screen) -> Option<(Vec<f64>, f64)> {
     let cfg = &opt.state.config;
     let d = opt.state.params.len();
     let mut g = vec![0.0; d];
@@ -105,14 +130,7 @@ fn gradient_candidate(opt: &Hdca, s: &Screen) -> Option<EvalRequest> {
     if !(norm.is_finite() && norm > 0.0) {
         return None;
     }
-    let scale = opt.radius() * (d as f64 / 3.0).sqrt() / norm;
-    Some(EvalRequest {
-        index: cfg.candidates as u32 + 2,
-        deltas: g.iter().map(|x| x * scale).collect(),
-        seeds: Vec::new(),
-        noise: None,
-        block: (0..d as u32).collect(),
-    })
+    Some((g, norm))
 }
 
 /// Decide what comes after the rounds done so far: another screening round, the confirmation,
@@ -125,9 +143,9 @@ fn advance(opt: &mut Hdca, mut s: Screen) -> IterationReport {
     // Rank by score, best first; ties keep the lower position (lower candidate index).
     s.alive.sort_by(|&a, &b| score(&s.diffs[b]).total_cmp(&score(&s.diffs[a])).then(a.cmp(&b)));
     let i = s.report.iteration;
-    if s.rounds_done < cfg.screen.rounds && (s.alive.len() > 1 || s.newcomer.is_some()) {
+    if s.rounds_done < cfg.screen.rounds && (s.alive.len() > 1 || !s.newcomers.is_empty()) {
         s.alive.truncate(s.alive.len().div_ceil(2));
-        s.alive.extend(s.newcomer.take());
+        s.alive.append(&mut s.newcomers);
         s.alive.sort_unstable();
         let seeds = round_seeds(&cfg, i, s.rounds_done as u64);
         let mut evals =

@@ -280,6 +280,7 @@ fn sequential(seed: u64) -> HdcaConfig {
             momentum: true,
             antithetic: true,
             gradient_candidate: true,
+            gradient_scales: vec![1.0],
         },
         objective: Objective { shift_per_step: 0.5 },
         verify: VerifyConfig { episodes: 12, interval: 3 },
@@ -325,6 +326,31 @@ fn screen_confirm_is_deterministic_and_improves() {
     assert!(rounds_per_iteration > 2.0, "screening should take several rounds, got {rounds_per_iteration}");
     let last: Vec<f64> = a.last().unwrap().iter().map(|&x| f64::from_bits(x)).collect();
     assert!(objective(&last) > objective(&[0.0; 6]) + 2.0, "f went from 4 to {}", objective(&last));
+}
+
+#[test]
+fn gradient_scales_give_one_candidate_per_step_length_along_one_direction() {
+    let mut cfg = sequential(5);
+    cfg.geometry.gradient_scales = vec![0.5, 1.0, 4.0];
+    let n = cfg.candidates as u32;
+    let mut opt = Hdca::new(cfg, vec![0.0; 6], None).unwrap();
+    let p = opt.ask().unwrap();
+    let results = evaluate(&opt, &p, 0.3);
+    let r = opt.tell(&results).unwrap();
+    assert!(r.round_pending, "screening continues into a second round");
+    let second = opt.ask().unwrap();
+    let grads: Vec<_> = second.evals.iter().filter(|e| e.index >= n + 2).collect();
+    assert_eq!(grads.iter().map(|e| e.index).collect::<Vec<_>>(), vec![n + 2, n + 3, n + 4], "one per scale");
+    let norm = |e: &hdca_core::EvalRequest| e.deltas.iter().map(|x| x * x).sum::<f64>().sqrt();
+    let (a, b, c) = (norm(grads[0]), norm(grads[1]), norm(grads[2]));
+    assert!((b / a - 2.0).abs() < 1e-12 && (c / a - 8.0).abs() < 1e-12, "norms {a} {b} {c}");
+    // The same direction: the deltas are proportional.
+    for (x, y) in grads[0].deltas.iter().zip(&grads[2].deltas) {
+        assert!((y - 8.0 * x).abs() <= 1e-12 * y.abs().max(1e-300));
+    }
+    let mut bad = sequential(5);
+    bad.geometry.gradient_scales = vec![1.0, -2.0];
+    assert!(Hdca::new(bad, vec![0.0; 6], None).is_err(), "a negative scale is refused");
 }
 
 #[test]
