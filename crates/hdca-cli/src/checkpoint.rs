@@ -63,7 +63,7 @@ fn dir(run_dir: &Path) -> PathBuf {
 /// Write `ckpt` atomically and prune old ones.
 pub fn write(run_dir: &Path, ckpt: &Checkpoint) -> anyhow::Result<PathBuf> {
     let d = dir(run_dir);
-    std::fs::create_dir_all(&d)?;
+    std::fs::create_dir_all(&d).with_context(|| format!("creating {}", d.display()))?;
     let path = d.join(format!("iter-{:08}.json", ckpt.optimizer.iteration));
     crate::train::write_atomic(&path, serde_json::to_string(ckpt)?.as_bytes())?;
     // Make the rename itself durable.
@@ -181,7 +181,13 @@ impl RunLock {
     /// Take the lock or fail naming the directory.
     pub fn acquire(run_dir: &Path) -> anyhow::Result<RunLock> {
         std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-        let f = File::options().create(true).truncate(false).write(true).open(run_dir.join("lock"))?;
+        let lock = run_dir.join("lock");
+        let f = File::options()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&lock)
+            .with_context(|| format!("opening {}", lock.display()))?;
         match Flock::lock(f, FlockArg::LockExclusiveNonblock) {
             Ok(l) => {
                 // Files half-written by a session that was killed mid-write are never read

@@ -243,8 +243,13 @@ fn init_logging(level: &str) -> Result<(), UserError> {
 
 /// Start copying log lines to `dir/run.log` (appending, so a resumed run keeps its history).
 fn log_to_run_dir(dir: &std::path::Path) -> anyhow::Result<()> {
-    std::fs::create_dir_all(dir)?;
-    let f = std::fs::OpenOptions::new().create(true).append(true).open(dir.join("run.log"))?;
+    use anyhow::Context;
+    let log = dir.join("run.log");
+    let f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log)
+        .with_context(|| format!("opening {}", log.display()))?;
     let _ = RUN_LOG.set(std::sync::Mutex::new(f));
     Ok(())
 }

@@ -166,7 +166,8 @@ pub fn fresh_session(settings: &Settings, spec: &PolicySpec, run_dir: &Path) -> 
         .into());
     }
     write_atomic(&run_dir.join("config.toml"), settings.resolved_toml().as_bytes())?;
-    std::fs::File::create(run_dir.join("metrics.jsonl"))?;
+    let metrics = run_dir.join("metrics.jsonl");
+    std::fs::File::create(&metrics).with_context(|| format!("creating {}", metrics.display()))?;
     let obs_dim = settings.normalize.then_some(spec.obs_dim);
     let opt = Hdca::new(settings.hdca.clone(), spec.initial_params(settings.hdca.seed), obs_dim)
         .map_err(|e| crate::UserError(e.to_string()))?;
@@ -234,7 +235,12 @@ pub fn run(
     let task_name = settings.task.to_string();
     let started = Instant::now();
     let identity = RunDirIdentity::of(run_dir).context("the run directory's lock file is gone")?;
-    let mut metrics = std::fs::OpenOptions::new().append(true).create(true).open(run_dir.join("metrics.jsonl"))?;
+    let metrics_path = run_dir.join("metrics.jsonl");
+    let mut metrics = std::fs::OpenOptions::new()
+        .append(true)
+        .create(true)
+        .open(&metrics_path)
+        .with_context(|| format!("opening {}", metrics_path.display()))?;
     write_checkpoint(settings, run_dir, &s, s.elapsed_before, evaluator)?;
     let mut last = None;
     // A live progress bar when a person watches; plain per-iteration lines otherwise.
@@ -344,8 +350,9 @@ pub fn run(
             "stop": report.stop.as_ref().map(|r| r.to_string()),
             "verified": verified_json(report.stop.as_ref()),
         });
-        writeln!(metrics, "{line}")?;
-        metrics.flush()?;
+        writeln!(metrics, "{line}")
+            .and_then(|_| metrics.flush())
+            .with_context(|| format!("appending to {}", metrics_path.display()))?;
         write_checkpoint(settings, run_dir, &s, total_elapsed, evaluator)?;
         write_live(run_dir, evaluator);
         if tty {
@@ -475,9 +482,16 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     let mut tmp = path.as_os_str().to_owned();
     tmp.push(".partial");
     let tmp = PathBuf::from(tmp);
-    let mut f = std::fs::File::create(&tmp).with_context(|| format!("writing {}", tmp.display()))?;
-    f.write_all(bytes)?;
-    f.sync_all()?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
+    let written = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()
+    })();
+    if let Err(e) = written {
+        // A full disk leaves a partial file that nobody will read: remove it, keep the old file.
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e).with_context(|| format!("writing {}", tmp.display()));
+    }
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} into {}", tmp.display(), path.display()))?;
     Ok(())
 }

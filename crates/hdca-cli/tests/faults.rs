@@ -402,3 +402,30 @@ fn a_version_1_checkpoint_still_resumes() {
     let lines = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap().lines().count();
     assert_eq!(lines, 2);
 }
+
+#[test]
+fn a_full_disk_stops_the_run_with_one_clear_message_naming_the_file() {
+    // A 32 KiB tmpfs in a private mount namespace (it vanishes with the process): root only.
+    if !nix::unistd::geteuid().is_root() || Command::new("unshare").arg("--version").output().is_err() {
+        eprintln!("skipping: needs root and unshare to mount a tiny filesystem");
+        return;
+    }
+    let mnt = tmp("full");
+    std::fs::create_dir_all(&mnt).unwrap();
+    let script = format!(
+        "mount -t tmpfs -o size=32k tmpfs {m} && exec {bin} --log-level warn train --env Swimmer --candidates 2 --target 1e9 \
+         --max-iterations 100000 --run-dir {m}/run",
+        m = mnt.display(),
+        bin = env!("CARGO_BIN_EXE_hdca-farm")
+    );
+    let o = Command::new("unshare").args(["--mount", "--propagation", "private", "sh", "-c", &script]).output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    if e.contains("mount:") || e.contains("unshare:") {
+        eprintln!("skipping: this machine does not allow mounting here: {e}");
+        return;
+    }
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    let error = e.lines().find(|l| l.starts_with("error:")).unwrap_or_else(|| panic!("no error line: {e}"));
+    assert!(error.contains(&format!("{}/run/", mnt.display())), "the message names no file: {error}");
+    assert_eq!(error.matches("No space left on device").count(), 1, "{error}");
+}

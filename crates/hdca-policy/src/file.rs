@@ -77,7 +77,7 @@ pub struct PolicyFile {
 #[derive(Debug, thiserror::Error)]
 pub enum PolicyFileError {
     /// Reading or writing failed.
-    #[error("policy file {path}: {source}")]
+    #[error("policy file {path}")]
     Io {
         /// The file.
         path: String,
