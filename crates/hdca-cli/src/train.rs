@@ -61,9 +61,24 @@ pub struct InProcess {
     base: Vec<f64>,
 }
 
+/// Set by SIGINT/SIGTERM during in-process training (the farm has iceoryx2's own flag).
+static STOP_REQUESTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+extern "C" fn request_stop(_: nix::libc::c_int) {
+    STOP_REQUESTED.store(true, std::sync::atomic::Ordering::Relaxed);
+}
+
 impl InProcess {
-    /// An evaluator over a loaded task.
+    /// An evaluator over a loaded task. Ctrl-C or SIGTERM then stops training between two
+    /// evaluations, as on the farm: status.json says "interrupted", no file is left half-written,
+    /// and the exit code is 130.
     pub fn new(task: MujocoTask, spec: PolicySpec, track_stats: bool) -> Self {
+        use nix::sys::signal::{SaFlags, SigAction, SigHandler, SigSet, Signal, sigaction};
+        let action = SigAction::new(SigHandler::Handler(request_stop), SaFlags::SA_RESTART, SigSet::empty());
+        for sig in [Signal::SIGINT, Signal::SIGTERM] {
+            // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+            let _ = unsafe { sigaction(sig, &action) };
+        }
         Self { base: vec![0.0; spec.num_params()], runner: Runner::new(task, spec, track_stats) }
     }
 }
@@ -76,7 +91,13 @@ impl Evaluator for InProcess {
         norm: Option<&Normalizer>,
     ) -> anyhow::Result<Vec<EvalResult>> {
         self.base.copy_from_slice(params);
-        let mut results = self.runner.evaluate_proposal(&mut self.base, proposal, norm);
+        let mut results = Vec::with_capacity(proposal.evals.len());
+        for req in &proposal.evals {
+            if STOP_REQUESTED.load(std::sync::atomic::Ordering::Relaxed) {
+                return Err(hdca_farm::FarmError::Interrupted.into());
+            }
+            results.push(self.runner.evaluate_request(&mut self.base, req.block_in(proposal), req, norm));
+        }
         for (req, r) in proposal.evals.iter().zip(&mut results) {
             if let Some(x) = r.returns.iter().find(|x| !x.is_finite()) {
                 // A diverged policy: a failed evaluation, exactly as on the farm (where it is

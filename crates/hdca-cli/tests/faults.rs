@@ -418,7 +418,8 @@ fn a_full_disk_stops_the_run_with_one_clear_message_naming_the_file() {
         m = mnt.display(),
         bin = env!("CARGO_BIN_EXE_hdca-farm")
     );
-    let o = Command::new("unshare").args(["--mount", "--propagation", "private", "sh", "-c", &script]).output().unwrap();
+    let o =
+        Command::new("unshare").args(["--mount", "--propagation", "private", "sh", "-c", &script]).output().unwrap();
     let e = String::from_utf8_lossy(&o.stderr);
     if e.contains("mount:") || e.contains("unshare:") {
         eprintln!("skipping: this machine does not allow mounting here: {e}");
@@ -428,4 +429,43 @@ fn a_full_disk_stops_the_run_with_one_clear_message_naming_the_file() {
     let error = e.lines().find(|l| l.starts_with("error:")).unwrap_or_else(|| panic!("no error line: {e}"));
     assert!(error.contains(&format!("{}/run/", mnt.display())), "the message names no file: {error}");
     assert_eq!(error.matches("No space left on device").count(), 1, "{error}");
+}
+
+#[test]
+fn ctrl_c_stops_in_process_training_cleanly_and_it_resumes() {
+    let dir = tmp("train-int");
+    let child = bin()
+        .args(["--log-level", "warn", "train", "--env", "Swimmer", "--candidates", "4", "--target", "1e9"])
+        .args(["--max-iterations", "100000"])
+        .arg("--run-dir")
+        .arg(&dir)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t = Instant::now();
+    while metrics_lines(&dir) < 2 {
+        assert!(t.elapsed() < Duration::from_secs(60));
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGINT);
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(130), "{}", String::from_utf8_lossy(&o.stderr));
+    let status: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("status.json")).unwrap()).unwrap();
+    assert_eq!(status["state"], "interrupted", "{status}");
+    for d in [dir.clone(), dir.join("checkpoints")] {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            assert!(!e.file_name().to_string_lossy().ends_with(".partial"), "left behind: {}", e.path().display());
+        }
+    }
+    let n = metrics_lines(&dir) as u64;
+    let o = bin()
+        .arg("resume")
+        .arg(&dir)
+        .args(["--workers", "0", "--max-iterations"])
+        .arg((n + 1).to_string())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
