@@ -100,6 +100,47 @@ class Protocol(unittest.TestCase):
         self.assertEqual(w[5:].view(np.float64).tolist(), [0.1, 0.2])
 
 
+class NamespaceRoot(unittest.TestCase):
+    """The per-user namespace root, checked the way hdca_proto::ensure_iox_root checks it."""
+
+    def setUp(self):
+        import tempfile
+
+        self.tmp = tempfile.mkdtemp()
+        self.saved = os.environ.get("TMPDIR")
+        os.environ["TMPDIR"] = self.tmp
+        self.root = proto.iox_root()
+
+    def tearDown(self):
+        import shutil
+
+        if self.saved is None:
+            os.environ.pop("TMPDIR", None)
+        else:
+            os.environ["TMPDIR"] = self.saved
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def test_the_root_is_per_user_under_tmpdir(self):
+        self.assertEqual(self.root, os.path.join(self.tmp, f"hdca-farm-{os.geteuid()}"))
+        self.assertEqual(proto.namespace_dir("abc"), os.path.join(self.root, "abc"))
+        self.assertIsNone(proto.check_iox_root(), "a missing root is fine (no run yet)")
+
+    def test_a_private_root_of_ours_is_accepted(self):
+        os.mkdir(self.root, 0o700)
+        self.assertIsNone(proto.check_iox_root())
+
+    def test_an_open_root_or_a_symlink_is_refused_by_name(self):
+        os.mkdir(self.root, 0o700)
+        os.chmod(self.root, 0o755)
+        why = proto.check_iox_root()
+        self.assertIn(self.root, why)
+        self.assertIn("0755", why)
+        os.rmdir(self.root)
+        os.mkdir(self.root + ".real", 0o700)
+        os.symlink(self.root + ".real", self.root)
+        self.assertIn("not a directory", proto.check_iox_root())
+
+
 class Draws(unittest.TestCase):
     """The port of hdca-core's streams against tests/data/draws_vectors.json, bit for bit."""
 
