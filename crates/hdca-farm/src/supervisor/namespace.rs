@@ -1,0 +1,90 @@
+//! The run's iceoryx2 namespace: its folder under this user's private root, the run id, the
+//! run description attaching workers read, and the sweep of dead runs' leftovers.
+
+use std::time::Duration;
+
+use hdca_proto::*;
+
+use super::Farm;
+use super::pool::pid_alive;
+use crate::FarmError;
+
+pub(super) fn new_run_id() -> String {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
+    format!("{:08x}", hdca_core::draws::mix64(nanos ^ ((std::process::id() as u64) << 32)) as u32)
+}
+
+/// Remove the iceoryx2 resources of earlier runs whose supervisor is gone (crashed or killed).
+pub fn sweep_stale_namespaces() -> usize {
+    let Ok(root) = ensure_iox_root() else { return 0 };
+    let Ok(entries) = std::fs::read_dir(root) else { return 0 };
+    let mut removed = 0;
+    for e in entries.flatten() {
+        let run_id = e.file_name().to_string_lossy().into_owned();
+        let owner = std::fs::read_to_string(e.path().join("owner.pid")).ok().and_then(|s| s.trim().parse::<i32>().ok());
+        if owner.is_some_and(pid_alive) {
+            continue;
+        }
+        // A folder without an owner yet may belong to a farm starting right now (it creates the
+        // folder, then writes owner.pid): leave young ones alone.
+        let young = e
+            .metadata()
+            .and_then(|m| m.modified())
+            .ok()
+            .and_then(|t| t.elapsed().ok())
+            .is_some_and(|age| age < Duration::from_secs(60));
+        if owner.is_none() && young {
+            continue;
+        }
+        remove_namespace(&run_id);
+        removed += 1;
+    }
+    removed
+}
+
+pub(super) fn remove_namespace(run_id: &str) {
+    let prefix = shm_prefix(run_id);
+    if let Ok(entries) = std::fs::read_dir("/dev/shm") {
+        for e in entries.flatten() {
+            if e.file_name().to_string_lossy().starts_with(&prefix) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+    let _ = std::fs::remove_dir_all(namespace_dir(run_id));
+}
+
+impl Farm {
+    /// The run description an attaching worker reads ([`FARM_FILE`]).
+    pub(super) fn write_farm_file(&self) -> Result<(), FarmError> {
+        let bound = |v: &[f64]| {
+            v.iter()
+                .map(|&x| if x.is_finite() { serde_json::json!(x) } else { serde_json::Value::Null })
+                .collect::<Vec<_>>()
+        };
+        let spec = &self.opts.spec;
+        let doc = serde_json::json!({
+            "format": "hdca-farm-farm",
+            "protocol": PROTOCOL_VERSION,
+            "run_id": self.run_id,
+            "task": self.opts.task.name(),
+            "env": self.opts.task.gym_id(),
+            "obs_dim": spec.obs_dim,
+            "act_dim": spec.act_dim,
+            "act_low": bound(&spec.act_low),
+            "act_high": bound(&spec.act_high),
+            "max_steps": self.opts.task.max_steps(),
+            "arch": spec.arch,
+            "normalize": self.opts.normalize,
+            // Python workers compute actions bit for bit like Rust where both may share a run.
+            "bitwise": self.opts.task.native().is_some(),
+            "supervisor_pid": std::process::id(),
+            "external_slots": self.external_slots().collect::<Vec<_>>(),
+        });
+        let path = namespace_dir(&self.run_id).join(FARM_FILE);
+        let tmp = path.with_extension("json.partial");
+        std::fs::write(&tmp, format!("{doc:#}\n"))
+            .and_then(|_| std::fs::rename(&tmp, &path))
+            .map_err(|e| FarmError::Namespace(format!("cannot write {}: {e}", path.display())))
+    }
+}
