@@ -213,10 +213,13 @@ fn out_of_range_flags_config_keys_and_policy_fields_are_refused_by_name() {
             vec!["--episodes"],
         ),
     ];
+    // A TMPDIR of its own: whatever namespace a refused run made would show in it.
+    let tmpdir = d.join("tmp");
+    std::fs::create_dir_all(&tmpdir).unwrap();
     for (name, args, config, words) in cases {
         let dir = d.join(format!("run-{name}"));
         let mut c = bin();
-        c.args(&args);
+        c.env("TMPDIR", &tmpdir).args(&args);
         if args[0] != "eval" && args[0] != "--log-level" && name != "env" {
             c.arg("--run-dir").arg(&dir);
         }
@@ -233,6 +236,9 @@ fn out_of_range_flags_config_keys_and_policy_fields_are_refused_by_name() {
         }
         assert!(!e.contains("panicked"), "{name}: {e}");
         assert!(!dir.exists(), "{name}: a refused run left {} behind", dir.display());
+        let ns: Vec<_> =
+            std::fs::read_dir(&tmpdir).unwrap().flatten().flat_map(|e| std::fs::read_dir(e.path())).flatten().collect();
+        assert!(ns.is_empty(), "{name}: a refused run left a namespace behind: {ns:?}");
     }
     // A negative target is a number, not a flag (Pendulum's returns are negative).
     let dir = d.join("negative-target");
