@@ -9,7 +9,9 @@ supervisor exits it keeps sending, on the results service:
 - errors, unknown message kinds, another protocol version, slots the run does not have;
 - a flood of all of these, with wake-ups on the results event.
 It also tries to publish into every worker's inbox and to notify its event (both must be refused:
-an inbox admits only the supervisor). It prints one JSON line of what it managed to do.
+an inbox admits only the supervisor). With ``--claim`` it first holds a free external slot, as
+a worker would, and says hello there in the victim's name, then never answers. It prints one JSON
+line of what it managed to do.
 """
 
 import ctypes
@@ -27,6 +29,11 @@ def main():
     import iceoryx2 as iox2
 
     run_dir, victim = sys.argv[1], int(sys.argv[2])
+    # --claim: first take the first free external slot, as a worker would (its inbox's one
+    # subscriber), and say hello there in the victim's name; then never answer. A supervisor that
+    # believed the hello would send jobs there and, at the job deadline, SIGKILL the victim.
+    claim = "--claim" in sys.argv[3:] or "--claim-only" in sys.argv[3:]
+    flood = "--claim-only" not in sys.argv[3:]  # --claim-only: the hello and nothing else
     with open(os.path.join(run_dir, "live.json")) as f:
         live = json.load(f)
     run_id, sup_pid = live["run_id"], int(live["supervisor_pid"])
@@ -41,8 +48,18 @@ def main():
     notifier = event.notifier_builder().default_event_id(iox2.EventId.new(proto.EVENT_RESULT)).create()
     # Spawned slots come first, then the external ones; the last ones do not exist.
     slots = list(range(max(farm["external_slots"], default=1) + 3))
+    held = None
+    if claim:
+        for s in farm["external_slots"]:
+            inbox = iox2.ServiceName.new(proto.inbox_service(s))
+            try:
+                svc = node.service_builder(inbox).publish_subscribe(iox2.Slice[ctypes.c_uint64]).user_header(proto.InHeader).open()
+                held = (s, svc.subscriber_builder().create())
+                break
+            except Exception:
+                continue
     refused_inboxes = 0
-    for s in slots:
+    for s in [s for s in slots if held is None or s != held[0]]:
         inbox = iox2.ServiceName.new(proto.inbox_service(s))
         try:
             svc = node.service_builder(inbox).publish_subscribe(iox2.Slice[ctypes.c_uint64]).user_header(proto.InHeader).open()
@@ -54,10 +71,17 @@ def main():
         except Exception:
             pass
 
+    # A hello that passes the handshake's checks: the run's own sizes.
+    o, a, arch = farm["obs_dim"], farm["act_dim"], farm["arch"]
+    if arch["kind"] == "linear":
+        n_params = a * o + (a if arch.get("bias") else 0)
+    else:
+        n_params = arch["hidden"] * (o + a + 1) + a
+
     def send(kind, slot, job=0, protocol=proto.PROTOCOL_VERSION, pid=None, iteration=0, words=()):
         h = proto.OutHeader()
         h.protocol, h.kind, h.worker, h.job_id, h.iteration = protocol, kind, slot, job, iteration
-        h.obs_dim, h.act_dim, h.n_params = farm["obs_dim"], farm["act_dim"], 0
+        h.obs_dim, h.act_dim, h.n_params = farm["obs_dim"], farm["act_dim"], n_params
         h.task = proto.task_code(farm["task"])
         h.pid = pid if pid is not None else os.getpid()
         h.n_rollouts = len(words) // 2
@@ -75,8 +99,12 @@ def main():
 
     sent = 0
     job = 0
+    if held is not None:
+        sent += send(proto.MSG_HELLO, held[0], pid=victim)
     start = time.monotonic()
-    while _alive(sup_pid) and time.monotonic() - start < 120:
+    while not flood and _alive(sup_pid) and time.monotonic() - start < 120:
+        time.sleep(0.05)
+    while flood and _alive(sup_pid) and time.monotonic() - start < 120:
         for s in slots:
             # A plausible result (finite returns, one rollout) for a job a worker may hold now.
             sent += send(proto.MSG_RESULT, s, job=job, words=[0x4059000000000000, 100])
@@ -88,7 +116,9 @@ def main():
         job = (job + 1) % 400
         if job % 50 == 0:
             time.sleep(0.01)
-    print(json.dumps({"sent": sent, "refused_inboxes": refused_inboxes, "inboxes": len(slots)}), flush=True)
+    inboxes = len(slots) - (held is not None)
+    report = {"sent": sent, "refused_inboxes": refused_inboxes, "inboxes": inboxes, "claimed": held and held[0]}
+    print(json.dumps(report), flush=True)
 
 
 def _alive(pid):

@@ -63,21 +63,24 @@ fn forged_messages_on_every_service_change_nothing_and_kill_nobody() {
     let o = c.args(["--workers", "2"]).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 
-    // The run waits for a third worker in its external slot, so the forger is at work before
-    // the first iteration and stays at work until the end.
+    // The run waits for a third worker in an external slot, so the forger is at work before
+    // the first iteration and stays at work until the end. The forger holds the other external
+    // slot, says hello there in the victim's name and never answers: believed, that hello
+    // would get the victim SIGKILLed at the (shortened) job deadline.
     let dir = tmp("forged");
     let mut c = bin();
     train_args(&mut c, &dir);
-    c.args(["--workers", "2", "--external", "1", "--wait-workers", "3"]).stdout(Stdio::null()).stderr(Stdio::piped());
+    c.args(["--workers", "2", "--external", "2", "--wait-workers", "3"]).stdout(Stdio::null()).stderr(Stdio::piped());
+    c.env("HDCA_FARM_JOB_DEADLINE", "2");
     let victim = Command::new("sleep").arg("600").spawn().unwrap();
     let victim_pid = victim.id();
     let mut procs = Reap(vec![victim, c.spawn().unwrap()]);
     wait_for("live.json", || dir.join("live.json").exists());
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/python/hostile_peer.py");
-    let forger = python().arg(&script).arg(&dir).arg(victim_pid.to_string()).stdout(Stdio::piped()).spawn().unwrap();
+    let forger =
+        python().arg(&script).arg(&dir).arg(victim_pid.to_string()).arg("--claim").stdout(Stdio::piped()).spawn().unwrap();
     procs.0.push(forger);
-    // Give the forger a head start measured in what it has done, not in time: the supervisor's
-    // log shows its first dropped messages.
+    // The honest worker takes whichever external slot the forger left.
     let worker = python()
         .args(["-m", "hdca_farm.worker", "--run"])
         .arg(&dir)
@@ -94,6 +97,7 @@ fn forged_messages_on_every_service_change_nothing_and_kill_nobody() {
     let report: serde_json::Value = serde_json::from_slice(&forger.stdout).expect("the forger's report");
     assert!(report["sent"].as_u64().unwrap() > 100, "the forger sent almost nothing: {report}");
     assert_eq!(report["refused_inboxes"], report["inboxes"], "an inbox admitted a second publisher: {report}");
+    assert!(report["claimed"].is_u64(), "the forger could not hold an external slot: {report}");
 
     let m = last_metrics(&dir);
     assert_eq!(m["worker_restarts"], 0, "an honest worker was replaced: {m}");
