@@ -36,7 +36,17 @@ import study  # noqa: E402  (toml_dumps, apply_set, quantile, median_curve, fmt_
 LUNAR = "gym:LunarLanderContinuous-v3"
 TASKS = ["Swimmer", "Hopper", "HalfCheetah", "Walker2d", LUNAR]
 SHORT = {LUNAR: "LunarLander"}  # the task as the first part of a run folder's name
-THRESHOLD = {"Swimmer": 325.0, "Hopper": 3120.0, "HalfCheetah": 3430.0, "Walker2d": 4390.0, LUNAR: 200.0}
+
+
+def target_of(rows):
+    """A task's target, from its runs' own config.toml ([stop] target): one source, the config the
+    binary resolved (the task defaults hold the threshold; crates/hdca-tasks checks they agree)."""
+    for _, rs in rows:
+        for r in rs:
+            t = r.cfg.get("stop", {}).get("target")
+            if t is not None:
+                return float(t)
+    return None
 TITLE = {"Swimmer": "Swimmer-v5", "Hopper": "Hopper-v5", "HalfCheetah": "HalfCheetah-v5", "Walker2d": "Walker2d-v5",
          LUNAR: "LunarLanderContinuous-v3"}
 SLUG = {"Swimmer": "swimmer", "Hopper": "hopper", "HalfCheetah": "halfcheetah", "Walker2d": "walker2d", LUNAR: "lunarlander"}
@@ -357,7 +367,7 @@ def plot_task(task, rows, png):
         xs, med, lo, hi = zip(*pts)
         (line,) = ax.plot(xs, med, marker="o" if len(xs) <= 2 else None, label=f"{name} ({len(curves)} seed{'s' if len(curves) != 1 else ''})")
         ax.fill_between(xs, lo, hi, alpha=0.15, color=line.get_color())
-    thr = THRESHOLD.get(task)
+    thr = target_of(rows)
     if thr is not None:
         ax.axhline(thr, color="grey", linestyle="--", linewidth=1, label=f"target {thr:g}")
     ax.set_xlabel("env steps (millions)")
@@ -422,7 +432,7 @@ def main(runs_dir, docs_dir):
     out += ["", SUCCESS_RULE, "", METHODS_NOTE]
     tasks = [t for t in TASKS if t in runs] + sorted(t for t in runs if t not in TASKS)
     for task in tasks:
-        thr = THRESHOLD.get(task)
+        thr = target_of(runs[task].items())
         out += ["", f"## {TITLE.get(task, task)}" + (f" (target {thr:g})" if thr is not None else ""), ""]
         if task == LUNAR:
             out += [LUNAR_NOTE, ""]
