@@ -7,15 +7,14 @@ from .draws import Stream
 
 # Reset noise of the native MuJoCo tasks (crates/hdca-tasks, MujocoTask::reset): qpos uniform in
 # +-scale, qvel uniform in +-scale or scale * N(0, 1), drawn in that order from the seed's stream.
-NATIVE_RESET = {"Hopper": (5e-3, False), "Walker2d": (5e-3, False), "Swimmer": (0.1, False), "HalfCheetah": (0.1, True)}
-
-
-def native_reset(task):
+def native_reset(spec):
     """A reset function giving the Rust task's initial state for a seed (so either kind of
-    worker produces the same episode), or None for tasks without a Rust twin."""
-    if task not in NATIVE_RESET:
+    worker produces the same episode), from the run description's ``reset`` (``{"scale": s,
+    "qvel": "uniform" | "normal"}``, written by Rust from the task's facts), or None for tasks
+    without a Rust twin (``spec`` None)."""
+    if spec is None:
         return None
-    scale, qvel_normal = NATIVE_RESET[task]
+    scale, qvel_normal = float(spec["scale"]), spec["qvel"] == "normal"
 
     def reset(env, seed):
         env.reset()  # gymnasium's bookkeeping (TimeLimit, order enforcing); its state is replaced

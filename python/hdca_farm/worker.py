@@ -128,7 +128,8 @@ class Worker:
             # Bitwise mode where Rust workers may share the run (native tasks).
             exact = bool(farm.get("bitwise", False))
             self.policy = Policy(farm["arch"], d["obs_dim"], d["act_dim"], farm["act_low"], farm["act_high"], exact)
-        self.reset = native_reset(self.task_name)
+        # The run's own task: its reset noise comes with the run description (Rust's facts).
+        self.reset = native_reset(farm.get("reset") if self.env_id == farm["env"] else None)
         self.n_params = self.policy.num_params() if self.policy else 0
         self.faults = fault_rules()
         self.jobs_seen = 0

@@ -77,8 +77,14 @@ fn forged_messages_on_every_service_change_nothing_and_kill_nobody() {
     let mut procs = Reap(vec![victim, c.spawn().unwrap()]);
     wait_for("live.json", || dir.join("live.json").exists());
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/python/hostile_peer.py");
-    let forger =
-        python().arg(&script).arg(&dir).arg(victim_pid.to_string()).arg("--claim").stdout(Stdio::piped()).spawn().unwrap();
+    let forger = python()
+        .arg(&script)
+        .arg(&dir)
+        .arg(victim_pid.to_string())
+        .arg("--claim")
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
     procs.0.push(forger);
     // The honest worker takes whichever external slot the forger left.
     let worker = python()

@@ -36,6 +36,12 @@ pub struct TaskInfo {
     pub max_steps: u32,
     /// Solve threshold on mean − std of returns (paper Table 2; Walker2d from ARS, Mania et al.).
     pub threshold: f64,
+    /// Reset noise (gymnasium's `reset_noise_scale`): qpos gets Uniform(−s, s) added, and qvel
+    /// the same, or s·N(0, 1) when `reset_qvel_normal` (HalfCheetah). Python workers read it
+    /// from the run description (`farm.json` `reset`), so there is one source.
+    pub reset_scale: f64,
+    /// Whether qvel's reset noise is normal rather than uniform.
+    pub reset_qvel_normal: bool,
 }
 
 /// Errors loading or using a task.
@@ -100,7 +106,7 @@ impl TaskId {
 
     /// Static facts.
     pub fn info(self) -> TaskInfo {
-        let t = |name, gym_id, model_file, frame_skip, obs_dim, act_dim, threshold| TaskInfo {
+        let t = |name, gym_id, model_file, frame_skip, obs_dim, act_dim, threshold, reset: (f64, bool)| TaskInfo {
             name,
             gym_id,
             model_file,
@@ -109,12 +115,16 @@ impl TaskId {
             act_dim,
             max_steps: 1000,
             threshold,
+            reset_scale: reset.0,
+            reset_qvel_normal: reset.1,
         };
         match self {
-            TaskId::Hopper => t("Hopper", "Hopper-v5", "hopper.xml", 4, 11, 3, 3120.0),
-            TaskId::Swimmer => t("Swimmer", "Swimmer-v5", "swimmer.xml", 4, 8, 2, 325.0),
-            TaskId::HalfCheetah => t("HalfCheetah", "HalfCheetah-v5", "half_cheetah.xml", 5, 17, 6, 3430.0),
-            TaskId::Walker2d => t("Walker2d", "Walker2d-v5", "walker2d_v5.xml", 4, 17, 6, 4390.0),
+            TaskId::Hopper => t("Hopper", "Hopper-v5", "hopper.xml", 4, 11, 3, 3120.0, (5e-3, false)),
+            TaskId::Swimmer => t("Swimmer", "Swimmer-v5", "swimmer.xml", 4, 8, 2, 325.0, (0.1, false)),
+            TaskId::HalfCheetah => {
+                t("HalfCheetah", "HalfCheetah-v5", "half_cheetah.xml", 5, 17, 6, 3430.0, (0.1, true))
+            }
+            TaskId::Walker2d => t("Walker2d", "Walker2d-v5", "walker2d_v5.xml", 4, 17, 6, 4390.0, (5e-3, false)),
         }
     }
 
@@ -244,11 +254,8 @@ impl MujocoTask {
     /// qpos and scaled standard normal on qvel). All qpos draws come before the qvel draws.
     pub fn reset(&mut self, seed: u64) -> &[f64] {
         let mut rng = Stream::from_key(seed);
-        let (qpos_scale, qvel_normal) = match self.id {
-            TaskId::Hopper | TaskId::Walker2d => (5e-3, false),
-            TaskId::Swimmer => (0.1, false),
-            TaskId::HalfCheetah => (0.1, true),
-        };
+        let info = self.id.info();
+        let (qpos_scale, qvel_normal) = (info.reset_scale, info.reset_qvel_normal);
         let qpos: Vec<f64> = self.init_qpos.iter().map(|q| q + rng.uniform(-qpos_scale, qpos_scale)).collect();
         let qvel: Vec<f64> = if qvel_normal {
             self.init_qvel.iter().map(|v| v + qpos_scale * rng.normal()).collect()

@@ -75,6 +75,11 @@ impl Farm {
             "act_high": bound(&spec.act_high),
             "max_steps": self.opts.task.max_steps(),
             "arch": spec.arch,
+            // A native task's reset noise, so Python workers start its episodes where Rust does.
+            "reset": self.opts.task.native().map(|t| {
+                let i = t.info();
+                serde_json::json!({"scale": i.reset_scale, "qvel": if i.reset_qvel_normal { "normal" } else { "uniform" }})
+            }),
             "normalize": self.opts.normalize,
             // Python workers compute actions bit for bit like Rust where both may share a run.
             "bitwise": self.opts.task.native().is_some(),
