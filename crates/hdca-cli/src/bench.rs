@@ -92,19 +92,10 @@ fn limit_steps_per_s(exe: &Path, task: TaskId, k: usize, seconds: f64) -> anyhow
     Ok(total)
 }
 
-fn farm_options(exe: &Path, task: TaskId, spec: PolicySpec, workers: usize, arch: &str) -> FarmOptions {
+fn farm_options(exe: &Path, task: TaskId, spec: PolicySpec, workers: usize) -> FarmOptions {
     FarmOptions {
-        workers,
-        external: 0,
-        python: python_exe(),
-        min_ready: 0,
-        task: TaskRef::Native(task),
-        spec,
-        normalize: false,
-        exe: exe.to_path_buf(),
         worker_command: vec!["--log-level".into(), "warn".into(), "worker".into()],
-        worker_args: vec!["--arch".into(), arch.into()],
-        depth: 2,
+        ..FarmOptions::new(TaskRef::Native(task), spec, workers, exe.to_path_buf())
     }
 }
 
@@ -148,7 +139,7 @@ fn latency(exe: &Path, hidden: usize, jobs: usize) -> anyhow::Result<serde_json:
     let spec = spec_for(&task, arch);
     let n_params = spec.num_params();
     let params = vec![0.001; n_params];
-    let mut farm = Farm::start(farm_options(exe, TaskId::Hopper, spec, 1, &format!("mlp:{hidden}")))?;
+    let mut farm = Farm::start(farm_options(exe, TaskId::Hopper, spec, 1))?;
     let block: Vec<u32> = (0..10).collect();
     let one = |iteration: u64| Proposal {
         iteration,
@@ -183,7 +174,7 @@ pub fn run(task: TaskId, workers: &[usize], seconds: f64, reps: usize) -> anyhow
     drop(t);
     let mut throughput = Vec::new();
     for &k in workers {
-        let mut farm = Farm::start(farm_options(&exe, task, spec.clone(), k, "linear"))?;
+        let mut farm = Farm::start(farm_options(&exe, task, spec.clone(), k))?;
         let mut r = compare(
             &Side { task: task.to_string(), k, seconds, reps, baseline: "limit", key: "limit", target: 0.95 },
             || limit_steps_per_s(&exe, task, k, seconds),
@@ -256,19 +247,7 @@ pub fn run_python(task: &TaskRef, workers: &[usize], seconds: f64, reps: usize) 
     hdca_policy::PolicyFile::from_params(&task.name(), &spec, &params, None).write(&policy_path)?;
     let mut throughput = Vec::new();
     for &k in workers {
-        let opts = FarmOptions {
-            workers: k,
-            external: 0,
-            python: python_exe(),
-            min_ready: 0,
-            task: task.clone(),
-            spec: spec.clone(),
-            normalize: false,
-            exe: std::env::current_exe()?,
-            worker_command: vec![],
-            worker_args: vec![],
-            depth: 2,
-        };
+        let opts = FarmOptions::new(task.clone(), spec.clone(), k, std::env::current_exe()?);
         let mut farm = Farm::start(opts)?;
         let mut r = compare(
             &Side { task: task.name(), k, seconds, reps, baseline: "plain loops", key: "plain_loops", target: 0.9 },

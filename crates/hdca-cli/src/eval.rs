@@ -9,11 +9,11 @@ use hdca_policy::{PolicyFile, Workspace};
 use hdca_tasks::{TaskRef, models_dir, rollout};
 use serde_json::json;
 
-use crate::UserError;
+use hdca_run::UserError;
 
 /// Episode returns of a policy file on a task.
 pub fn run(task: &str, policy: &Path, episodes: usize, seed: u64, as_json: bool) -> anyhow::Result<()> {
-    let task_ref = crate::settings::resolve_task(task)?;
+    let task_ref = hdca_run::settings::resolve_task(task)?;
     if episodes == 0 || episodes > hdca_core::config::limits::MAX_ROLLOUTS {
         let max = hdca_core::config::limits::MAX_ROLLOUTS;
         return Err(UserError(format!("--episodes must lie in 1..={max}, got {episodes}")).into());
@@ -45,18 +45,10 @@ pub fn run(task: &str, policy: &Path, episodes: usize, seed: u64, as_json: bool)
                 .unzip()
         }
         TaskRef::Gym(_) => {
+            // One Python worker (a gym: task has no Rust worker, so `exe` is not used).
             let mut farm = hdca_farm::Farm::start(hdca_farm::FarmOptions {
-                workers: 1,
-                external: 0,
-                python: hdca_tasks::python_exe(),
-                min_ready: 0,
-                task: task_ref.clone(),
-                spec: spec.clone(),
-                normalize: false,
-                exe: std::env::current_exe()?,
-                worker_command: vec![],
-                worker_args: vec![],
                 depth: 1,
+                ..hdca_farm::FarmOptions::new(task_ref.clone(), spec.clone(), 1, std::env::current_exe()?)
             })?;
             let evals = vec![EvalRequest { index: 0, deltas: vec![], seeds, noise: None, block: vec![] }];
             let p = Proposal { iteration: 0, block: vec![], evals, confirmation: false };

@@ -4,8 +4,8 @@ use std::path::Path;
 
 use serde_json::{Value, json};
 
-use crate::UserError;
-use crate::checkpoint::RunLock;
+use hdca_run::checkpoint::RunLock;
+use hdca_run::{RunDir, UserError};
 
 fn read_json(path: &Path) -> Option<Value> {
     serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()
@@ -13,7 +13,7 @@ fn read_json(path: &Path) -> Option<Value> {
 
 /// Print the status of `run_dir`.
 pub fn run(run_dir: &Path, as_json: bool) -> anyhow::Result<()> {
-    match std::fs::metadata(run_dir.join("config.toml")) {
+    match std::fs::metadata(RunDir::at(run_dir).config()) {
         Ok(m) if m.is_file() => {}
         Err(e) if e.kind() == std::io::ErrorKind::PermissionDenied => {
             // Another user's run: whether it is live cannot be told from here, which is not
@@ -33,7 +33,7 @@ pub fn run(run_dir: &Path, as_json: bool) -> anyhow::Result<()> {
         }
         _ => return Err(UserError(format!("{} is not a run directory (no config.toml)", run_dir.display())).into()),
     }
-    let metrics: Vec<Value> = std::fs::read_to_string(run_dir.join("metrics.jsonl"))
+    let metrics: Vec<Value> = std::fs::read_to_string(RunDir::at(run_dir).metrics())
         .unwrap_or_default()
         .lines()
         .filter_map(|l| serde_json::from_str(l).ok())
@@ -46,7 +46,7 @@ pub fn run(run_dir: &Path, as_json: bool) -> anyhow::Result<()> {
     // "Can't tell" is not "stopped": a lock we cannot test is reported as unknown.
     let held = RunLock::is_held(run_dir);
     let live = held == Ok(true);
-    let live_doc = read_json(&run_dir.join("live.json"));
+    let live_doc = read_json(&RunDir::at(run_dir).live());
     let workers_alive = if live {
         live_doc
             .as_ref()
@@ -59,7 +59,7 @@ pub fn run(run_dir: &Path, as_json: bool) -> anyhow::Result<()> {
     } else {
         0
     };
-    let status = read_json(&run_dir.join("status.json"));
+    let status = read_json(&RunDir::at(run_dir).status());
     let doc = json!({
         "run_dir": run_dir.display().to_string(),
         "live": live,

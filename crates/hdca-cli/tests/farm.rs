@@ -120,26 +120,16 @@ fn cpu_seconds(pid: u32) -> f64 {
 fn an_idle_farm_uses_no_cpu() {
     // A farm whose workers have nothing to do must block in iceoryx2 waits, not spin. This
     // measures CPU time, not wall time: a spinning process burns ~1 CPU-second per second.
-    let farm = hdca_farm::Farm::start(hdca_farm::FarmOptions {
-        workers: 2,
-        external: 0,
-        python: hdca_tasks::python_exe(),
-        min_ready: 0,
-        task: hdca_tasks::TaskRef::Native(hdca_tasks::TaskId::Swimmer),
-        spec: hdca_policy::PolicySpec::new(
-            hdca_policy::Architecture::Linear { bias: false },
-            8,
-            2,
-            vec![-1.0; 2],
-            vec![1.0; 2],
-        ),
-        normalize: false,
-        exe: PathBuf::from(env!("CARGO_BIN_EXE_hdca-farm")),
-        worker_command: vec!["worker".into()],
-        worker_args: vec!["--arch".into(), "linear".into()],
-        depth: 2,
-    })
-    .unwrap();
+    let spec = hdca_policy::PolicySpec::new(
+        hdca_policy::Architecture::Linear { bias: false },
+        8,
+        2,
+        vec![-1.0; 2],
+        vec![1.0; 2],
+    );
+    let task = hdca_tasks::TaskRef::Native(hdca_tasks::TaskId::Swimmer);
+    let exe = PathBuf::from(env!("CARGO_BIN_EXE_hdca-farm"));
+    let farm = hdca_farm::Farm::start(hdca_farm::FarmOptions::new(task, spec, 2, exe)).unwrap();
     let pids = farm.worker_pids();
     let before: Vec<f64> = pids.iter().map(|&p| cpu_seconds(p)).collect();
     std::thread::sleep(Duration::from_secs(2));

@@ -43,6 +43,48 @@ struct FaultRule {
     at_start: bool,
 }
 
+impl WorkerArgs {
+    /// The flags of the hidden `worker` subcommand that carry these arguments; [`parse_arch`]
+    /// reads `--arch` back. One codec, in the crate that owns both halves.
+    pub fn to_args(&self) -> Vec<String> {
+        let mut a = vec![
+            "--run-id".into(),
+            self.run_id.clone(),
+            "--slot".into(),
+            self.slot.to_string(),
+            "--env".into(),
+            self.task.to_string(),
+            "--arch".into(),
+            arch_arg(self.arch),
+        ];
+        if self.normalize {
+            a.push("--normalize".into());
+        }
+        a
+    }
+}
+
+fn arch_arg(a: Architecture) -> String {
+    match a {
+        Architecture::Linear { bias: false } => "linear".into(),
+        Architecture::Linear { bias: true } => "linear-bias".into(),
+        Architecture::Mlp { hidden } => format!("mlp:{hidden}"),
+    }
+}
+
+/// The `--arch` value of the hidden `worker` subcommand, as [`WorkerArgs::to_args`] writes it.
+pub fn parse_arch(s: &str) -> Result<Architecture, String> {
+    match s {
+        "linear" => Ok(Architecture::Linear { bias: false }),
+        "linear-bias" => Ok(Architecture::Linear { bias: true }),
+        _ => s
+            .strip_prefix("mlp:")
+            .and_then(|h| h.parse().ok())
+            .map(|hidden| Architecture::Mlp { hidden })
+            .ok_or_else(|| format!("bad --arch {s:?}")),
+    }
+}
+
 fn fault_rules() -> Vec<FaultRule> {
     let Ok(spec) = std::env::var("HDCA_FARM_FAULT") else { return Vec::new() };
     spec.split(',')

@@ -4,10 +4,10 @@
 //! hands out jobs, collects results.
 //!
 //! - `mod.rs` (here): the [`Farm`] and its life: start, wait for workers, shut down.
-//! - [`pool`]: the local worker pool: iceoryx2 slots, spawning, liveness, replacement.
-//! - [`inbound`]: messages from workers, and who may send them (attribution by sender).
-//! - [`dispatch`]: one proposal's evaluation: the queue, attempts, request order.
-//! - [`namespace`]: the run's iceoryx2 namespace folder and the description attaching workers read.
+//! - `pool`: the local worker pool: iceoryx2 slots, spawning, liveness, replacement.
+//! - `inbound`: messages from workers, and who may send them (attribution by sender).
+//! - `dispatch`: one proposal's evaluation: the queue, attempts, request order.
+//! - `namespace`: the run's iceoryx2 namespace folder and the description attaching workers read.
 
 mod dispatch;
 mod inbound;
@@ -45,12 +45,32 @@ pub struct FarmOptions {
     pub normalize: bool,
     /// The executable to start workers from (normally this binary).
     pub exe: PathBuf,
-    /// Arguments placed before the worker's own (e.g. `["worker"]`).
+    /// Arguments placed before the worker's own (`["worker"]`: the binary's hidden subcommand).
+    /// The worker's own arguments are built from the other options ([`crate::WorkerArgs`]).
     pub worker_command: Vec<String>,
-    /// Extra arguments describing the policy shape to the worker.
-    pub worker_args: Vec<String>,
     /// Jobs queued per worker at once (2 keeps a worker busy while its last result travels).
     pub depth: usize,
+}
+
+impl FarmOptions {
+    /// A farm of `workers` processes for `task`, started from `exe` (the hdca-farm binary, whose
+    /// hidden `worker` subcommand serves a slot), for policies of shape `spec`: no slots for
+    /// attaching workers, no observation statistics, 2 jobs queued per worker. Set the other
+    /// fields with struct update syntax.
+    pub fn new(task: TaskRef, spec: PolicySpec, workers: usize, exe: PathBuf) -> Self {
+        FarmOptions {
+            workers,
+            external: 0,
+            task,
+            python: hdca_tasks::python_exe(),
+            min_ready: 0,
+            spec,
+            normalize: false,
+            exe,
+            worker_command: vec!["worker".into()],
+            depth: 2,
+        }
+    }
 }
 
 /// A running farm of worker processes.

@@ -16,7 +16,7 @@ use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
 
 use super::{Farm, MAX_EARLY_DEATHS, ipc_err};
-use crate::{FarmError, send_words};
+use crate::{FarmError, WorkerArgs, send_words};
 
 /// A job a worker holds: the job's id (unique in the run) and the request it evaluates.
 #[derive(Clone, Copy, Debug)]
@@ -211,9 +211,14 @@ impl Farm {
         let mut cmd = match &self.opts.task {
             TaskRef::Native(task) => {
                 let mut cmd = Command::new(&self.opts.exe);
-                cmd.args(&self.opts.worker_command)
-                    .args(["--run-id", &self.run_id, "--slot", &slot.to_string(), "--env", &task.to_string()])
-                    .args(&self.opts.worker_args);
+                let args = WorkerArgs {
+                    run_id: self.run_id.clone(),
+                    slot,
+                    task: *task,
+                    arch: self.opts.spec.arch,
+                    normalize: self.opts.normalize,
+                };
+                cmd.args(&self.opts.worker_command).args(args.to_args());
                 cmd
             }
             // A Python worker reads everything else from the run's farm file.

@@ -14,6 +14,8 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+
+use crate::RunDir;
 use hdca_core::OptimizerState;
 use nix::fcntl::{Flock, FlockArg};
 use serde::{Deserialize, Serialize};
@@ -57,7 +59,7 @@ struct Probe {
 }
 
 fn dir(run_dir: &Path) -> PathBuf {
-    run_dir.join("checkpoints")
+    RunDir::at(run_dir).checkpoints()
 }
 
 /// Write `ckpt` atomically and prune old ones.
@@ -65,7 +67,7 @@ pub fn write(run_dir: &Path, ckpt: &Checkpoint) -> anyhow::Result<PathBuf> {
     let d = dir(run_dir);
     std::fs::create_dir_all(&d).with_context(|| format!("creating {}", d.display()))?;
     let path = d.join(format!("iter-{:08}.json", ckpt.optimizer.iteration));
-    crate::train::write_atomic(&path, serde_json::to_string(ckpt)?.as_bytes())?;
+    crate::write_atomic(&path, serde_json::to_string(ckpt)?.as_bytes())?;
     // Make the rename itself durable.
     File::open(&d).and_then(|f| f.sync_all()).ok();
     let mut all = list(run_dir);
@@ -181,7 +183,7 @@ impl RunLock {
     /// Take the lock or fail naming the directory.
     pub fn acquire(run_dir: &Path) -> anyhow::Result<RunLock> {
         std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-        let lock = run_dir.join("lock");
+        let lock = RunDir::at(run_dir).lock();
         let f = File::options()
             .create(true)
             .truncate(false)
@@ -192,7 +194,7 @@ impl RunLock {
             Ok(l) => {
                 // Files half-written by a session that was killed mid-write are never read
                 // (every write goes to NAME.partial, then is renamed): remove them now.
-                for dir in [run_dir.to_path_buf(), run_dir.join("checkpoints")] {
+                for dir in [run_dir.to_path_buf(), RunDir::at(run_dir).checkpoints()] {
                     for e in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
                         if e.file_name().to_string_lossy().ends_with(".partial") {
                             let _ = std::fs::remove_file(e.path());
@@ -214,7 +216,7 @@ impl RunLock {
     /// session ever ran) or nobody holds it, and an error naming the file when this caller
     /// cannot tell (it may not open the file: a run of another user).
     pub fn is_held(run_dir: &Path) -> Result<bool, String> {
-        let path = run_dir.join("lock");
+        let path = RunDir::at(run_dir).lock();
         // Read access is enough for flock, so a reader of the run can tell too.
         let f = match File::options().read(true).open(&path) {
             Ok(f) => f,

@@ -21,6 +21,7 @@ use serde_json::json;
 
 use crate::checkpoint::{self, Checkpoint};
 use crate::settings::Settings;
+use crate::{RunDir, write_atomic};
 
 /// Something that evaluates a proposal's requests against base parameters θ^i.
 pub trait Evaluator {
@@ -186,14 +187,14 @@ pub fn fresh_session(settings: &Settings, spec: &PolicySpec, run_dir: &Path) -> 
         ))
         .into());
     }
-    write_atomic(&run_dir.join("config.toml"), settings.resolved_toml().as_bytes())?;
-    let metrics = run_dir.join("metrics.jsonl");
+    write_atomic(&RunDir::at(run_dir).config(), settings.resolved_toml().as_bytes())?;
+    let metrics = RunDir::at(run_dir).metrics();
     std::fs::File::create(&metrics).with_context(|| format!("creating {}", metrics.display()))?;
     let obs_dim = settings.normalize.then_some(spec.obs_dim);
     let opt = Hdca::new(settings.hdca.clone(), spec.initial_params(settings.hdca.seed), obs_dim)
         .map_err(|e| crate::UserError(e.to_string()))?;
     PolicyFile::from_params(&settings.task.to_string(), spec, opt.params(), None)
-        .write(&run_dir.join("policy.json"))?;
+        .write(&RunDir::at(run_dir).policy())?;
     Ok(Session { opt, best_score: None, elapsed_before: 0.0, restarts_before: 0, requeued_before: 0 })
 }
 
@@ -201,7 +202,7 @@ pub fn fresh_session(settings: &Settings, spec: &PolicySpec, run_dir: &Path) -> 
 /// (they were written after it, by an iteration that is about to be run again identically).
 pub fn resumed_session(run_dir: &Path, ckpt: Checkpoint) -> anyhow::Result<Session> {
     let opt = Hdca::restore(ckpt.optimizer).map_err(|e| crate::UserError(e.to_string()))?;
-    let metrics_path = run_dir.join("metrics.jsonl");
+    let metrics_path = RunDir::at(run_dir).metrics();
     let kept: Vec<String> = std::fs::read_to_string(&metrics_path)
         .unwrap_or_default()
         .lines()
@@ -256,7 +257,7 @@ pub fn run(
     let task_name = settings.task.to_string();
     let started = Instant::now();
     let identity = RunDirIdentity::of(run_dir).context("the run directory's lock file is gone")?;
-    let metrics_path = run_dir.join("metrics.jsonl");
+    let metrics_path = RunDir::at(run_dir).metrics();
     let mut metrics = std::fs::OpenOptions::new()
         .append(true)
         .create(true)
@@ -314,7 +315,7 @@ pub fn run(
                     "error": format!("{e:#}"),
                     "elapsed_s": s.elapsed_before + started.elapsed().as_secs_f64(),
                 });
-                write_atomic(&run_dir.join("status.json"), format!("{status:#}\n").as_bytes())?;
+                write_atomic(&RunDir::at(run_dir).status(), format!("{status:#}\n").as_bytes())?;
                 return Err(e);
             }
         };
@@ -335,12 +336,12 @@ pub fn run(
         if s.best_score.is_none_or(|b| score > b) {
             s.best_score = Some(score);
             PolicyFile::from_params(&task_name, spec, &params_before, norm.as_ref().map(|n| (n, count_before)))
-                .write(&run_dir.join("best.json"))?;
+                .write(&RunDir::at(run_dir).best())?;
         }
         let norm_after = s.opt.obs_stats().map(Normalizer::from_stats);
         let count_after = s.opt.obs_stats().map_or(0, |st| st.count);
         PolicyFile::from_params(&task_name, spec, s.opt.params(), norm_after.as_ref().map(|n| (n, count_after)))
-            .write(&run_dir.join("policy.json"))?;
+            .write(&RunDir::at(run_dir).policy())?;
         let (restarts, requeued) = evaluator.fault_counters();
         let line = json!({
             "iteration": report.iteration,
@@ -380,7 +381,7 @@ pub fn run(
             eprint!("\r\x1b[2K");
         }
         let _ = writeln!(
-            crate::Tee,
+            crate::log::Tee,
             "iter {:>4} | return {:>9.2} ± {:<8.2} | {} | margin {:>8} | {:>6.2}M steps | {:>7.0} rollouts/s | {}",
             report.iteration,
             report.current.mean,
@@ -408,7 +409,7 @@ pub fn run(
         "verification_env_steps": s.opt.verification_env_steps(),
         "elapsed_s": s.elapsed_before + started.elapsed().as_secs_f64(),
     });
-    write_atomic(&run_dir.join("status.json"), format!("{status:#}\n").as_bytes())?;
+    write_atomic(&RunDir::at(run_dir).status(), format!("{status:#}\n").as_bytes())?;
     Ok(Summary { iterations: s.opt.iteration(), last, run_dir: run_dir.to_path_buf() })
 }
 
@@ -417,13 +418,13 @@ pub fn run(
 /// which `status` reports as unknown, not as the previous session's state.
 pub fn mark_running(run_dir: &Path, iteration: u64) -> anyhow::Result<()> {
     let status = json!({"state": "running", "iteration": iteration, "pid": std::process::id()});
-    write_atomic(&run_dir.join("status.json"), format!("{status:#}\n").as_bytes())
+    write_atomic(&RunDir::at(run_dir).status(), format!("{status:#}\n").as_bytes())
 }
 
 /// Record how a session that failed ended, unless it already did (an evaluation that failed
 /// writes its own status, with the iteration). Best effort: the disk may be what failed.
 pub fn mark_failed(run_dir: &Path, e: &anyhow::Error) {
-    let path = run_dir.join("status.json");
+    let path = RunDir::at(run_dir).status();
     let current: Option<serde_json::Value> =
         std::fs::read_to_string(&path).ok().and_then(|t| serde_json::from_str(&t).ok());
     if current.as_ref().is_some_and(|c| c["state"] != "running") {
@@ -452,7 +453,7 @@ impl RunDirIdentity {
     /// The identity now.
     pub fn of(run_dir: &Path) -> Option<RunDirIdentity> {
         use std::os::unix::fs::MetadataExt;
-        std::fs::metadata(run_dir.join("lock")).ok().map(|m| RunDirIdentity(m.dev(), m.ino()))
+        std::fs::metadata(RunDir::at(run_dir).lock()).ok().map(|m| RunDirIdentity(m.dev(), m.ino()))
     }
 
     /// An error unless the directory is still the one this session locked.
@@ -473,7 +474,7 @@ fn write_live(run_dir: &Path, ev: &dyn Evaluator) {
     let (r, q) = ev.fault_counters();
     let doc = json!({"supervisor_pid": std::process::id(), "run_id": ev.run_id(), "worker_pids": ev.worker_pids(),
                      "worker_restarts_this_session": r, "jobs_requeued_this_session": q});
-    let _ = write_atomic(&run_dir.join("live.json"), format!("{doc:#}\n").as_bytes());
+    let _ = write_atomic(&RunDir::at(run_dir).live(), format!("{doc:#}\n").as_bytes());
 }
 
 /// Whether a stop was a verified one: null while not stopped at the target, else `false` (the
@@ -496,23 +497,4 @@ fn finite_or_null(x: f64) -> serde_json::Value {
 pub fn hms(secs: f64) -> String {
     let s = secs as u64;
     format!("{:02}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
-}
-
-/// Write a file atomically: temporary file, fsync, rename.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".partial");
-    let tmp = PathBuf::from(tmp);
-    let written = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()
-    })();
-    if let Err(e) = written {
-        // A full disk leaves a partial file that nobody will read: remove it, keep the old file.
-        let _ = std::fs::remove_file(&tmp);
-        return Err(e).with_context(|| format!("writing {}", tmp.display()));
-    }
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} into {}", tmp.display(), path.display()))?;
-    Ok(())
 }
