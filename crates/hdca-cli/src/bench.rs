@@ -36,15 +36,10 @@ fn fixed_linear_params(spec: &PolicySpec) -> Vec<f64> {
     (0..spec.num_params()).map(|_| rng.uniform(-0.1, 0.1)).collect()
 }
 
-fn spec_for(task: &hdca_tasks::MujocoTask, arch: Architecture) -> PolicySpec {
-    let i = task.info();
-    PolicySpec::new(arch, i.obs_dim, i.act_dim, task.act_low().to_vec(), task.act_high().to_vec())
-}
-
 /// One no-IPC loop for `seconds`; prints `{"steps": N, "secs": T}`.
 pub fn run_loop(task_id: TaskId, seconds: f64, offset: u64) -> anyhow::Result<()> {
     let task = task_id.load(&models_dir())?;
-    let spec = spec_for(&task, Architecture::Linear { bias: false });
+    let spec = task.policy_spec(Architecture::Linear { bias: false });
     let mut params = fixed_linear_params(&spec);
     let mut runner = Runner::new(task, spec, false);
     let (mut steps, mut job) = (0u64, 0u64);
@@ -136,7 +131,7 @@ fn vm_hwm_kib(pid: u32) -> Option<u64> {
 fn latency(exe: &Path, hidden: usize, jobs: usize) -> anyhow::Result<serde_json::Value> {
     let task = TaskId::Hopper.load(&models_dir())?;
     let arch = Architecture::Mlp { hidden };
-    let spec = spec_for(&task, arch);
+    let spec = task.policy_spec(arch);
     let n_params = spec.num_params();
     let params = vec![0.001; n_params];
     let mut farm = Farm::start(farm_options(exe, TaskId::Hopper, spec, 1))?;
@@ -169,7 +164,7 @@ fn latency(exe: &Path, hidden: usize, jobs: usize) -> anyhow::Result<serde_json:
 pub fn run(task: TaskId, workers: &[usize], seconds: f64, reps: usize) -> anyhow::Result<()> {
     let exe = std::env::current_exe()?;
     let t = task.load(&models_dir())?;
-    let spec = spec_for(&t, Architecture::Linear { bias: false });
+    let spec = t.policy_spec(Architecture::Linear { bias: false });
     let params = fixed_linear_params(&spec);
     drop(t);
     let mut throughput = Vec::new();
@@ -237,8 +232,7 @@ fn python_limit_steps_per_s(env: &str, policy: &Path, k: usize, seconds: f64) ->
 /// with the paper's LunarLander policy shape (MLP, 100 tanh units) at fixed random weights.
 pub fn run_python(task: &TaskRef, workers: &[usize], seconds: f64, reps: usize) -> anyhow::Result<()> {
     let TaskRef::Gym(g) = task else { anyhow::bail!("run_python needs a gym: task") };
-    let spec =
-        PolicySpec::new(Architecture::Mlp { hidden: 100 }, g.obs_dim, g.act_dim, g.act_low.clone(), g.act_high.clone());
+    let spec = g.policy_spec(Architecture::Mlp { hidden: 100 });
     let mut rng = Stream::new(12345, &[kind::INIT]);
     let params: Vec<f64> = (0..spec.num_params()).map(|_| rng.uniform(-0.3, 0.3)).collect();
     let dir = std::env::temp_dir().join(format!("hdca-bench-{}", std::process::id()));

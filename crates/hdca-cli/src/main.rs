@@ -61,8 +61,29 @@ struct RunArgs {
     #[arg(long)]
     rollouts: Option<usize>,
     /// Method: hdca, abca, or the baselines ars, es, gld.
-    #[arg(long, value_parser = parse_algo)]
+    #[arg(long, value_parser = algo_parser(), ignore_case = true)]
     algo: Option<Algorithm>,
+}
+
+/// Which workers a session has (`start` and `resume`).
+#[derive(clap::Args, Clone, Copy)]
+struct WorkerFlags {
+    /// Simulator processes to fork: Rust workers, or Python ones for gym: tasks (`resume
+    /// --workers 0` with no --external trains in this process).
+    #[arg(long, default_value_t = 2)]
+    workers: usize,
+    /// Slots kept for Python workers that attach themselves: `python -m hdca_farm.worker --run RUN_DIR`.
+    #[arg(long, default_value_t = 0)]
+    external: usize,
+    /// Start the first iteration only once this many workers (spawned + attached) are ready.
+    #[arg(long, default_value_t = 0)]
+    wait_workers: usize,
+}
+
+impl WorkerFlags {
+    fn shape(self) -> Shape {
+        Shape { workers: self.workers, external: self.external, wait_workers: self.wait_workers }
+    }
 }
 
 #[derive(Subcommand)]
@@ -71,15 +92,8 @@ enum Command {
     Start {
         #[command(flatten)]
         run: RunArgs,
-        /// Simulator processes to fork (Rust workers; Python workers for gym: tasks).
-        #[arg(long, default_value_t = 2)]
-        workers: usize,
-        /// Slots kept for Python workers that attach themselves: `python -m hdca_farm.worker --run RUN_DIR`.
-        #[arg(long, default_value_t = 0)]
-        external: usize,
-        /// Start the first iteration only once this many workers (spawned + attached) are ready.
-        #[arg(long, default_value_t = 0)]
-        wait_workers: usize,
+        #[command(flatten)]
+        workers: WorkerFlags,
     },
     /// Benchmark the farm against the no-IPC limit (run through scripts/bench).
     #[command(hide = true)]
@@ -123,15 +137,8 @@ enum Command {
     Resume {
         /// The run directory.
         run_dir: PathBuf,
-        /// Simulator processes to fork (0 with no --external = train in this process).
-        #[arg(long, default_value_t = 2)]
-        workers: usize,
-        /// Slots kept for Python workers that attach themselves.
-        #[arg(long, default_value_t = 0)]
-        external: usize,
-        /// Continue only once this many workers (spawned + attached) are ready.
-        #[arg(long, default_value_t = 0)]
-        wait_workers: usize,
+        #[command(flatten)]
+        workers: WorkerFlags,
         /// New iteration limit (counts all iterations of the run).
         #[arg(long)]
         max_iterations: Option<u64>,
@@ -183,15 +190,11 @@ enum Command {
     },
 }
 
-fn parse_algo(s: &str) -> Result<Algorithm, String> {
-    match s.to_ascii_lowercase().as_str() {
-        "hdca" => Ok(Algorithm::Hdca),
-        "abca" => Ok(Algorithm::Abca),
-        "ars" => Ok(Algorithm::Ars),
-        "es" => Ok(Algorithm::Es),
-        "gld" => Ok(Algorithm::Gld),
-        _ => Err(format!("unknown algorithm {s:?}; expected hdca, abca, ars, es or gld")),
-    }
+/// `--algo`: the method names from hdca-core (one list), shown in the help and parsed there.
+fn algo_parser() -> impl clap::builder::TypedValueParser<Value = Algorithm> {
+    use clap::builder::TypedValueParser;
+    clap::builder::PossibleValuesParser::new(Algorithm::ALL.map(Algorithm::name))
+        .map(|s| s.parse::<Algorithm>().expect("one of the possible values"))
 }
 
 fn init_logging(level: &str) -> Result<(), UserError> {
@@ -225,27 +228,23 @@ impl RunArgs {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Start { run: args, workers, external, wait_workers } => {
-            if workers + external == 0 {
+        Command::Start { run: args, workers } => {
+            if workers.workers + workers.external == 0 {
                 return Err(UserError(
                     "--workers must be at least 1, or --external at least 1 (or use `train` for in-process)".into(),
                 )
                 .into());
             }
-            print_summary(&session::start(
-                &args.overrides(),
-                args.run_dir.clone(),
-                Shape { workers, external, wait_workers },
-            )?);
+            print_summary(&session::start(&args.overrides(), args.run_dir.clone(), workers.shape())?);
             Ok(())
         }
         Command::Train(args) => {
             print_summary(&session::start(&args.overrides(), args.run_dir.clone(), Shape::default())?);
             Ok(())
         }
-        Command::Resume { run_dir, workers, external, wait_workers, max_iterations, max_env_steps, force_config } => {
+        Command::Resume { run_dir, workers, max_iterations, max_env_steps, force_config } => {
             let opts = ResumeOptions { max_iterations, max_env_steps, force_config };
-            print_summary(&session::resume(&run_dir, Shape { workers, external, wait_workers }, opts)?);
+            print_summary(&session::resume(&run_dir, workers.shape(), opts)?);
             Ok(())
         }
         Command::Status { run_dir, json } => status::run(&run_dir, json),

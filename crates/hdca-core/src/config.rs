@@ -26,21 +26,56 @@ pub enum Algorithm {
 }
 
 impl Algorithm {
+    /// Every method, in the order the help lists them.
+    pub const ALL: [Algorithm; 5] = [Algorithm::Hdca, Algorithm::Abca, Algorithm::Ars, Algorithm::Es, Algorithm::Gld];
+
     /// One of the comparison methods rather than HDCA/ABCA.
     pub fn is_baseline(self) -> bool {
         matches!(self, Algorithm::Ars | Algorithm::Es | Algorithm::Gld)
     }
-}
 
-impl std::fmt::Display for Algorithm {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
+    /// The name configs, flags and run-directory names use (the serde name; a test checks).
+    pub fn name(self) -> &'static str {
+        match self {
             Algorithm::Hdca => "hdca",
             Algorithm::Abca => "abca",
             Algorithm::Ars => "ars",
             Algorithm::Es => "es",
             Algorithm::Gld => "gld",
-        })
+        }
+    }
+}
+
+impl std::fmt::Display for Algorithm {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Algorithm {
+    type Err = String;
+    /// A name as [`Algorithm::name`] writes it, in any case.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let names = || Self::ALL.map(Algorithm::name).join(", ");
+        Self::ALL
+            .into_iter()
+            .find(|a| a.name().eq_ignore_ascii_case(s))
+            .ok_or_else(|| format!("unknown algorithm {s:?}; expected one of {}", names()))
+    }
+}
+
+#[cfg(test)]
+mod algorithm_names {
+    use super::Algorithm;
+
+    #[test]
+    fn the_names_are_the_serde_names_and_parse_back() {
+        for a in Algorithm::ALL {
+            assert_eq!(serde_json::to_value(a).unwrap(), serde_json::json!(a.name()));
+            assert_eq!(a.name().parse::<Algorithm>(), Ok(a));
+            assert_eq!(a.name().to_uppercase().parse::<Algorithm>(), Ok(a));
+        }
+        assert!("sgd".parse::<Algorithm>().is_err());
     }
 }
 

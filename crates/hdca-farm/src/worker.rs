@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use hdca_core::DenseNoise;
 use hdca_core::EvalRequest;
-use hdca_policy::{Architecture, Normalizer, PolicySpec};
+use hdca_policy::{Architecture, Normalizer};
 use hdca_proto::*;
 use hdca_tasks::{Runner, TaskId, models_dir};
 use iceoryx2::prelude::*;
@@ -148,8 +148,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), FarmError> {
     }
     let task = args.task.load(&models_dir()).map_err(|e| FarmError::Task(e.to_string()))?;
     let info = task.info().clone();
-    let spec =
-        PolicySpec::new(args.arch, info.obs_dim, info.act_dim, task.act_low().to_vec(), task.act_high().to_vec());
+    let spec = task.policy_spec(args.arch);
     let n_params = spec.num_params();
     let mut runner = Runner::new(task, spec, args.normalize);
 

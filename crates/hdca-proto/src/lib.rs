@@ -211,15 +211,9 @@ pub fn shm_prefix(run_id: &str) -> String {
 }
 
 /// Errors decoding a message.
-#[derive(Debug, PartialEq, Eq)]
+#[derive(Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
 pub struct DecodeError(pub String);
-
-impl std::fmt::Display for DecodeError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-impl std::error::Error for DecodeError {}
 
 /// Words of a policy message.
 pub fn encode_policy(params: &[f64], norm: Option<(&[f64], &[f64])>) -> Vec<u64> {

@@ -174,10 +174,8 @@ pub fn resume(run_dir: &Path, shape: Shape, opts: ResumeOptions) -> anyhow::Resu
 /// The run's policy shape with the task's action bounds (the MuJoCo model's, or the probed ones).
 pub fn spec_of(settings: &Settings) -> anyhow::Result<hdca_policy::PolicySpec> {
     match &settings.task {
-        TaskRef::Native(t) => Ok(train::policy_spec(settings, &t.load(&models_dir())?)),
-        TaskRef::Gym(g) => {
-            Ok(hdca_policy::PolicySpec::new(settings.arch, g.obs_dim, g.act_dim, g.act_low.clone(), g.act_high.clone()))
-        }
+        TaskRef::Native(t) => Ok(t.load(&models_dir())?.policy_spec(settings.arch)),
+        TaskRef::Gym(g) => Ok(g.policy_spec(settings.arch)),
     }
 }
 

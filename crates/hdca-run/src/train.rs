@@ -146,12 +146,6 @@ impl Evaluator for OnFarm {
     }
 }
 
-/// The policy spec of a run, with the loaded model's action bounds.
-pub fn policy_spec(settings: &Settings, task: &MujocoTask) -> PolicySpec {
-    let info = task.info();
-    PolicySpec::new(settings.arch, info.obs_dim, info.act_dim, task.act_low().to_vec(), task.act_high().to_vec())
-}
-
 /// How a training run ended.
 pub struct Summary {
     /// Final iteration counter.

@@ -46,6 +46,13 @@ pub fn python_exe() -> PathBuf {
     PathBuf::from(option_env!("HDCA_FARM_PYTHON").unwrap_or("python3"))
 }
 
+impl GymTask {
+    /// The shape of an `arch` policy for this task, with the probed action bounds.
+    pub fn policy_spec(&self, arch: hdca_policy::Architecture) -> hdca_policy::PolicySpec {
+        hdca_policy::PolicySpec::new(arch, self.obs_dim, self.act_dim, self.act_low.clone(), self.act_high.clone())
+    }
+}
+
 impl TaskRef {
     /// Parse a task name: `gym:<id>` is probed through Python; anything else must be native.
     pub fn resolve(name: &str) -> Result<TaskRef, TaskError> {

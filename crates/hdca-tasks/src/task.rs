@@ -234,6 +234,12 @@ impl MujocoTask {
         &self.act_high
     }
 
+    /// The shape of an `arch` policy for this task, with the model's action bounds.
+    pub fn policy_spec(&self, arch: hdca_policy::Architecture) -> hdca_policy::PolicySpec {
+        let i = self.id.info();
+        hdca_policy::PolicySpec::new(arch, i.obs_dim, i.act_dim, self.act_low.clone(), self.act_high.clone())
+    }
+
     /// The current observation.
     pub fn obs(&self) -> &[f64] {
         &self.obs
