@@ -1,18 +1,10 @@
 //! The farm with real worker processes and real iceoryx2 messages.
 
 use std::path::PathBuf;
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 use std::time::{Duration, Instant};
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_hdca-farm"))
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("hdca-farm-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
+use crate::common::*;
 
 fn shm_files_with_prefix(prefix: &str) -> Vec<String> {
     std::fs::read_dir("/dev/shm")
@@ -25,17 +17,11 @@ fn shm_files_with_prefix(prefix: &str) -> Vec<String> {
         .unwrap_or_default()
 }
 
-/// The run id the supervisor logged ("farm ready ... run_id=XXXXXXXX").
-fn run_id_from_log(stderr: &str) -> Option<String> {
-    let i = stderr.find("run_id=")?;
-    Some(stderr[i + 7..].chars().take_while(|c| c.is_ascii_hexdigit()).collect())
-}
-
 #[test]
 fn policies_are_identical_for_one_two_and_three_workers() {
     let mut bytes = Vec::new();
     for workers in ["1", "2", "3"] {
-        let dir = tmp(&format!("det{workers}"));
+        let dir = tmp!(&format!("det{workers}"));
         let o = bin()
             .args(["--log-level", "warn", "start", "--env", "Hopper", "--workers", workers, "--max-iterations", "3"])
             .args(["--candidates", "6"])
@@ -49,7 +35,7 @@ fn policies_are_identical_for_one_two_and_three_workers() {
         assert_eq!(metrics.lines().count(), 3);
     }
     // The in-process trainer is the reference the farm must reproduce.
-    let dir = tmp("det-inproc");
+    let dir = tmp!("det-inproc");
     let o = bin()
         .args(["--log-level", "warn", "train", "--env", "Hopper", "--max-iterations", "3", "--candidates", "6"])
         .arg("--run-dir")
@@ -65,7 +51,7 @@ fn policies_are_identical_for_one_two_and_three_workers() {
 
 #[test]
 fn sigterm_stops_the_run_removes_workers_and_shared_memory() {
-    let dir = tmp("sigterm");
+    let dir = tmp!("sigterm");
     let mut child = bin()
         .args(["start", "--env", "HalfCheetah", "--workers", "2", "--max-iterations", "1000"])
         .arg("--run-dir")
@@ -83,6 +69,7 @@ fn sigterm_stops_the_run_removes_workers_and_shared_memory() {
     }
     let workers = worker_pids(child.id());
     assert_eq!(workers.len(), 2, "expected 2 worker processes, found {workers:?}");
+    let run_id = run_id(&dir); // from live.json, where the supervisor records it
     nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGTERM).unwrap();
     let out = child.wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -90,7 +77,6 @@ fn sigterm_stops_the_run_removes_workers_and_shared_memory() {
     for pid in workers {
         assert!(!std::path::Path::new(&format!("/proc/{pid}")).exists(), "worker {pid} survived");
     }
-    let run_id = run_id_from_log(&stderr).expect("run id in the log");
     assert!(shm_files_with_prefix(&format!("hf{run_id}_")).is_empty(), "shared memory left behind");
     let status: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("status.json")).unwrap()).unwrap();
@@ -105,15 +91,6 @@ fn worker_pids(pid: u32) -> Vec<u32> {
         .split_whitespace()
         .filter_map(|p| p.parse().ok())
         .collect()
-}
-
-/// CPU seconds (user + system) a process has used, from /proc/PID/stat.
-fn cpu_seconds(pid: u32) -> f64 {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
-    let fields: Vec<&str> = stat.rsplit_once(')').unwrap().1.split_whitespace().collect();
-    let ticks: f64 = fields[11].parse::<f64>().unwrap() + fields[12].parse::<f64>().unwrap();
-    // SAFETY: sysconf has no preconditions.
-    ticks / unsafe { nix::libc::sysconf(nix::libc::_SC_CLK_TCK) } as f64
 }
 
 #[test]
@@ -151,7 +128,7 @@ fn stale_namespaces_of_dead_runs_are_removed_at_start() {
     std::fs::write(ns.join("owner.pid"), "2147483632").unwrap();
     let shm = PathBuf::from("/dev/shm").join(format!("{}leftover", hdca_proto::shm_prefix(&run_id)));
     std::fs::write(&shm, b"stale").unwrap();
-    let dir = tmp("stale");
+    let dir = tmp!("stale");
     let o = bin()
         .args(["start", "--env", "Swimmer", "--workers", "1", "--max-iterations", "1", "--candidates", "2"])
         .arg("--run-dir")
@@ -167,7 +144,7 @@ fn stale_namespaces_of_dead_runs_are_removed_at_start() {
 fn corrected_variants_run_on_the_farm_with_identical_bytes() {
     // Bonferroni, common random numbers (paired test) and the confirmation round, through real
     // workers: the confirmation round is a second proposal of the same iteration.
-    let cfg_dir = tmp("variants-cfg");
+    let cfg_dir = tmp!("variants-cfg");
     std::fs::create_dir_all(&cfg_dir).unwrap();
     let cfg = cfg_dir.join("variants.toml");
     std::fs::write(
@@ -176,7 +153,7 @@ fn corrected_variants_run_on_the_farm_with_identical_bytes() {
     )
     .unwrap();
     let run = |cmd: &[&str], name: &str| -> Vec<u8> {
-        let dir = tmp(name);
+        let dir = tmp!(name);
         let o = bin()
             .args(["--log-level", "warn"])
             .args(cmd)
@@ -201,7 +178,7 @@ fn dense_baseline_jobs_give_identical_bytes_on_the_farm() {
     for algo in ["es", "gld"] {
         let mut out = Vec::new();
         for (cmd, name) in [(vec!["start", "--workers", "2"], "w2"), (vec!["train"], "inproc")] {
-            let dir = tmp(&format!("dense-{algo}-{name}"));
+            let dir = tmp!(&format!("dense-{algo}-{name}"));
             let o = bin()
                 .args(["--log-level", "warn"])
                 .args(&cmd)

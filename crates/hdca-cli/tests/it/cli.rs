@@ -1,18 +1,8 @@
 //! The hdca-farm binary end to end: training, eval, and clear errors for bad input.
 
-use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_hdca-farm"))
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("hdca-cli-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
+use crate::common::*;
 
 fn run(cmd: &mut Command) -> Output {
     cmd.output().expect("spawn hdca-farm")
@@ -22,17 +12,9 @@ fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
-fn metrics(dir: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(dir.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
-}
-
 #[test]
 fn hdca_improves_swimmer_from_zero_in_a_few_small_iterations() {
-    let dir = tmp("swimmer");
+    let dir = tmp_dir!("swimmer");
     let o = run(bin()
         .args(["train", "--env", "Swimmer", "--max-iterations", "4", "--candidates", "8"])
         .arg("--run-dir")
@@ -60,7 +42,7 @@ fn hdca_improves_swimmer_from_zero_in_a_few_small_iterations() {
 
 #[test]
 fn same_seed_gives_same_policy_bytes() {
-    let (a, b) = (tmp("det-a"), tmp("det-b"));
+    let (a, b) = (tmp_dir!("det-a"), tmp_dir!("det-b"));
     for d in [&a, &b] {
         let o = run(bin()
             .args(["train", "--env", "Hopper", "--max-iterations", "2", "--candidates", "4"])
@@ -91,7 +73,7 @@ fn rollouts_below_two_is_refused() {
 
 #[test]
 fn malformed_config_names_file_and_key() {
-    let d = tmp("cfg");
+    let d = tmp_dir!("cfg");
     let f = d.join("bad.toml");
     std::fs::write(&f, "[hdca]\nblock-sise = 3\n").unwrap();
     assert_user_error(&run(bin().args(["train", "--env", "Swimmer", "--config"]).arg(&f)), &["bad.toml", "block-sise"]);
@@ -101,7 +83,7 @@ fn malformed_config_names_file_and_key() {
 
 #[test]
 fn policy_of_wrong_dimensions_or_format_is_refused() {
-    let dir = tmp("poldims");
+    let dir = tmp_dir!("poldims");
     let o = run(bin()
         .args(["train", "--env", "Swimmer", "--max-iterations", "1", "--candidates", "2"])
         .arg("--run-dir")
@@ -128,7 +110,7 @@ fn policy_of_wrong_dimensions_or_format_is_refused() {
 fn every_method_improves_swimmer_from_zero_in_a_test_sized_run() {
     // ARS's published Swimmer setting (N = 1, b = 1) is too noisy for 10 iterations; the test
     // uses a test-sized N = 8, b = 4, 8 ES pairs and 8 candidates. The rest is the default config.
-    let d = tmp("methods");
+    let d = tmp_dir!("methods");
     let ars = d.join("ars.toml");
     std::fs::write(&ars, "[ars]\ndirections = 8\ntop = 4\nnoise = 0.03\nstep-size = 0.02\n[es]\npairs = 8\n").unwrap();
     for algo in ["hdca", "abca", "ars", "es", "gld"] {
@@ -148,7 +130,6 @@ fn every_method_improves_swimmer_from_zero_in_a_test_sized_run() {
 fn resume_of_a_missing_run_directory_is_refused_without_creating_it() {
     // Regression: the run lock used to create the directory before the error.
     let dir = std::env::temp_dir().join(format!("hdca-cli-no-such-run-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
     assert_user_error(&run(bin().arg("resume").arg(&dir)), &["is not a run directory", "hdca-cli-no-such-run"]);
     assert!(!dir.exists(), "resume created {}", dir.display());
 }
@@ -157,7 +138,7 @@ fn resume_of_a_missing_run_directory_is_refused_without_creating_it() {
 /// directory left behind (nothing starts before the input is checked).
 #[test]
 fn out_of_range_flags_config_keys_and_policy_fields_are_refused_by_name() {
-    let d = tmp("table");
+    let d = tmp_dir!("table");
     // (what, args after the subcommand's --env/--run-dir, config text, words the message must hold)
     let start = |extra: &[&str]| -> Vec<String> {
         ["start", "--env", "Swimmer"].iter().chain(extra).map(|s| s.to_string()).collect()
@@ -251,7 +232,7 @@ fn out_of_range_flags_config_keys_and_policy_fields_are_refused_by_name() {
 
 #[test]
 fn every_field_of_a_policy_file_is_checked_and_the_task_compared() {
-    let dir = tmp("polfields");
+    let dir = tmp_dir!("polfields");
     let o = run(bin()
         .args(["train", "--env", "Swimmer", "--max-iterations", "1", "--candidates", "2"])
         .arg("--run-dir")

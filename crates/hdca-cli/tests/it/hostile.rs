@@ -5,25 +5,9 @@
 
 use std::os::unix::fs::PermissionsExt;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::process::{Command, Stdio};
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_hdca-farm"))
-}
-
-fn python() -> Command {
-    Command::new(
-        std::env::var_os("HDCA_FARM_PYTHON")
-            .expect("HDCA_FARM_PYTHON is not set: run the tests through scripts/test (it provisions the venv)"),
-    )
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("hdca-hostile-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
+use crate::common::*;
 
 fn train_args(c: &mut Command, dir: &Path) {
     c.args(["--log-level", "warn", "start", "--env", "Swimmer", "--candidates", "8", "--max-iterations", "5"])
@@ -31,33 +15,9 @@ fn train_args(c: &mut Command, dir: &Path) {
         .arg(dir);
 }
 
-fn last_metrics(dir: &Path) -> serde_json::Value {
-    let m = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
-    serde_json::from_str(m.lines().last().unwrap()).unwrap()
-}
-
-/// Kills the wrapped processes if the test fails half-way.
-struct Reap(Vec<Child>);
-impl Drop for Reap {
-    fn drop(&mut self) {
-        for c in &mut self.0 {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-fn wait_for(what: &str, mut ok: impl FnMut() -> bool) {
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while !ok() {
-        assert!(Instant::now() < deadline, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
 #[test]
 fn forged_messages_on_every_service_change_nothing_and_kill_nobody() {
-    let reference = tmp("reference");
+    let reference = tmp!("reference");
     let mut c = bin();
     train_args(&mut c, &reference);
     let o = c.args(["--workers", "2"]).output().unwrap();
@@ -67,7 +27,7 @@ fn forged_messages_on_every_service_change_nothing_and_kill_nobody() {
     // the first iteration and stays at work until the end. The forger holds the other external
     // slot, says hello there in the victim's name and never answers: believed, that hello
     // would get the victim SIGKILLed at the (shortened) job deadline.
-    let dir = tmp("forged");
+    let dir = tmp!("forged");
     let mut c = bin();
     train_args(&mut c, &dir);
     c.args(["--workers", "2", "--external", "2", "--wait-workers", "3"]).stdout(Stdio::null()).stderr(Stdio::piped());
@@ -139,7 +99,7 @@ fn a_namespace_folder_someone_else_prepared_is_refused_with_its_name() {
             let _ = nix::unistd::chown(root, Some(nix::unistd::Uid::from_raw(65534)), None);
         }),
     ] {
-        let tmpdir = tmp(&format!("ns-{case}"));
+        let tmpdir = tmp!(&format!("ns-{case}"));
         std::fs::create_dir_all(&tmpdir).unwrap();
         let root = tmpdir.join(format!("hdca-farm-{}", nix::unistd::geteuid()));
         prepare(&root);
@@ -194,13 +154,13 @@ fn a_second_unix_user_runs_beside_a_live_run_and_cannot_touch_it() {
         c.env("HOME", std::env::temp_dir()).env_remove("TMPDIR");
         c
     };
-    let home = tmp("second-user");
+    let home = tmp!("second-user");
     std::fs::create_dir_all(&home).unwrap();
-    nix::unistd::chown(&home, Some(nix::unistd::Uid::from_raw(UID)), Some(nix::unistd::Gid::from_raw(UID))).unwrap();
+    nix::unistd::chown(&*home, Some(nix::unistd::Uid::from_raw(UID)), Some(nix::unistd::Gid::from_raw(UID))).unwrap();
     let other_root = PathBuf::from(format!("/tmp/hdca-farm-{UID}"));
     let _ = std::fs::remove_dir_all(&other_root);
 
-    let mine = tmp("first-user");
+    let mine = tmp!("first-user");
     let sup = bin()
         .args(["--log-level", "warn", "start", "--env", "Swimmer", "--workers", "1", "--max-iterations", "1000"])
         .arg("--run-dir")

@@ -2,29 +2,13 @@
 //! the real LunarLanderContinuous-v3 (Box2D). Short trainings; every test compares policy bytes
 //! with a fault-free reference run, so "nothing was lost" is checked, not assumed.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
+use crate::common::*;
+
 const LUNAR: &str = "gym:LunarLanderContinuous-v3";
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_hdca-farm"))
-}
-
-fn python() -> Command {
-    let py = std::env::var_os("HDCA_FARM_PYTHON")
-        .expect("HDCA_FARM_PYTHON is not set: run the tests through scripts/test (it provisions the venv)");
-    let mut c = Command::new(py);
-    c.args(["-m", "hdca_farm.worker"]);
-    c
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("hdca-farm-py-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
 
 /// A short LunarLander training: 3 iterations of 8 candidates × 2 rollouts. ABCA moves to its
 /// best candidate every iteration, so every single result shapes the final policy bytes.
@@ -72,35 +56,17 @@ fn policy(dir: &Path) -> (Vec<u8>, Vec<u8>, Vec<String>) {
     (std::fs::read(dir.join("policy.json")).unwrap(), std::fs::read(dir.join("best.json")).unwrap(), stats)
 }
 
-fn metrics(dir: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(dir.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
-}
-
 /// The reference: two spawned Python workers, no faults.
 fn reference() -> (Vec<u8>, Vec<u8>, Vec<String>) {
     static REF: std::sync::OnceLock<(Vec<u8>, Vec<u8>, Vec<String>)> = std::sync::OnceLock::new();
     REF.get_or_init(|| {
-        let dir = tmp("reference");
+        let dir = tmp!("reference");
         run_spawned(&dir, "2", None);
         let m = metrics(&dir);
         assert!(m.iter().all(|r| r["accepted"] == true), "ABCA accepts every iteration: {m:?}");
         policy(&dir)
     })
     .clone()
-}
-
-/// Start a supervisor with only external slots, in the background.
-/// Wait (bounded) until a starting supervisor has written the run's live.json.
-fn wait_for_live(dir: &Path) {
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while !dir.join("live.json").exists() {
-        assert!(Instant::now() < deadline, "the supervisor wrote no live.json within 60 s");
-        std::thread::sleep(Duration::from_millis(50));
-    }
 }
 
 /// A background supervisor that is killed if the test fails before waiting for it, so a failed
@@ -134,7 +100,7 @@ fn finish(mut sup: Sup) -> String {
 
 #[test]
 fn python_workers_train_lunar_lander_identically_for_one_and_two_workers() {
-    let one = tmp("one");
+    let one = tmp!("one");
     run_spawned(&one, "1", None);
     let m = metrics(&one);
     assert_eq!(m.len(), 3);
@@ -147,14 +113,14 @@ fn python_workers_train_lunar_lander_identically_for_one_and_two_workers() {
 
 #[test]
 fn attached_workers_train_like_spawned_ones_and_a_mismatched_one_is_refused() {
-    let dir = tmp("attach");
+    let dir = tmp!("attach");
     let sup = start_external(&dir, "1");
     // Wrong task: refused with a message on both sides; the run is unaffected.
-    let bad = python().args(["--run"]).arg(&dir).args(["--env", "Pendulum-v1"]).output().unwrap();
+    let bad = py_worker().args(["--run"]).arg(&dir).args(["--env", "Pendulum-v1"]).output().unwrap();
     let bad_err = String::from_utf8_lossy(&bad.stderr);
     assert_eq!(bad.status.code(), Some(2), "{bad_err}");
     assert!(bad_err.contains("refused") && bad_err.contains("obs 3, act 1"), "{bad_err}");
-    let good = python().args(["--run"]).arg(&dir).spawn().unwrap();
+    let good = py_worker().args(["--run"]).arg(&dir).spawn().unwrap();
     let log = finish(sup);
     let _ = good.wait_with_output();
     assert!(log.contains("refused a worker"), "{log}");
@@ -166,15 +132,15 @@ fn attached_workers_train_like_spawned_ones_and_a_mismatched_one_is_refused() {
 
 #[test]
 fn a_python_worker_killed_mid_job_loses_nothing() {
-    let dir = tmp("kill");
+    let dir = tmp!("kill");
     let sup = start_external(&dir, "2");
     // The first worker SIGKILLs itself on its 4th job; a second one carries on, and a third
     // attaches to the freed slot.
-    let victim = python().args(["--run"]).arg(&dir).env("HDCA_FARM_FAULT", "kill@nth=3").spawn().unwrap();
-    let steady = python().args(["--run"]).arg(&dir).stderr(Stdio::null()).spawn().unwrap();
+    let victim = py_worker().args(["--run"]).arg(&dir).env("HDCA_FARM_FAULT", "kill@nth=3").spawn().unwrap();
+    let steady = py_worker().args(["--run"]).arg(&dir).stderr(Stdio::null()).spawn().unwrap();
     let out = victim.wait_with_output().unwrap();
     assert!(!out.status.success(), "the victim should have died by SIGKILL");
-    let late = python().args(["--run"]).arg(&dir).stderr(Stdio::null()).spawn().unwrap();
+    let late = py_worker().args(["--run"]).arg(&dir).stderr(Stdio::null()).spawn().unwrap();
     let log = finish(sup);
     let _ = (steady.wait_with_output(), late.wait_with_output());
     let last = metrics(&dir).pop().unwrap();
@@ -186,7 +152,7 @@ fn a_python_worker_killed_mid_job_loses_nothing() {
 
 #[test]
 fn an_exception_in_a_python_env_reaches_the_supervisor_log_with_its_traceback() {
-    let dir = tmp("raise");
+    let dir = tmp!("raise");
     // Every spawned worker raises inside env.step() on its 2nd job.
     let o = run_spawned(&dir, "2", Some("raise@nth=1"));
     let log = String::from_utf8_lossy(&o.stderr);
@@ -202,7 +168,7 @@ fn an_exception_in_a_python_env_reaches_the_supervisor_log_with_its_traceback() 
 
 #[test]
 fn a_worker_for_a_missing_run_says_what_is_wrong() {
-    let o = python().args(["--run", "/nonexistent/run"]).output().unwrap();
+    let o = py_worker().args(["--run", "/nonexistent/run"]).output().unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success());
     assert!(err.contains("/nonexistent/run") && err.contains("no live run"), "{err}");
@@ -214,7 +180,7 @@ fn an_unknown_gym_env_and_an_impossible_wait_are_refused_up_front() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("NoSuchEnv-v0"), "{err}");
-    let dir = tmp("refused");
+    let dir = tmp!("refused");
     let o = bin()
         .args(["start", "--env", LUNAR, "--workers", "0", "--external", "1", "--wait-workers", "2", "--run-dir"])
         .arg(&dir)
@@ -239,21 +205,23 @@ fn mixed_run_matches_rust_only(algo: &str, iterations: &str) {
             .arg("--run-dir")
             .arg(dir);
     };
-    let rust = tmp(&format!("rust-{algo}"));
+    let rust = tmp!(&format!("rust-{algo}"));
     let mut cmd = bin();
     hopper(&mut cmd, &rust);
     let o = cmd.arg("--workers").arg("2").output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 
-    let mixed = tmp(&format!("mixed-{algo}"));
+    let mixed = tmp!(&format!("mixed-{algo}"));
     let mut cmd = bin();
     hopper(&mut cmd, &mixed);
     cmd.args(["--workers", "1", "--external", "1", "--wait-workers", "2"]).stdout(Stdio::null()).stderr(Stdio::piped());
     let sup = Sup(Some(cmd.spawn().unwrap()));
     wait_for_live(&mixed);
-    let py = python().args(["--run"]).arg(&mixed).stderr(Stdio::piped()).spawn().unwrap();
+    let py = py_worker().args(["--run"]).arg(&mixed).stderr(Stdio::piped()).spawn().unwrap();
     let log = finish(sup);
-    let py_err = String::from_utf8_lossy(&py.wait_with_output().unwrap().stderr).into_owned();
+    let py_out = py.wait_with_output().unwrap();
+    let py_err = String::from_utf8_lossy(&py_out.stderr).into_owned();
+    assert!(py_out.status.success(), "the Python worker failed: {py_err}");
     let jobs: u64 = py_err
         .split("after ")
         .nth(1)
@@ -282,26 +250,23 @@ fn python_workers_run_dense_gld_ball_jobs_bit_for_bit() {
     mixed_run_matches_rust_only("gld", "2");
 }
 
-fn cpu_seconds(pid: u32) -> f64 {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
-    let after_comm = &stat[stat.rfind(')').unwrap() + 2..];
-    let f: Vec<&str> = after_comm.split_whitespace().collect();
-    // utime and stime are fields 14 and 15 of stat, 12 and 13 after the command name.
-    (f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap()) / 100.0
-}
-
 #[test]
 fn an_idle_python_worker_uses_no_cpu_and_leaves_with_its_supervisor() {
     // The supervisor waits for a second worker that never comes; the first one waits for jobs.
-    let dir = tmp("idle");
+    let dir = tmp!("idle");
     let mut cmd = bin();
     lunar_args(&mut cmd, &dir);
     cmd.args(["--workers", "0", "--external", "2", "--wait-workers", "2"]).stdout(Stdio::null()).stderr(Stdio::null());
     let mut sup = Sup(Some(cmd.spawn().unwrap()));
     wait_for_live(&dir);
-    let mut worker = python().args(["--run"]).arg(&dir).stderr(Stdio::piped()).spawn().unwrap();
-    // Let it import gymnasium and say hello, then measure CPU time (not wall time) over 2 s.
-    std::thread::sleep(Duration::from_secs(4));
+    let mut worker = py_worker().args(["--run"]).arg(&dir).stderr(Stdio::piped()).spawn().unwrap();
+    // Wait for its hello (it says so on stderr once it has imported gymnasium, claimed a slot
+    // and sent it), then measure CPU time (not wall time) over 2 s.
+    let mut lines = std::io::BufRead::lines(std::io::BufReader::new(worker.stderr.take().unwrap()));
+    assert!(
+        lines.by_ref().map_while(Result::ok).any(|l| l.contains("hello sent")),
+        "the worker ended before saying hello"
+    );
     assert!(worker.try_wait().unwrap().is_none(), "the worker exited early");
     let before = cpu_seconds(worker.id());
     std::thread::sleep(Duration::from_secs(2));
@@ -322,11 +287,16 @@ fn an_attached_worker_that_sends_a_nan_is_not_blamed_and_nothing_is_lost() {
     // A non-finite return is what a diverged policy gives on every worker, so it is the policy's
     // fault until shown otherwise: the job is redone on another worker, nobody is retired, and
     // the result is the reference's.
-    let dir = tmp("nan");
+    let dir = tmp!("nan");
     let sup = start_external(&dir, "2");
-    let bad =
-        python().args(["--run"]).arg(&dir).env("HDCA_FARM_FAULT", "nan@nth=2").stderr(Stdio::null()).spawn().unwrap();
-    let good = python().args(["--run"]).arg(&dir).stderr(Stdio::null()).spawn().unwrap();
+    let bad = py_worker()
+        .args(["--run"])
+        .arg(&dir)
+        .env("HDCA_FARM_FAULT", "nan@nth=2")
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let good = py_worker().args(["--run"]).arg(&dir).stderr(Stdio::null()).spawn().unwrap();
     let log = finish(sup);
     let (bad_out, good_out) = (bad.wait_with_output().unwrap(), good.wait_with_output().unwrap());
     assert!(bad_out.status.success() && good_out.status.success(), "{bad_out:?} {good_out:?}");

@@ -5,23 +5,10 @@
 //! the then-default configs): each policy.json byte for byte, and each iteration's mean and
 //! accepted flag. `--config configs/paper/TASK.toml` must give exactly that.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output};
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_hdca-farm"))
-}
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("hdca-paper-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
+use crate::common::*;
 
 fn run(cmd: &mut Command) -> Output {
     let o = cmd.output().expect("spawn hdca-farm");
@@ -29,22 +16,10 @@ fn run(cmd: &mut Command) -> Output {
     o
 }
 
-fn metrics(dir: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(dir.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
-}
-
-fn json(path: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
-}
-
 /// `train` with a paper config reproduces the golden run of `task` and `algo`.
 fn reproduces(task: &str, algo: &str) {
     let slug = task.to_lowercase();
-    let dir = tmp(&format!("{slug}-{algo}"));
+    let dir = tmp_dir!(&format!("{slug}-{algo}"));
     run(bin()
         .args(["train", "--env", task, "--algo", algo, "--seed", "1", "--max-iterations", "3", "--config"])
         .arg(root().join(format!("configs/paper/{slug}.toml")))
@@ -63,7 +38,6 @@ fn reproduces(task: &str, algo: &str) {
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
     assert_eq!(trace(metrics(&dir)), trace(golden_metrics), "{task}/{algo}: iterations differ");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -89,7 +63,8 @@ fn paper_swimmer_hdca_reproduces_the_earlier_defaults_bit_for_bit() {
 /// in process and on two workers.
 #[test]
 fn verified_stop_runs_its_episodes_and_says_so() {
-    let overlay = tmp("verify-overlay").join("verify.toml");
+    let overlay_dir = tmp_dir!("verify-overlay");
+    let overlay = overlay_dir.join("verify.toml");
     std::fs::write(&overlay, "[verify]\nepisodes = 10\ninterval = 1\n").unwrap();
     let go = |sub: &str, dir: &Path| -> serde_json::Value {
         let mut cmd = bin();
@@ -100,7 +75,7 @@ fn verified_stop_runs_its_episodes_and_says_so() {
         let o = run(cmd.arg("--config").arg(&overlay).arg("--run-dir").arg(dir));
         serde_json::from_slice(&o.stdout).unwrap()
     };
-    let (a, b) = (tmp("verify-farm"), tmp("verify-inproc"));
+    let (a, b) = (tmp_dir!("verify-farm"), tmp_dir!("verify-inproc"));
     let summary = go("start", &a);
     go("train", &b);
     let v = &summary["verified"];
@@ -120,18 +95,16 @@ fn verified_stop_runs_its_episodes_and_says_so() {
     assert_ne!(m[0]["verification"]["mean"], m[0]["mean"]);
     assert_eq!(std::fs::read(a.join("policy.json")).unwrap(), std::fs::read(b.join("policy.json")).unwrap());
     assert_eq!(json(&b.join("status.json"))["verified"], *v, "in process and on the farm agree");
-    for d in [a, b] {
-        let _ = std::fs::remove_dir_all(d);
-    }
 }
 
 /// The shaped return is logged beside the true one: with Hopper's survival bonus removed per
 /// step, shaped = true − steps, so shaped < true for every iteration.
 #[test]
 fn metrics_carry_the_shaped_and_the_true_return() {
-    let overlay = tmp("shaped-overlay").join("shaped.toml");
+    let overlay_dir = tmp_dir!("shaped-overlay");
+    let overlay = overlay_dir.join("shaped.toml");
     std::fs::write(&overlay, "[objective]\nshift-per-step = 1.0\n[verify]\nepisodes = 0\n").unwrap();
-    let dir = tmp("shaped");
+    let dir = tmp_dir!("shaped");
     run(bin()
         .args(["train", "--env", "Hopper", "--seed", "2", "--max-iterations", "2", "--candidates", "4", "--config"])
         .arg(&overlay)
@@ -141,7 +114,6 @@ fn metrics_carry_the_shaped_and_the_true_return() {
         let (t, s) = (r["mean"].as_f64().unwrap(), r["shaped_mean"].as_f64().unwrap());
         assert!(s < t - 10.0, "shaped {s} vs true {t}");
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// One task config serves every method: screen-confirm and its geometry are HDCA's, and the
@@ -151,10 +123,9 @@ fn metrics_carry_the_shaped_and_the_true_return() {
 fn every_method_runs_an_iteration_on_the_default_configs() {
     for task in ["Hopper", "Swimmer"] {
         for algo in ["hdca", "abca", "ars", "es", "gld"] {
-            let dir = tmp(&format!("defaults-{task}-{algo}"));
+            let dir = tmp_dir!(&format!("defaults-{task}-{algo}"));
             run(bin().args(["train", "--env", task, "--algo", algo, "--max-iterations", "1", "--run-dir"]).arg(&dir));
             assert_eq!(metrics(&dir).len(), 1, "{task}/{algo}");
-            let _ = std::fs::remove_dir_all(&dir);
         }
     }
 }

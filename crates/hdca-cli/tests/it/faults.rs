@@ -8,17 +8,9 @@ use std::process::{Command, Output, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
+use crate::common::*;
+
 const ITERS: &str = "4";
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_hdca-farm"))
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("hdca-faults-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
 
 fn start(dir: &Path, fault: Option<&str>, iters: &str) -> Output {
     let mut c = bin();
@@ -36,16 +28,11 @@ fn start(dir: &Path, fault: Option<&str>, iters: &str) -> Output {
 fn reference() -> &'static (Vec<u8>, Vec<u8>) {
     static R: OnceLock<(Vec<u8>, Vec<u8>)> = OnceLock::new();
     R.get_or_init(|| {
-        let dir = tmp("reference");
+        let dir = tmp!("reference");
         let o = start(&dir, None, ITERS);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         (std::fs::read(dir.join("policy.json")).unwrap(), std::fs::read(dir.join("best.json")).unwrap())
     })
-}
-
-fn last_metrics(dir: &Path) -> serde_json::Value {
-    let m = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
-    serde_json::from_str(m.lines().last().unwrap()).unwrap()
 }
 
 fn assert_same_as_reference(dir: &Path) {
@@ -61,7 +48,7 @@ fn assert_same_as_reference(dir: &Path) {
 }
 
 fn check_fault(name: &str, fault: &str, restarts: u64) {
-    let dir = tmp(name);
+    let dir = tmp!(name);
     let o = start(&dir, Some(fault), ITERS);
     assert!(o.status.success(), "{name}: {}", String::from_utf8_lossy(&o.stderr));
     assert_same_as_reference(&dir);
@@ -95,7 +82,7 @@ fn a_diverged_policy_is_a_failed_evaluation_on_the_farm_and_in_process_alike() {
     // Perturbations of ±1e308 overflow the policy's sums to ±inf, and inf − inf gives NaN
     // actions and returns on every worker: the policy's fault. Both evaluators record those
     // candidates as failed evaluations, no worker is replaced, and the bytes agree.
-    let cfg = tmp("diverge-cfg");
+    let cfg = tmp!("diverge-cfg");
     std::fs::create_dir_all(&cfg).unwrap();
     std::fs::write(cfg.join("c.toml"), "[hdca]\nsearch-range = 1e308\n").unwrap();
     let run = |dir: &Path, farm: bool| {
@@ -109,7 +96,7 @@ fn a_diverged_policy_is_a_failed_evaluation_on_the_farm_and_in_process_alike() {
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         String::from_utf8_lossy(&o.stderr).into_owned()
     };
-    let (a, b) = (tmp("diverge-inproc"), tmp("diverge-farm"));
+    let (a, b) = (tmp!("diverge-inproc"), tmp!("diverge-farm"));
     let log_a = run(&a, false);
     let log_b = run(&b, true);
     assert!(log_a.contains("non-finite return") && log_b.contains("non-finite return"), "{log_a}\n{log_b}");
@@ -125,7 +112,7 @@ fn a_poisoned_request_is_recorded_as_failed_and_the_run_goes_on() {
     // Request 2 of iteration 1 crashes every worker that runs it. The default HDCA screens in
     // rounds, so position 2 is poisoned in each of iteration 1's rounds: its first-round
     // candidate 2, then whichever survivor sits there.
-    let dir = tmp("poison");
+    let dir = tmp!("poison");
     let o = start(&dir, Some("segv@iter=1:req=2"), ITERS);
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{e}");
@@ -147,27 +134,19 @@ fn a_poisoned_request_is_recorded_as_failed_and_the_run_goes_on() {
 
 #[test]
 fn a_crash_loop_stops_the_run() {
-    let dir = tmp("loop");
+    let dir = tmp!("loop");
     let o = start(&dir, Some("exit@start"), ITERS);
     let e = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(1), "{e}");
     assert!(e.contains("crash loop"), "{e}");
 }
 
-fn kill9(pid: u32) {
-    let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), nix::sys::signal::Signal::SIGKILL);
-}
-
-fn metrics_lines(dir: &Path) -> usize {
-    std::fs::read_to_string(dir.join("metrics.jsonl")).map_or(0, |m| m.lines().count())
-}
-
 #[test]
 fn killed_and_resumed_runs_end_with_identical_policies() {
     const N: &str = "10";
-    let reference = tmp("resume-ref");
+    let reference = tmp!("resume-ref");
     assert!(start(&reference, None, N).status.success());
-    let dir = tmp("resume");
+    let dir = tmp!("resume");
     // Each round runs until it has finished at least one more iteration, then is SIGKILLed after
     // a spread-out delay (landing mid-iteration, mid-checkpoint or mid-metrics write), and the
     // next round resumes. Progress-based, so the number of kills does not depend on machine speed.
@@ -230,7 +209,7 @@ fn killed_and_resumed_runs_end_with_identical_policies() {
 
 #[test]
 fn a_corrupt_newest_checkpoint_is_named_and_the_previous_used() {
-    let dir = tmp("corrupt");
+    let dir = tmp!("corrupt");
     let o = start(&dir, None, "2");
     assert!(o.status.success());
     let mut ckpts: Vec<PathBuf> =
@@ -248,7 +227,7 @@ fn a_corrupt_newest_checkpoint_is_named_and_the_previous_used() {
 
 #[test]
 fn incompatible_checkpoints_and_edited_configs_are_refused() {
-    let dir = tmp("refuse");
+    let dir = tmp!("refuse");
     assert!(start(&dir, None, "1").status.success());
     // An edited config is refused unless forced.
     let cfg = dir.join("config.toml");
@@ -284,7 +263,7 @@ fn incompatible_checkpoints_and_edited_configs_are_refused() {
 
 #[test]
 fn a_second_supervisor_is_refused_and_status_sees_the_live_one() {
-    let dir = tmp("lock");
+    let dir = tmp!("lock");
     let mut child = bin()
         .args(["--log-level", "warn", "start", "--env", "HalfCheetah", "--workers", "2", "--max-iterations", "100"])
         .arg("--run-dir")
@@ -323,7 +302,7 @@ fn a_second_supervisor_is_refused_and_status_sees_the_live_one() {
 
 #[test]
 fn a_run_directory_replaced_under_a_live_run_stops_that_run_and_is_left_to_the_new_one() {
-    let dir = tmp("replaced");
+    let dir = tmp!("replaced");
     let live = bin()
         .args(["--log-level", "warn", "start", "--env", "Swimmer", "--workers", "1", "--max-iterations", "1000"])
         .arg("--run-dir")
@@ -362,7 +341,7 @@ fn a_run_directory_replaced_under_a_live_run_stops_that_run_and_is_left_to_the_n
 
 #[test]
 fn sigterm_while_waiting_for_workers_is_recorded_in_status_json() {
-    let dir = tmp("wait-term");
+    let dir = tmp!("wait-term");
     let mut sup = bin()
         .args(["--log-level", "warn", "start", "--env", "Swimmer", "--workers", "0", "--external", "1"])
         .args(["--wait-workers", "1"])
@@ -392,7 +371,7 @@ fn a_version_1_checkpoint_still_resumes() {
     // tests/data/run-v1 was written by the first release of the checkpoint format (Swimmer,
     // one iteration); this build must keep reading it.
     let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/data/run-v1");
-    let dir = tmp("v1");
+    let dir = tmp!("v1");
     std::fs::create_dir_all(dir.join("checkpoints")).unwrap();
     for f in ["config.toml", "metrics.jsonl", "checkpoints/iter-00000001.json"] {
         std::fs::copy(src.join(f), dir.join(f)).unwrap();
@@ -410,7 +389,7 @@ fn a_full_disk_stops_the_run_with_one_clear_message_naming_the_file() {
         eprintln!("skipping: needs root and unshare to mount a tiny filesystem");
         return;
     }
-    let mnt = tmp("full");
+    let mnt = tmp!("full");
     std::fs::create_dir_all(&mnt).unwrap();
     let script = format!(
         "mount -t tmpfs -o size=32k tmpfs {m} && exec {bin} --log-level warn train --env Swimmer --candidates 2 --target 1e9 \
@@ -433,7 +412,7 @@ fn a_full_disk_stops_the_run_with_one_clear_message_naming_the_file() {
 
 #[test]
 fn ctrl_c_stops_in_process_training_cleanly_and_it_resumes() {
-    let dir = tmp("train-int");
+    let dir = tmp!("train-int");
     let child = bin()
         .args(["--log-level", "warn", "train", "--env", "Swimmer", "--candidates", "4", "--target", "1e9"])
         .args(["--max-iterations", "100000"])
@@ -454,7 +433,7 @@ fn ctrl_c_stops_in_process_training_cleanly_and_it_resumes() {
     let status: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("status.json")).unwrap()).unwrap();
     assert_eq!(status["state"], "interrupted", "{status}");
-    for d in [dir.clone(), dir.join("checkpoints")] {
+    for d in [dir.to_path_buf(), dir.join("checkpoints")] {
         for e in std::fs::read_dir(&d).unwrap().flatten() {
             assert!(!e.file_name().to_string_lossy().ends_with(".partial"), "left behind: {}", e.path().display());
         }
