@@ -81,16 +81,65 @@ def pid_alive(pid):
         return True
 
 
-def fault_rules():
-    """Test-only faults, ``HDCA_FARM_FAULT=KIND@nth=K,...``: ``raise`` (an exception inside the
-    environment's step), ``kill`` (SIGKILL itself) or ``nan`` (a NaN return in the result)
-    during the K-th job (counted from 0) this process gets."""
-    rules = {}
-    for rule in filter(None, os.environ.get("HDCA_FARM_FAULT", "").split(",")):
-        kind, _, sel = rule.strip().partition("@")
-        if sel.startswith("nth="):
-            rules[int(sel[4:])] = kind
+# What a Python worker can be told to do wrong (the grammar is crates/hdca-farm/src/faults.rs).
+PYTHON_KINDS = ("raise", "kill", "nan", "exit", "hang")
+
+
+def parse_faults(spec):
+    """Test-only faults, ``HDCA_FARM_FAULT=KIND@SELECTOR,...``, in the grammar of the Rust
+    workers (crates/hdca-farm/src/faults.rs; tests/data/fault_rules.json checks both parsers
+    agree): selectors ``job=N``, ``nth=K`` (the K-th job of this process, from 0),
+    ``iter=I:req=R`` and ``start``. -> a list of (kind, selector) with selector ``("job", N)``,
+    ``("nth", K)``, ``("iter", I, R)`` or ``("start",)``. Raises ValueError naming a bad rule."""
+    rules = []
+    for rule in (r.strip() for r in spec.split(",")):
+        if not rule:
+            continue
+        kind, at, sel = rule.partition("@")
+        if not at:
+            raise ValueError(f"HDCA_FARM_FAULT rule {rule!r}: expected KIND@SELECTOR")
+        if not kind or not (kind.isascii() and kind.isalpha() and kind.islower()):
+            raise ValueError(f"HDCA_FARM_FAULT rule {rule!r}: the kind must be a lowercase word")
+
+        def num(s, limit=2**64 - 1):
+            if not s.isdigit() or int(s) > limit:
+                raise ValueError(f"HDCA_FARM_FAULT rule {rule!r}: {s!r} is not a number")
+            return int(s)
+
+        if sel == "start":
+            rules.append((kind, ("start",)))
+        elif sel.startswith("job="):
+            rules.append((kind, ("job", num(sel[4:]))))
+        elif sel.startswith("nth="):
+            rules.append((kind, ("nth", num(sel[4:]))))
+        elif sel.startswith("iter=") and ":req=" in sel:
+            i, r = sel[5:].split(":req=", 1)
+            rules.append((kind, ("iter", num(i), num(r, 2**32 - 1))))
+        else:
+            raise ValueError(f"HDCA_FARM_FAULT rule {rule!r}: the selector must be job=N, nth=K, iter=I:req=R or start")
     return rules
+
+
+def fault_rules():
+    """The rules for this worker; a rule it cannot carry out stops it with a message."""
+    try:
+        rules = parse_faults(os.environ.get("HDCA_FARM_FAULT", ""))
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    for kind, _ in rules:
+        if kind not in PYTHON_KINDS:
+            raise SystemExit(f"HDCA_FARM_FAULT kind {kind!r} is not one a Python worker can inject (it can: {', '.join(PYTHON_KINDS)})")
+    return rules
+
+
+def fault_for(rules, job, nth, iteration, request):
+    """The kind of the first rule that fires for this job, or None."""
+    for kind, sel in rules:
+        if (sel[0] == "job" and sel[1] == job) or (sel[0] == "nth" and sel[1] == nth) or (
+            sel[0] == "iter" and (sel[1], sel[2]) == (iteration, request)
+        ):
+            return kind
+    return None
 
 
 class Worker:
@@ -244,7 +293,7 @@ class Worker:
                 views = self.policy.views(params + dense_noise(*dense, params.size))
             else:
                 views = self.policy.views(params)
-            fault = self.faults.get(self.jobs_seen - 1)
+            fault = fault_for(self.faults, h.job_id, self.jobs_seen - 1, h.iteration, h.request)
             stats = RunningStats(self.obs_dim) if h.obs_dim else None
             returns, steps = [], []
             for seed in seeds:
@@ -267,6 +316,17 @@ class Worker:
 
     def serve(self):
         iox2 = self.iox2
+        for kind, sel in self.faults:
+            if sel == ("start",):  # before the handshake, as a worker that cannot start
+                log(f"fault injector firing: {kind}@start")
+                if kind == "kill":
+                    os.kill(os.getpid(), signal.SIGKILL)
+                elif kind == "hang":
+                    while True:
+                        signal.pause()
+                elif kind == "raise":
+                    raise RuntimeError("injected fault: raised before the handshake")
+                os._exit(3)
         self.send(self.base_header(proto.MSG_HELLO), [])
         log(f"claimed slot {self.slot} of run {self.run_id} ({self.task_name}); hello sent")
         waitset = iox2.WaitSetBuilder.new().create(iox2.ServiceType.Ipc)
@@ -299,8 +359,14 @@ class Worker:
                     if version != h.version:
                         raise Refused(f"job {h.job_id} needs policy version {h.version}, the worker holds {version}")
                     self.jobs_seen += 1
-                    if self.faults.get(self.jobs_seen - 1) == "kill":
+                    fault = fault_for(self.faults, h.job_id, self.jobs_seen - 1, h.iteration, h.request)
+                    if fault == "kill":
                         os.kill(os.getpid(), signal.SIGKILL)
+                    elif fault == "exit":
+                        os._exit(3)
+                    elif fault == "hang":
+                        while True:
+                            signal.pause()
                     try:
                         self.evaluate(h, words, params, norm)
                     except Refused:

@@ -100,6 +100,32 @@ class Protocol(unittest.TestCase):
         self.assertEqual(w[5:].view(np.float64).tolist(), [0.1, 0.2])
 
 
+class FaultGrammar(unittest.TestCase):
+    """One grammar for HDCA_FARM_FAULT: the Python parser agrees with the Rust one on every case
+    of tests/data/fault_rules.json (written by crates/hdca-farm/src/faults.rs)."""
+
+    def test_the_python_parser_reads_the_rust_cases_alike(self):
+        from hdca_farm.worker import parse_faults
+
+        with open(os.path.join(ROOT, "tests", "data", "fault_rules.json")) as f:
+            cases = json.load(f)["cases"]
+        self.assertGreater(len(cases), 10)
+        for case in cases:
+            if case.get("error"):
+                with self.assertRaises(ValueError, msg=case["spec"]):
+                    parse_faults(case["spec"])
+                continue
+            got = []
+            for kind, sel in parse_faults(case["spec"]):
+                if sel[0] == "start":
+                    got.append({"kind": kind, "selector": "start"})
+                elif sel[0] == "iter":
+                    got.append({"kind": kind, "selector": {"iter": sel[1], "req": sel[2]}})
+                else:
+                    got.append({"kind": kind, "selector": {sel[0]: sel[1]}})
+            self.assertEqual(got, case["rules"], case["spec"])
+
+
 class NamespaceRoot(unittest.TestCase):
     """The per-user namespace root, checked the way hdca_proto::ensure_iox_root checks it."""
 

@@ -12,6 +12,7 @@
 //! Results are placed by request index, never by arrival order, so the policies a run produces
 //! do not depend on the number of workers or on scheduling.
 
+pub mod faults;
 pub mod supervisor;
 pub mod worker;
 

@@ -28,21 +28,6 @@ pub struct WorkerArgs {
     pub normalize: bool,
 }
 
-/// A fault the worker injects on purpose (tests only), from `HDCA_FARM_FAULT`:
-/// comma-separated `KIND@SELECTOR` rules. Kinds: `segv`, `abort`, `kill` (SIGKILL itself),
-/// `hang`, `nan` (a NaN return), `wrongjob` (answer with another job id), `short` (one
-/// rollout fewer than asked), `protocol` (a result claiming another protocol version), `exit`.
-/// Selectors: `job=N` (the run's N-th job, once: a re-queued job gets a new id),
-/// `iter=I:req=R` (request R of iteration I, on every attempt: a poisoned request), and
-/// `start` (before the handshake: a crash loop).
-#[derive(Clone, Debug, PartialEq)]
-struct FaultRule {
-    kind: String,
-    job: Option<u64>,
-    iter_req: Option<(u64, u32)>,
-    at_start: bool,
-}
-
 impl WorkerArgs {
     /// The flags of the hidden `worker` subcommand that carry these arguments; [`parse_arch`]
     /// reads `--arch` back. One codec, in the crate that owns both halves.
@@ -85,23 +70,6 @@ pub fn parse_arch(s: &str) -> Result<Architecture, String> {
     }
 }
 
-fn fault_rules() -> Vec<FaultRule> {
-    let Ok(spec) = std::env::var("HDCA_FARM_FAULT") else { return Vec::new() };
-    spec.split(',')
-        .filter_map(|rule| {
-            let (kind, sel) = rule.trim().split_once('@')?;
-            let mut r = FaultRule { kind: kind.into(), job: None, iter_req: None, at_start: sel == "start" };
-            if let Some(n) = sel.strip_prefix("job=") {
-                r.job = n.parse().ok();
-            } else if let Some(rest) = sel.strip_prefix("iter=") {
-                let (i, req) = rest.split_once(":req=")?;
-                r.iter_req = Some((i.parse().ok()?, req.parse().ok()?));
-            }
-            Some(r)
-        })
-        .collect()
-}
-
 fn inject(kind: &str) {
     tracing::warn!(kind, "fault injector firing");
     match kind {
@@ -142,8 +110,10 @@ fn open_retry<T, E: std::fmt::Debug>(what: &str, mut f: impl FnMut() -> Result<T
 
 /// Serve jobs until shutdown. Returns Ok on an orderly stop.
 pub fn run(args: &WorkerArgs) -> Result<(), FarmError> {
-    let faults = fault_rules();
-    if let Some(f) = faults.iter().find(|f| f.at_start) {
+    // Test-only faults (crate::faults); a rule this worker cannot carry out stops it here.
+    let faults = crate::faults::from_env(crate::faults::RUST_KINDS, "a Rust worker").map_err(FarmError::Config)?;
+    let mut nth = 0u64;
+    if let Some(f) = faults.iter().find(|f| f.selector == crate::faults::Selector::Start) {
         inject(&f.kind);
     }
     let task = args.task.load(&models_dir()).map_err(|e| FarmError::Task(e.to_string()))?;
@@ -243,8 +213,8 @@ pub fn run(args: &WorkerArgs) -> Result<(), FarmError> {
                             h.job_id, h.version
                         )));
                     }
-                    let fault =
-                        faults.iter().find(|f| f.job == Some(h.job_id) || f.iter_req == Some((h.iteration, h.request)));
+                    let fault = faults.iter().find(|f| f.fires(h.job_id, nth, h.iteration, h.request));
+                    nth += 1;
                     if let Some(f) = fault {
                         inject(&f.kind);
                     }

@@ -448,3 +448,27 @@ fn ctrl_c_stops_in_process_training_cleanly_and_it_resumes() {
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
+
+#[test]
+fn a_fault_rule_a_worker_cannot_carry_out_is_refused_with_a_message() {
+    // One grammar (crates/hdca-farm/src/faults.rs) for Rust and Python workers; a kind only
+    // Python workers know, or a malformed rule, is refused before any worker starts.
+    for (spec, words) in
+        [("raise@job=1", "not one a Rust worker can inject"), ("segv@sometime", "the selector must be")]
+    {
+        let dir = tmp!("bad-fault");
+        let o = bin()
+            .env("HDCA_FARM_FAULT", spec)
+            .args(["start", "--env", "Swimmer", "--workers", "1", "--max-iterations", "1", "--run-dir"])
+            .arg(&dir)
+            .output()
+            .unwrap();
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{spec}: {e}");
+        assert!(e.contains(words) && !e.contains("crash loop"), "{spec}: {e}");
+    }
+    // And a Python worker refuses a Rust-only kind the same way.
+    let o = py_worker().env("HDCA_FARM_FAULT", "segv@job=1").args(["--run", "deadbeef"]).output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_ne!(o.status.code(), Some(0), "{e}");
+}

@@ -130,6 +130,11 @@ impl Farm {
         if opts.workers + opts.external == 0 {
             return Err(FarmError::Config("a farm needs --workers or --external slots".into()));
         }
+        if opts.workers > 0 && opts.task.native().is_some() {
+            // The test-only fault rules the spawned Rust workers will read: refused here, with
+            // the message, rather than by every worker at its start (a crash loop).
+            crate::faults::from_env(crate::faults::RUST_KINDS, "a Rust worker").map_err(FarmError::Config)?;
+        }
         ensure_iox_root().map_err(FarmError::Namespace)?;
         let swept = sweep_stale_namespaces();
         if swept > 0 {
