@@ -63,14 +63,18 @@ class PolicyVectors(unittest.TestCase):
 
 
 class Protocol(unittest.TestCase):
-    def test_headers_have_the_rust_layout(self):
-        self.assertEqual(ctypes.sizeof(proto.InHeader), 56)
-        self.assertEqual(ctypes.sizeof(proto.OutHeader), 64)
-        self.assertEqual(ctypes.alignment(proto.InHeader), 8)
-        self.assertEqual(proto.InHeader.dense.offset, 52)
-        self.assertEqual(proto.OutHeader.sim_warnings.offset, 60)
-        self.assertEqual(proto.InHeader.type_name(), "hdca_farm::InHeader")
-        self.assertEqual(proto.OutHeader.type_name(), "hdca_farm::OutHeader")
+    def test_headers_match_the_layout_file_rust_wrote(self):
+        with open(os.path.join(ROOT, "tests", "data", "proto_layout.json")) as f:
+            layout = json.load(f)
+        for name in ("InHeader", "OutHeader"):
+            cls, want = getattr(proto, name), layout[name]
+            self.assertEqual(ctypes.sizeof(cls), want["size"], name)
+            self.assertEqual(ctypes.alignment(cls), want["align"], name)
+            self.assertEqual(cls.type_name(), want["type_name"])
+            got = [{"name": f, "offset": getattr(cls, f).offset, "size": getattr(cls, f).size} for f, _ in cls._fields_]
+            self.assertEqual(got, want["fields"], name)
+        for task, code in layout["task_codes"].items():
+            self.assertEqual(proto.task_code(task), code, task)
 
     def test_task_code_matches_rust(self):
         # The same value is asserted in crates/hdca-proto (header_sizes_are_stable).

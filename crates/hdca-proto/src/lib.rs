@@ -394,6 +394,44 @@ mod tests {
         assert_eq!(decode_text(n, &w), "worker refused: task mismatch ✓");
     }
 
+    /// The headers' layout as Rust lays them out: every field's offset and size, each header's
+    /// size, alignment and type name, and a task code. tests/data/proto_layout.json holds it
+    /// (HDCA_REGEN_VECTORS=1 rewrites it), and python/hdca_farm/proto.py's ctypes mirror is
+    /// checked against that file (tests/python/test_hdca_farm.py).
+    fn layout() -> serde_json::Value {
+        use std::mem::{align_of, offset_of, size_of};
+        macro_rules! fields {
+            ($t:ty, $($f:ident: $ft:ty),* $(,)?) => {
+                serde_json::json!([$({"name": stringify!($f), "offset": offset_of!($t, $f), "size": size_of::<$ft>()}),*])
+            };
+        }
+        serde_json::json!({
+            "note": "made by crates/hdca-proto (HDCA_REGEN_VECTORS=1); checked by tests/python/test_hdca_farm.py",
+            "InHeader": {"type_name": "hdca_farm::InHeader", "size": size_of::<InHeader>(), "align": align_of::<InHeader>(),
+                "fields": fields!(InHeader, protocol: u32, kind: u32, version: u64, job_id: u64, iteration: u64,
+                    n_params: u32, obs_dim: u32, n_block: u32, n_seeds: u32, request: u32, dense: u32)},
+            "OutHeader": {"type_name": "hdca_farm::OutHeader", "size": size_of::<OutHeader>(), "align": align_of::<OutHeader>(),
+                "fields": fields!(OutHeader, protocol: u32, kind: u32, worker: u32, n_rollouts: u32, job_id: u64,
+                    iteration: u64, version: u64, obs_dim: u32, act_dim: u32, n_params: u32, task: u32, pid: u32,
+                    sim_warnings: u32)},
+            "task_codes": {"gym:LunarLanderContinuous-v3": task_code("gym:LunarLanderContinuous-v3"), "Hopper": task_code("Hopper")},
+        })
+    }
+
+    #[test]
+    fn the_layout_file_is_what_rust_lays_out() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/data/proto_layout.json");
+        let fresh = layout();
+        if std::env::var_os("HDCA_REGEN_VECTORS").is_some() {
+            std::fs::write(path, serde_json::to_string_pretty(&fresh).unwrap() + "\n").unwrap();
+        }
+        let committed: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        assert_eq!(
+            committed, fresh,
+            "a protocol change: regenerate tests/data/proto_layout.json with HDCA_REGEN_VECTORS=1"
+        );
+    }
+
     #[test]
     fn header_sizes_are_stable() {
         // python/hdca_farm/proto.py declares the same sizes; a change here is a protocol change.
