@@ -1,7 +1,7 @@
 //! The Welch statistic, Welch–Satterthwaite df and critical value against scipy.stats.
 //!
 //! Reference values: tests/data/welch_reference.json, produced by
-//! tests/python/gen_welch_reference.py (scipy's ttest_ind / ttest_ind_from_stats with
+//! tests/python/tools/gen_welch_reference.py (scipy's ttest_ind / ttest_ind_from_stats with
 //! equal_var=False, alternative='greater', and t.ppf).
 
 use hdca_core::{SampleStats, t_quantile, welch_test};

@@ -1,6 +1,6 @@
 //! Shared policy test vectors (tests/data/policy_vectors.json): policies in the policy-file
 //! format, observations, and the actions this crate computes. The Rust side must reproduce the
-//! committed actions bit for bit; numpy (tests/python/check_policy_vectors.py, the README's code)
+//! committed actions bit for bit; numpy (tests/python/tools/check_policy_vectors.py, the README's code)
 //! must agree within 1e-12. Regenerate with HDCA_REGEN_VECTORS=1 (only after an intended change).
 
 use std::path::PathBuf;
@@ -47,7 +47,7 @@ fn make_cases() -> Value {
         let file = PolicyFile::from_params("vectors", &spec, &params, norm.as_ref().map(|(n, c)| (n, *c)));
         cases.push(json!({"name": name, "policy": file, "observations": observations, "actions": actions}));
     }
-    json!({"note": "made by crates/hdca-policy/tests/vectors.rs; checked by tests/python/check_policy_vectors.py", "cases": cases})
+    json!({"note": "made by crates/hdca-policy/tests/vectors.rs; checked by tests/python/tools/check_policy_vectors.py", "cases": cases})
 }
 
 #[test]
@@ -78,7 +78,7 @@ fn rust_reproduces_the_committed_vectors_bit_for_bit() {
 #[test]
 fn numpy_agrees_with_the_vectors() {
     let py = std::env::var_os("HDCA_FARM_PYTHON").expect("HDCA_FARM_PYTHON is not set: run through scripts/test");
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/python/check_policy_vectors.py");
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/python/tools/check_policy_vectors.py");
     let out = Command::new(py).arg(script).arg(path()).output().expect("run python");
     assert!(out.status.success(), "{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     println!("{}", String::from_utf8_lossy(&out.stdout));

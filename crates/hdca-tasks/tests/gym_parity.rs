@@ -20,7 +20,7 @@ fn python() -> PathBuf {
 }
 
 fn record(gym_id: &str, episodes: usize, seed: u64) -> Value {
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/python/gym_trajectories.py");
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/python/tools/gym_trajectories.py");
     let out = std::env::temp_dir().join(format!("hdca-parity-{gym_id}-{}.json", std::process::id()));
     let status = Command::new(python())
         .args([script, "--task", gym_id, "--episodes", &episodes.to_string(), "--seed", &seed.to_string()])

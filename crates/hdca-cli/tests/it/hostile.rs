@@ -36,7 +36,7 @@ fn forged_messages_on_every_service_change_nothing_and_kill_nobody() {
     let victim_pid = victim.id();
     let mut procs = Reap(vec![victim, c.spawn().unwrap()]);
     wait_for("live.json", || dir.join("live.json").exists());
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/python/hostile_peer.py");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/python/tools/hostile_peer.py");
     let forger = python()
         .arg(&script)
         .arg(&dir)

@@ -1,6 +1,6 @@
 """Produce tests/data/welch_reference.json: Welch one-sided test values computed by scipy.
 
-Run with the provisioned interpreter:  .deps/venv/bin/python tests/python/gen_welch_reference.py
+Run with the provisioned interpreter:  .deps/venv/bin/python tests/python/tools/gen_welch_reference.py
 The Rust tests (crates/hdca-core/tests/welch_scipy.rs) compare against the committed output;
 re-running this script must reproduce it byte for byte (same scipy version).
 
@@ -16,7 +16,7 @@ import numpy as np
 import scipy
 from scipy import stats
 
-OUT = pathlib.Path(__file__).resolve().parents[1] / "data" / "welch_reference.json"
+OUT = pathlib.Path(__file__).resolve().parents[2] / "data" / "welch_reference.json"
 
 
 def sample_case(name, a, b, alpha):

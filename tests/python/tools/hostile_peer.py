@@ -1,5 +1,5 @@
 """A hostile local peer of a live hdca-farm run, for the hostile-peer tests
-(crates/hdca-cli/tests/hostile.rs): ``python hostile_peer.py RUN_DIR VICTIM_PID``.
+(crates/hdca-cli/tests/it/hostile.rs): ``python hostile_peer.py RUN_DIR VICTIM_PID``.
 
 It joins the run's iceoryx2 namespace as any process of the same user can, and until the
 supervisor exits it keeps sending, on the results service:
@@ -20,7 +20,7 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "python"))
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "..", "python"))
 
 from hdca_farm import proto  # noqa: E402
 

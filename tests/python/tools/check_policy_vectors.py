@@ -1,7 +1,7 @@
 """Check the policy test vectors with numpy, using the README's policy-file code verbatim in spirit:
 normalise, apply the layers (tanh between them), clip. Exits non-zero on any mismatch above 1e-12.
 
-    python tests/python/check_policy_vectors.py tests/data/policy_vectors.json
+    python tests/python/tools/check_policy_vectors.py tests/data/policy_vectors.json
 """
 
 import json
