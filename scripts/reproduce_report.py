@@ -25,8 +25,9 @@ import re
 import shlex
 import statistics
 import sys
-import tomllib
 from dataclasses import dataclass, field
+
+import tomllib
 
 SCRIPTS = pathlib.Path(__file__).resolve().parent
 ROOT = SCRIPTS.parent

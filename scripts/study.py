@@ -21,8 +21,9 @@ import statistics
 import subprocess
 import sys
 import time
-import tomllib
 from dataclasses import dataclass, field
+
+import tomllib
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 # STUDY_BIN: a copy of the binary to run (so a rebuild during a long study cannot change it).

@@ -30,7 +30,7 @@ def main(argv=None):
     start = time.perf_counter()
     while time.perf_counter() - start < args.seconds:
         for _ in range(4):
-            _, n = run_episode(env, policy, views, norm, args.offset * 10**9 + episode, None, args.max_steps)
+            _, n = run_episode(env, policy, views, norm, args.offset * 10**9 + episode, max_steps=args.max_steps)
             steps += n
             episode += 1
     print(json.dumps({"steps": steps, "secs": time.perf_counter() - start}))

@@ -18,7 +18,7 @@ M64 = (1 << 64) - 1
 TAU = 2.0 * math.pi
 
 
-def mix64(z):
+def mix64(z: int) -> int:
     """SplitMix64 finaliser (draws::mix64)."""
     z = (z + 0x9E3779B97F4A7C15) & M64
     z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & M64
@@ -26,7 +26,7 @@ def mix64(z):
     return z ^ (z >> 31)
 
 
-def derive(seed, path):
+def derive(seed: int, path: list[int]) -> int:
     """draws::derive: a 64-bit key from a seed and a path."""
     h = mix64(seed ^ 0x686463612D666172)
     for i, p in enumerate(path):
@@ -92,7 +92,7 @@ class Stream:
         self.buf = ((w[1::2] << np.uint64(32)) | w[0::2]).tolist()
         self.pos = 0
 
-    def next_u64(self):
+    def next_u64(self) -> int:
         if self.pos >= len(self.buf):
             self._refill(1)
         v = self.buf[self.pos]
@@ -106,19 +106,19 @@ class Stream:
             self._refill(count - len(rest))
             self.buf = rest + self.buf
 
-    def unit(self):
+    def unit(self) -> float:
         return (self.next_u64() >> 11) * (1.0 / (1 << 53))
 
-    def uniform(self, lo, hi):
+    def uniform(self, lo: float, hi: float) -> float:
         return lo + (hi - lo) * self.unit()
 
-    def normal(self):
+    def normal(self) -> float:
         u1 = 1.0 - self.unit()
         u2 = self.unit()
         return math.sqrt(-2.0 * math.log(u1)) * math.cos(TAU * u2)
 
 
-def dense_noise(seed, scale, ball, dim):
+def dense_noise(seed: int, scale: float, ball: bool, dim: int) -> np.ndarray:
     """baselines::dense_noise: scale * N(0, I), or scale * a uniform point of the unit ball."""
     rng = Stream(seed)
     rng.reserve(2 * dim + 1)

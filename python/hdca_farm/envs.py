@@ -9,11 +9,12 @@ map to their Gymnasium ids (``Hopper-v5``).
 import importlib
 import json
 import sys
+from typing import Any
 
 import numpy as np
 
 
-def make(env_id):
+def make(env_id: str) -> Any:
     import gymnasium as gym
 
     if ":" in env_id and env_id not in gym.registry:
@@ -28,7 +29,7 @@ def make(env_id):
     return gym.make(env_id)
 
 
-def describe(env):
+def describe(env: Any) -> dict:
     """Sizes, action bounds and step limit of ``env``; only flat Box spaces are supported."""
     from gymnasium import spaces
 

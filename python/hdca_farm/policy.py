@@ -15,6 +15,7 @@ Both are checked on tests/data/policy_vectors.json (tests/python/test_hdca_farm.
 """
 
 import math
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -29,7 +30,7 @@ def _affine_exact(w, b, x):
 class Policy:
     """A policy shape: architecture, sizes and action bounds."""
 
-    def __init__(self, arch, obs_dim, act_dim, act_low, act_high, exact=False):
+    def __init__(self, arch: dict, obs_dim: int, act_dim: int, act_low: Sequence[Optional[float]], act_high: Sequence[Optional[float]], exact: bool = False) -> None:
         self.exact = exact
         self.kind = arch["kind"]
         if self.kind not in ("linear", "mlp"):
@@ -42,13 +43,13 @@ class Policy:
         if self.low.shape != (self.act_dim,) or self.high.shape != (self.act_dim,):
             raise ValueError("action bounds do not match the action size")
 
-    def num_params(self):
+    def num_params(self) -> int:
         o, a, h = self.obs_dim, self.act_dim, self.hidden
         if self.kind == "linear":
             return a * o + (a if self.bias else 0)
         return h * o + h + a * h + a
 
-    def views(self, params):
+    def views(self, params: np.ndarray) -> tuple:
         """Matrix views into ``params`` (no copy: an in-place perturbation shows through)."""
         o, a, h = self.obs_dim, self.act_dim, self.hidden
         if self.kind == "linear":
@@ -60,7 +61,7 @@ class Policy:
         b2 = params[h * o + h + a * h :]
         return (w1, b1, w2, b2)
 
-    def act(self, views, norm, obs):
+    def act(self, views: tuple, norm: Optional[tuple], obs: np.ndarray) -> np.ndarray:
         z = obs if norm is None else (obs - norm[0]) / norm[1]
         if self.exact:
             if self.kind == "linear":
@@ -81,7 +82,7 @@ class Policy:
         return np.clip(y, self.low, self.high)
 
     @staticmethod
-    def from_file(doc, exact=False):
+    def from_file(doc: dict, exact: bool = False) -> "tuple[Policy, np.ndarray, Optional[tuple]]":
         """(policy, flat params, norm or None) from a policy-file document (README, "Policy file")."""
         if doc.get("format") != "hdca-farm-policy":
             raise ValueError("not an hdca-farm policy file")
@@ -109,13 +110,13 @@ class RunningStats:
         self.mean = np.zeros(dim)
         self.m2 = np.zeros(dim)
 
-    def push(self, x):
+    def push(self, x: np.ndarray) -> None:
         self.count += 1
         d = x - self.mean
         self.mean += d / float(self.count)
         self.m2 += d * (x - self.mean)
 
-    def merge(self, other):
+    def merge(self, other: "RunningStats") -> None:
         if other.count == 0:
             return
         if self.count == 0:

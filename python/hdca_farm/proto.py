@@ -8,6 +8,7 @@ the Rust type names (``hdca_farm::InHeader``, ``hdca_farm::OutHeader``) and the 
 
 import ctypes
 import os
+from typing import Any, Optional, Sequence
 
 import numpy as np
 
@@ -80,7 +81,7 @@ class OutHeader(ctypes.Structure):
 assert ctypes.sizeof(InHeader) == 56 and ctypes.sizeof(OutHeader) == 64
 
 
-def task_code(name):
+def task_code(name: str) -> int:
     """FNV-1a of the task name, as ``hdca_proto::task_code``."""
     h = 0x811C9DC5
     for b in name.encode():
@@ -88,20 +89,20 @@ def task_code(name):
     return h
 
 
-def inbox_service(slot):
+def inbox_service(slot: int) -> str:
     return f"hdca/w{slot}/in"
 
 
-def shm_prefix(run_id):
+def shm_prefix(run_id: str) -> str:
     return f"hf{run_id}_"
 
 
-def iox_root():
+def iox_root() -> str:
     """This user's namespace root, as ``hdca_proto::iox_root``: ``$TMPDIR/hdca-farm-<euid>``."""
     return os.path.join(os.environ.get("TMPDIR") or "/tmp", f"hdca-farm-{os.geteuid()}")
 
 
-def check_iox_root():
+def check_iox_root() -> Optional[str]:
     """Why this user's namespace root cannot be used (None when it is fine or absent): the same
     rules as ``hdca_proto::ensure_iox_root`` (a directory of ours, mode 0700)."""
     import stat
@@ -120,11 +121,11 @@ def check_iox_root():
     return None
 
 
-def namespace_dir(run_id):
+def namespace_dir(run_id: str) -> str:
     return os.path.join(iox_root(), run_id)
 
 
-def run_config(iox2, run_id):
+def run_config(iox2: Any, run_id: str) -> Any:
     """The iceoryx2 config of a run: its own shared-memory prefix and root path."""
     cfg = iox2.config.default()
     cfg.global_cfg.prefix = iox2.FileName.new(shm_prefix(run_id))
@@ -135,12 +136,12 @@ def run_config(iox2, run_id):
 # ---- payload codecs (the layouts are documented in crates/hdca-proto/src/lib.rs) ----
 
 
-def f64s(words):
+def f64s(words: np.ndarray) -> np.ndarray:
     """u64 words -> float64 array holding the same bits."""
     return np.asarray(words, dtype=np.uint64).view(np.float64)
 
 
-def words_of(floats):
+def words_of(floats: Sequence[float]) -> np.ndarray:
     return np.asarray(floats, dtype=np.float64).view(np.uint64)
 
 
@@ -148,7 +149,7 @@ class DecodeError(Exception):
     pass
 
 
-def decode_policy(h, words):
+def decode_policy(h: InHeader, words: np.ndarray) -> tuple:
     n, o = h.n_params, h.obs_dim
     if len(words) != n + 2 * o:
         raise DecodeError(f"policy message has {len(words)} words, header says {n + 2 * o}")
@@ -157,7 +158,7 @@ def decode_policy(h, words):
     return x[:n], norm
 
 
-def decode_job(h, words, n_params):
+def decode_job(h: InHeader, words: np.ndarray, n_params: int) -> tuple:
     """-> (block indices, deltas, seeds, dense) with dense = (seed, scale, ball) or None."""
     b, s = h.n_block, h.n_seeds
     if h.dense != JOB_SPARSE:
@@ -175,7 +176,7 @@ def decode_job(h, words, n_params):
     return block, f64s(words[b : 2 * b]).copy(), [int(x) for x in words[2 * b :]], None
 
 
-def encode_result(returns, steps, stats):
+def encode_result(returns: Sequence[float], steps: Sequence[int], stats: Optional[tuple]) -> np.ndarray:
     parts = [words_of(returns), np.asarray(steps, dtype=np.uint64)]
     if stats is not None:
         count, mean, m2 = stats
@@ -183,11 +184,11 @@ def encode_result(returns, steps, stats):
     return np.concatenate(parts)
 
 
-def encode_text(msg):
+def encode_text(msg: str) -> tuple[int, np.ndarray]:
     data = msg.encode()
     padded = data + b"\0" * (-len(data) % 8)
     return len(data), np.frombuffer(padded, dtype="<u8").astype(np.uint64)
 
 
-def decode_text(length, words):
+def decode_text(length: int, words: np.ndarray) -> str:
     return np.asarray(words, dtype="<u8").tobytes()[:length].decode("utf-8", "replace")

@@ -1,13 +1,17 @@
 """One episode of a policy on a Gymnasium environment: the loop both the worker and the
 benchmark's plain loop run, so the benchmark compares like with like."""
 
+from typing import Any, Callable, Optional
+
 import numpy as np
 
 from .draws import Stream
+from .policy import Policy, RunningStats
+
 
 # Reset noise of the native MuJoCo tasks (crates/hdca-tasks, MujocoTask::reset): qpos uniform in
 # +-scale, qvel uniform in +-scale or scale * N(0, 1), drawn in that order from the seed's stream.
-def native_reset(spec):
+def native_reset(spec: Optional[dict]) -> Optional[Callable[[Any, int], np.ndarray]]:
     """A reset function giving the Rust task's initial state for a seed (so either kind of
     worker produces the same episode), from the run description's ``reset`` (``{"scale": s,
     "qvel": "uniform" | "normal"}``, written by Rust from the task's facts), or None for tasks
@@ -31,7 +35,18 @@ def native_reset(spec):
     return reset
 
 
-def run_episode(env, policy, views, norm, seed, stats, max_steps, fault=None, reset=None):
+def run_episode(
+    env: Any,
+    policy: Policy,
+    views: tuple,
+    norm: Optional[tuple],
+    seed: int,
+    *,
+    stats: Optional[RunningStats] = None,
+    max_steps: int,
+    fault: Optional[str] = None,
+    reset: Optional[Callable[[Any, int], np.ndarray]] = None,
+) -> tuple[float, int]:
     """-> (return, steps). Every observation the policy sees (the first included) is pushed into
     ``stats`` when given, before normalisation, as the Rust rollout does. ``reset(env, seed)``
     replaces Gymnasium's own seeded reset (native tasks draw their reset noise like Rust)."""

@@ -18,13 +18,14 @@ import os
 import signal
 import sys
 import traceback
+from typing import Optional
 
 import numpy as np
 
 from . import proto
+from .draws import dense_noise
 from .envs import describe, make
 from .policy import Policy, RunningStats
-from .draws import dense_noise
 from .rollout import native_reset, run_episode
 
 
@@ -32,11 +33,11 @@ class Refused(Exception):
     pass
 
 
-def log(msg):
+def log(msg: str) -> None:
     print(f"hdca_farm.worker[{os.getpid()}]: {msg}", file=sys.stderr, flush=True)
 
 
-def other_user(path):
+def other_user(path: str) -> Optional[str]:
     """A sentence for a path that belongs to another user (None when it is ours or missing)."""
     try:
         uid = os.stat(path).st_uid
@@ -50,7 +51,7 @@ def other_user(path):
     )
 
 
-def resolve_run_id(run):
+def resolve_run_id(run: str) -> str:
     live = os.path.join(run, "live.json")
     if os.path.isfile(live):
         try:
@@ -71,7 +72,7 @@ def resolve_run_id(run):
     )
 
 
-def pid_alive(pid):
+def pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
         return True
@@ -85,7 +86,7 @@ def pid_alive(pid):
 PYTHON_KINDS = ("raise", "kill", "nan", "exit", "hang")
 
 
-def parse_faults(spec):
+def parse_faults(spec: str) -> list[tuple[str, tuple]]:
     """Test-only faults, ``HDCA_FARM_FAULT=KIND@SELECTOR,...``, in the grammar of the Rust
     workers (crates/hdca-farm/src/faults.rs; tests/data/fault_rules.json checks both parsers
     agree): selectors ``job=N``, ``nth=K`` (the K-th job of this process, from 0),
@@ -101,7 +102,7 @@ def parse_faults(spec):
         if not kind or not (kind.isascii() and kind.isalpha() and kind.islower()):
             raise ValueError(f"HDCA_FARM_FAULT rule {rule!r}: the kind must be a lowercase word")
 
-        def num(s, limit=2**64 - 1):
+        def num(s, limit=2**64 - 1, rule=rule):
             if not s.isdigit() or int(s) > limit:
                 raise ValueError(f"HDCA_FARM_FAULT rule {rule!r}: {s!r} is not a number")
             return int(s)
@@ -120,7 +121,7 @@ def parse_faults(spec):
     return rules
 
 
-def fault_rules():
+def fault_rules() -> list[tuple[str, tuple]]:
     """The rules for this worker; a rule it cannot carry out stops it with a message."""
     try:
         rules = parse_faults(os.environ.get("HDCA_FARM_FAULT", ""))
@@ -132,7 +133,7 @@ def fault_rules():
     return rules
 
 
-def fault_for(rules, job, nth, iteration, request):
+def fault_for(rules: list[tuple[str, tuple]], job: int, nth: int, iteration: int, request: int) -> Optional[str]:
     """The kind of the first rule that fires for this job, or None."""
     for kind, sel in rules:
         if (sel[0] == "job" and sel[1] == job) or (sel[0] == "nth" and sel[1] == nth) or (
@@ -298,7 +299,9 @@ class Worker:
             returns, steps = [], []
             for seed in seeds:
                 one = RunningStats(self.obs_dim) if stats is not None else None
-                ret, n = run_episode(self.env, self.policy, views, norm, seed, one, self.max_steps, fault, self.reset)
+                ret, n = run_episode(
+                    self.env, self.policy, views, norm, seed, stats=one, max_steps=self.max_steps, fault=fault, reset=self.reset
+                )
                 if stats is not None:
                     stats.merge(one)
                 returns.append(ret)

@@ -12,7 +12,6 @@ import os
 import unittest
 
 import numpy as np
-
 from hdca_farm import proto
 from hdca_farm.draws import Stream, dense_noise, derive
 from hdca_farm.policy import Policy, RunningStats

@@ -14,8 +14,9 @@ import shlex
 import subprocess
 import sys
 import tempfile
-import tomllib
 import unittest
+
+import tomllib
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 _spec = importlib.util.spec_from_file_location("reproduce_report", ROOT / "scripts" / "reproduce_report.py")

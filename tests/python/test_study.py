@@ -5,8 +5,9 @@ import json
 import math
 import pathlib
 import tempfile
-import tomllib
 import unittest
+
+import tomllib
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 _spec = importlib.util.spec_from_file_location("study", ROOT / "scripts" / "study.py")

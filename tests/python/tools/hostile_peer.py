@@ -56,7 +56,7 @@ def main():
                 svc = node.service_builder(inbox).publish_subscribe(iox2.Slice[ctypes.c_uint64]).user_header(proto.InHeader).open()
                 held = (s, svc.subscriber_builder().create())
                 break
-            except Exception:
+            except Exception:  # noqa: BLE001 - a hostile peer takes whatever the run refuses
                 continue
     refused_inboxes = 0
     for s in [s for s in slots if held is None or s != held[0]]:
@@ -64,11 +64,11 @@ def main():
         try:
             svc = node.service_builder(inbox).publish_subscribe(iox2.Slice[ctypes.c_uint64]).user_header(proto.InHeader).open()
             svc.publisher_builder().create()
-        except Exception:
+        except Exception:  # noqa: BLE001 - a hostile peer takes whatever the run refuses
             refused_inboxes += 1
         try:
             node.service_builder(inbox).event().open().notifier_builder().create().notify()
-        except Exception:
+        except Exception:  # noqa: BLE001 - a hostile peer takes whatever the run refuses
             pass
 
     # A hello that passes the handshake's checks: the run's own sizes.
@@ -94,7 +94,7 @@ def main():
             sample.assume_init().send()
             notifier.notify()
             return 1
-        except Exception:
+        except Exception:  # noqa: BLE001 - a hostile peer takes whatever the run refuses
             return 0  # a full queue: the supervisor is busy; try again later
 
     sent = 0
