@@ -549,6 +549,51 @@ mod tests {
         }
     }
 
+    /// The Python-only tasks' defaults (gym.toml, lunarlander.toml) and every LunarLander preset
+    /// in configs/ resolve, for every method, without Python (a described task stands in for the
+    /// probe).
+    #[test]
+    fn the_gym_defaults_and_the_lunarlander_presets_resolve() {
+        let gym = |env: &str| {
+            TaskRef::Gym(hdca_tasks::GymTask {
+                env: env.into(),
+                obs_dim: 8,
+                act_dim: 2,
+                act_low: vec![-1.0; 2],
+                act_high: vec![1.0; 2],
+                max_steps: 1000,
+                threshold: Some(200.0),
+            })
+        };
+        let configs = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs");
+        for (task, presets) in [
+            (gym("Pendulum-v1"), vec![]),
+            (
+                gym("LunarLanderContinuous-v3"),
+                vec![
+                    "lunarlander-ars-n32.toml",
+                    "lunarlander-ars-n5000-scaled.toml",
+                    "lunarlander-crn-confirm.toml",
+                    "lunarlander-linear.toml",
+                ],
+            ),
+        ] {
+            for preset in std::iter::once(None).chain(presets.into_iter().map(Some)) {
+                for algo in Algorithm::ALL {
+                    let mut cfg = ConfigFile::parse(default_config_text(&task), "built in").unwrap();
+                    if let Some(p) = preset {
+                        cfg.overlay(&ConfigFile::read(&Path::new(configs).join(p)).unwrap());
+                    }
+                    cfg.task = Some(task.name());
+                    cfg.algo = Some(algo);
+                    let s = Settings::from_complete(task.clone(), cfg)
+                        .unwrap_or_else(|e| panic!("{} {preset:?} {algo}: {e:#}", task.name()));
+                    assert_eq!(s.hdca.algorithm, algo);
+                }
+            }
+        }
+    }
+
     #[test]
     fn unknown_key_is_named_with_the_file() {
         let e = ConfigFile::parse("[hdca]\ncandidate = 3\n", "my.toml").unwrap_err();
