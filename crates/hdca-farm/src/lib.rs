@@ -16,7 +16,7 @@ pub mod faults;
 pub mod supervisor;
 pub mod worker;
 
-pub use supervisor::{Farm, FarmOptions, MAX_ATTEMPTS, MAX_EARLY_DEATHS, sweep_stale_namespaces};
+pub use supervisor::{Farm, FarmOptions, MAX_ATTEMPTS, MAX_EARLY_DEATHS, WorkerEvents, sweep_stale_namespaces};
 pub use worker::WorkerArgs;
 
 use iceoryx2::prelude::*;

@@ -23,7 +23,8 @@ use crate::checkpoint::{self, Checkpoint};
 use crate::settings::Settings;
 use crate::{RunDir, write_atomic};
 
-/// Something that evaluates a proposal's requests against base parameters θ^i.
+/// Something that evaluates a proposal's requests against base parameters θ^i: in this
+/// process, or on a farm of worker processes (which then also has workers to report on).
 pub trait Evaluator {
     /// One result per request of `proposal`, in order.
     fn evaluate(
@@ -32,28 +33,19 @@ pub trait Evaluator {
         params: &[f64],
         norm: Option<&Normalizer>,
     ) -> anyhow::Result<Vec<EvalResult>>;
-    /// (worker restarts, jobs re-queued) so far in this process.
-    fn fault_counters(&self) -> (u64, u64) {
-        (0, 0)
-    }
-    /// Process ids of live workers, for `status`.
-    fn worker_pids(&self) -> Vec<u32> {
-        Vec::new()
-    }
-    /// Report (done, total) evaluations while an iteration runs.
-    fn set_progress(&mut self, _progress: Box<dyn FnMut(usize, usize)>) {}
-    /// The farm's iceoryx2 namespace id (what attaching workers look for).
-    fn run_id(&self) -> Option<String> {
+    /// The farm doing the evaluation, if any.
+    fn farm(&self) -> Option<&hdca_farm::Farm> {
         None
     }
-    /// Wait for enough workers before the first iteration (after live.json is written).
-    fn wait_ready(&mut self) -> anyhow::Result<()> {
-        Ok(())
+    /// The same, to wait for its workers and to watch an iteration's progress.
+    fn farm_mut(&mut self) -> Option<&mut hdca_farm::Farm> {
+        None
     }
-    /// Workers (attached, left, refused, ready now) and jobs that failed on a worker, this session.
-    fn worker_events(&self) -> serde_json::Value {
-        serde_json::Value::Null
-    }
+}
+
+/// (worker restarts, jobs re-queued) so far in this session: none in process.
+fn fault_counters(ev: &dyn Evaluator) -> (u64, u64) {
+    ev.farm().map_or((0, 0), |f| (f.worker_restarts, f.jobs_requeued))
 }
 
 /// Evaluation in this process, one rollout after another.
@@ -123,26 +115,11 @@ impl Evaluator for OnFarm {
     ) -> anyhow::Result<Vec<EvalResult>> {
         Ok(self.0.evaluate(proposal, params, norm)?)
     }
-    fn fault_counters(&self) -> (u64, u64) {
-        (self.0.worker_restarts, self.0.jobs_requeued)
+    fn farm(&self) -> Option<&hdca_farm::Farm> {
+        Some(&self.0)
     }
-    fn worker_pids(&self) -> Vec<u32> {
-        self.0.worker_pids()
-    }
-    fn set_progress(&mut self, progress: Box<dyn FnMut(usize, usize)>) {
-        self.0.progress = Some(progress);
-    }
-    fn run_id(&self) -> Option<String> {
-        Some(self.0.run_id().to_string())
-    }
-    fn wait_ready(&mut self) -> anyhow::Result<()> {
-        Ok(self.0.wait_for_workers()?)
-    }
-    fn worker_events(&self) -> serde_json::Value {
-        let f = &self.0;
-        json!({"attached": f.external_attached, "left": f.external_left, "refused": f.refused,
-               "ready": f.ready_workers(), "jobs_failed_on_worker": f.jobs_failed_on_worker,
-               "dropped_messages": f.unattributed})
+    fn farm_mut(&mut self) -> Option<&mut hdca_farm::Farm> {
+        Some(&mut self.0)
     }
 }
 
@@ -225,7 +202,7 @@ fn write_checkpoint(
     elapsed: f64,
     ev: &dyn Evaluator,
 ) -> anyhow::Result<()> {
-    let (r, q) = ev.fault_counters();
+    let (r, q) = fault_counters(ev);
     let ckpt = Checkpoint {
         format: checkpoint::CHECKPOINT_FORMAT.into(),
         version: checkpoint::CHECKPOINT_VERSION,
@@ -265,7 +242,7 @@ pub fn run(
         let first = s.opt.iteration();
         let iteration = std::rc::Rc::new(std::cell::Cell::new(first));
         let it = iteration.clone();
-        evaluator.set_progress(Box::new(move |done, total| {
+        let bar = Box::new(move |done: usize, total: usize| {
             let width = 30;
             let filled = done * width / total.max(1);
             eprint!(
@@ -277,12 +254,18 @@ pub fn run(
             if done == total {
                 it.set(it.get() + 1);
             }
-        }));
+        });
+        // The farm reports as results arrive; in process the per-iteration lines suffice.
+        if let Some(farm) = evaluator.farm_mut() {
+            farm.progress = Some(bar);
+        }
     }
     tracing::info!(task = %task_name, algo = %settings.hdca.algorithm, params = spec.num_params(),
                    iteration = s.opt.iteration(), run_dir = %run_dir.display(), "training");
     write_live(run_dir, evaluator);
-    evaluator.wait_ready()?;
+    if let Some(farm) = evaluator.farm_mut() {
+        farm.wait_for_workers()?;
+    }
 
     // Evaluation time and rollouts of the iteration's rounds so far (an iteration may take
     // several ask/tell rounds: confirmation, screening, verification).
@@ -336,7 +319,7 @@ pub fn run(
         let count_after = s.opt.obs_stats().map_or(0, |st| st.count);
         PolicyFile::from_params(&task_name, spec, s.opt.params(), norm_after.as_ref().map(|n| (n, count_after)))
             .write(&RunDir::at(run_dir).policy())?;
-        let (restarts, requeued) = evaluator.fault_counters();
+        let (restarts, requeued) = fault_counters(evaluator);
         let line = json!({
             "iteration": report.iteration,
             "mean": report.current.mean,
@@ -360,7 +343,7 @@ pub fn run(
             "worker_restarts": s.restarts_before + restarts,
             "jobs_requeued": s.requeued_before + requeued,
             "failed_evaluations": report.failed_evaluations,
-            "workers": evaluator.worker_events(),
+            "workers": evaluator.farm().map(hdca_farm::Farm::events),
             "sim_warnings": report.sim_warnings,
             "confirmation_failed": report.confirmation_failed,
             "stop": report.stop.as_ref().map(|r| r.to_string()),
@@ -465,8 +448,9 @@ impl RunDirIdentity {
 
 /// `live.json`: who runs this directory now (read by `status`).
 fn write_live(run_dir: &Path, ev: &dyn Evaluator) {
-    let (r, q) = ev.fault_counters();
-    let doc = json!({"supervisor_pid": std::process::id(), "run_id": ev.run_id(), "worker_pids": ev.worker_pids(),
+    let (r, q) = fault_counters(ev);
+    let doc = json!({"supervisor_pid": std::process::id(), "run_id": ev.farm().map(hdca_farm::Farm::run_id),
+                     "worker_pids": ev.farm().map_or(vec![], hdca_farm::Farm::worker_pids),
                      "worker_restarts_this_session": r, "jobs_requeued_this_session": q});
     let _ = write_atomic(&RunDir::at(run_dir).live(), format!("{doc:#}\n").as_bytes());
 }

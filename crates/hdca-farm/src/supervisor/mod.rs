@@ -115,6 +115,23 @@ pub struct Farm {
     pub progress: Option<Box<dyn FnMut(usize, usize)>>,
 }
 
+/// A session's worker events (metrics.jsonl `workers`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+pub struct WorkerEvents {
+    /// Workers that attached to an external slot.
+    pub attached: u64,
+    /// Attached workers that left (exited, were killed, or were retired).
+    pub left: u64,
+    /// Workers refused at the handshake.
+    pub refused: u64,
+    /// Workers ready for jobs now.
+    pub ready: usize,
+    /// Jobs that failed on a worker (an exception in its environment) and went elsewhere.
+    pub jobs_failed_on_worker: u64,
+    /// Messages that no worker of the run sent (dropped).
+    pub dropped_messages: u64,
+}
+
 /// Attempts (workers lost while running it) after which a request is a failed evaluation.
 pub const MAX_ATTEMPTS: u32 = 3;
 /// Replacements dying before their handshake, in a row, that make a crash loop.
@@ -208,6 +225,18 @@ impl Farm {
     /// Slots kept for attaching workers: after the spawned ones.
     fn external_slots(&self) -> std::ops::Range<u32> {
         self.opts.workers as u32..(self.opts.workers + self.opts.external) as u32
+    }
+
+    /// This session's worker events, as metrics.jsonl's `workers` records them.
+    pub fn events(&self) -> WorkerEvents {
+        WorkerEvents {
+            attached: self.external_attached,
+            left: self.external_left,
+            refused: self.refused,
+            ready: self.ready_workers(),
+            jobs_failed_on_worker: self.jobs_failed_on_worker,
+            dropped_messages: self.unattributed,
+        }
     }
 
     /// The run's iceoryx2 namespace id.
