@@ -80,9 +80,13 @@ fn hdca_never_accepts_under_pure_noise_more_than_chance_allows() {
             break;
         }
     }
-    // With n = 8 uncorrected tests at α = 0.05 the chance per iteration is at most 1-(0.95)^8 ≈ 0.34.
-    assert!(accepted < 110, "accepted {accepted} of 200 null iterations");
-    assert!(accepted > 0, "an uncorrected test at α = 0.05 should accept some null candidates");
+    // With n = 8 uncorrected tests at α = 0.05 the chance per iteration is at most
+    // 1 − 0.95^8 ≈ 0.337 (Šidák; the tests share the current policy's rollouts, and positive
+    // dependence only lowers it), so at most 67.5 of 200 are expected, sd 6.7: 90 is 3.4 sd
+    // above. At least the best candidate's own test has α = 0.05 per iteration: 10 expected, sd
+    // 3.1, so fewer than 3 would mean the test cannot reject at all. (Seed 3 gives 34.)
+    assert!(accepted <= 90, "accepted {accepted} of 200 null iterations");
+    assert!(accepted >= 3, "accepted only {accepted} of 200 null iterations: the test never fires");
 }
 
 #[test]

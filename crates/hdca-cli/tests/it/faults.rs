@@ -292,9 +292,14 @@ fn a_second_supervisor_is_refused_and_status_sees_the_live_one() {
     assert_eq!(v["live"], false);
     let out = dir.join("exported.json");
     let o = bin().arg("export").arg(&dir).arg("--out").arg(&out).output().unwrap();
-    assert!(o.status.success());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(std::fs::read(&out).unwrap(), std::fs::read(dir.join("policy.json")).unwrap(), "export is the policy");
     let o = bin().args(["eval", "--episodes", "2", "--json"]).arg(&dir).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let e: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(e["episodes"], 2, "{e}");
+    assert_eq!(e["returns"].as_array().map(Vec::len), Some(2), "{e}");
+    assert!(e["mean"].as_f64().is_some_and(f64::is_finite), "{e}");
     // The killed session never recorded how it ended: status says unknown, not "running" and
     // not the state of some earlier session.
     assert_eq!(v["state"], "unknown", "{v}");
