@@ -3,10 +3,9 @@
 //! This binary is thin: it parses flags, sets up logging, calls the run library (`hdca-run`:
 //! settings, the run directory, training, checkpoints, resume), and maps errors to exit codes in
 //! one place (0 ok, 1 runtime failure, 2 bad input: flags, config files, policy files, 130
-//! interrupted). The commands that only report (`status`, `eval`) and the hidden benchmark
-//! harness are its own modules.
+//! interrupted). The commands that only report (`status`, `eval`) are its own modules; the
+//! benchmark harness is a binary of its own (`hdca-bench`).
 
-mod bench;
 mod eval;
 mod status;
 
@@ -94,28 +93,6 @@ enum Command {
         run: RunArgs,
         #[command(flatten)]
         workers: WorkerFlags,
-    },
-    /// Benchmark the farm against the no-IPC limit (run through scripts/bench).
-    #[command(hide = true)]
-    Bench {
-        #[arg(long, default_value = "Hopper")]
-        env: String,
-        #[arg(long, value_delimiter = ',', default_value = "1,2")]
-        workers: Vec<usize>,
-        #[arg(long, default_value_t = 8.0)]
-        seconds: f64,
-        #[arg(long, default_value_t = 3)]
-        reps: usize,
-    },
-    /// One no-IPC stepping loop (used by `bench`).
-    #[command(hide = true)]
-    BenchLoop {
-        #[arg(long)]
-        env: String,
-        #[arg(long)]
-        seconds: f64,
-        #[arg(long, default_value_t = 0)]
-        offset: u64,
     },
     /// A farm worker (started by the supervisor; not for direct use).
     #[command(hide = true)]
@@ -255,17 +232,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             doc.write(&out)?;
             eprintln!("wrote {} ({} policy for {})", out.display(), if best { "best" } else { "current" }, doc.task);
             Ok(())
-        }
-        Command::Bench { env, workers, seconds, reps } => {
-            if env.starts_with("gym:") {
-                return bench::run_python(&settings::resolve_task(&env)?, &workers, seconds, reps);
-            }
-            let task = env.parse().map_err(|e: hdca_tasks::TaskError| UserError(e.to_string()))?;
-            bench::run(task, &workers, seconds, reps)
-        }
-        Command::BenchLoop { env, seconds, offset } => {
-            let task = env.parse().map_err(|e: hdca_tasks::TaskError| UserError(e.to_string()))?;
-            bench::run_loop(task, seconds, offset)
         }
         Command::Worker { run_id, slot, env, arch, normalize } => {
             let task = env.parse().map_err(|e: hdca_tasks::TaskError| UserError(e.to_string()))?;

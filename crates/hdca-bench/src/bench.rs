@@ -1,5 +1,5 @@
-//! `hdca-farm bench` (hidden; run through scripts/bench): the farm's throughput against the
-//! physical limit measured in the same invocation, job round-trip latency and peak memory.
+//! The benchmark: the farm's throughput against the physical limit measured in the same
+//! invocation, job round-trip latency and peak memory.
 //!
 //! The limit: K single-process loops, started side by side as separate processes, each stepping
 //! the same Rust task with the same fixed linear policy through the same rollout code, with no
@@ -63,15 +63,7 @@ fn limit_steps_per_s(exe: &Path, task: TaskId, k: usize, seconds: f64) -> anyhow
     let children: Vec<_> = (0..k)
         .map(|i| {
             Command::new(exe)
-                .args([
-                    "--log-level",
-                    "warn",
-                    "bench-loop",
-                    "--env",
-                    &task.to_string(),
-                    "--seconds",
-                    &seconds.to_string(),
-                ])
+                .args(["loop", "--env", &task.to_string(), "--seconds", &seconds.to_string()])
                 .args(["--offset", &i.to_string()])
                 .stdout(Stdio::piped())
                 .spawn()
@@ -80,7 +72,7 @@ fn limit_steps_per_s(exe: &Path, task: TaskId, k: usize, seconds: f64) -> anyhow
     let mut total = 0.0;
     for c in children {
         let out = c.wait_with_output()?;
-        anyhow::ensure!(out.status.success(), "bench-loop failed");
+        anyhow::ensure!(out.status.success(), "the no-IPC loop failed");
         let v: serde_json::Value = serde_json::from_slice(&out.stdout)?;
         total += v["steps"].as_f64().unwrap() / v["secs"].as_f64().unwrap();
     }
@@ -161,8 +153,9 @@ fn latency(exe: &Path, hidden: usize, jobs: usize) -> anyhow::Result<serde_json:
 }
 
 /// The whole benchmark; a human table on stderr, one JSON document on stdout.
-pub fn run(task: TaskId, workers: &[usize], seconds: f64, reps: usize) -> anyhow::Result<()> {
-    let exe = std::env::current_exe()?;
+pub fn run(farm_exe: &Path, task: TaskId, workers: &[usize], seconds: f64, reps: usize) -> anyhow::Result<()> {
+    let exe = farm_exe.to_path_buf();
+    let loop_exe = std::env::current_exe()?;
     let t = task.load(&models_dir())?;
     let spec = t.policy_spec(Architecture::Linear { bias: false });
     let params = fixed_linear_params(&spec);
@@ -172,7 +165,7 @@ pub fn run(task: TaskId, workers: &[usize], seconds: f64, reps: usize) -> anyhow
         let mut farm = Farm::start(farm_options(&exe, task, spec.clone(), k))?;
         let mut r = compare(
             &Side { task: task.to_string(), k, seconds, reps, baseline: "limit", key: "limit", target: 0.95 },
-            || limit_steps_per_s(&exe, task, k, seconds),
+            || limit_steps_per_s(&loop_exe, task, k, seconds),
             || farm_steps_per_s(&mut farm, &params, seconds, 32 * k),
         )?;
         let worker_hwm = farm.worker_pids().first().and_then(|&pid| vm_hwm_kib(pid));
@@ -241,6 +234,7 @@ pub fn run_python(task: &TaskRef, workers: &[usize], seconds: f64, reps: usize) 
     hdca_policy::PolicyFile::from_params(&task.name(), &spec, &params, None).write(&policy_path)?;
     let mut throughput = Vec::new();
     for &k in workers {
+        // Python workers only (a gym: task): `exe` is not started.
         let opts = FarmOptions::new(task.clone(), spec.clone(), k, std::env::current_exe()?);
         let mut farm = Farm::start(opts)?;
         let mut r = compare(

@@ -1,0 +1,73 @@
+//! `hdca-bench` (run through scripts/bench): the farm against the physical limit measured in the
+//! same invocation. The farm's workers are the `hdca-farm` binary next to this one (its hidden
+//! `worker` subcommand); the no-IPC loops are this binary's hidden `loop` subcommand.
+
+mod bench;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "hdca-bench", version, about = "Benchmark the hdca-farm rollout farm against the no-IPC limit")]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    /// Task: a native one (Hopper, ...) or gym:ID (Python workers against plain Gymnasium loops).
+    #[arg(long, default_value = "Hopper")]
+    env: String,
+    /// Worker counts to measure.
+    #[arg(long, value_delimiter = ',', default_value = "1,2")]
+    workers: Vec<usize>,
+    /// Seconds per side per repetition.
+    #[arg(long, default_value_t = 8.0)]
+    seconds: f64,
+    /// Repetitions (the median ratio is reported).
+    #[arg(long, default_value_t = 3)]
+    reps: usize,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// One no-IPC stepping loop (started by the benchmark).
+    #[command(hide = true)]
+    Loop {
+        #[arg(long)]
+        env: String,
+        #[arg(long)]
+        seconds: f64,
+        #[arg(long, default_value_t = 0)]
+        offset: u64,
+    },
+}
+
+/// The hdca-farm binary the farm's workers are started from: beside this one.
+fn farm_exe() -> anyhow::Result<PathBuf> {
+    let exe = std::env::current_exe()?.with_file_name("hdca-farm");
+    anyhow::ensure!(exe.is_file(), "{} not found: build it first (scripts/bench does)", exe.display());
+    Ok(exe)
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Some(Command::Loop { env, seconds, offset }) => bench::run_loop(env.parse()?, seconds, offset),
+        None if cli.env.starts_with("gym:") => {
+            let task = hdca_tasks::TaskRef::resolve(&cli.env)?;
+            bench::run_python(&task, &cli.workers, cli.seconds, cli.reps)
+        }
+        None => bench::run(&farm_exe()?, cli.env.parse()?, &cli.workers, cli.seconds, cli.reps),
+    }
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt().with_env_filter("warn").with_ansi(false).with_writer(std::io::stderr).init();
+    hdca_tasks::route_mujoco_logs();
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}
