@@ -316,11 +316,7 @@ fn a_run_directory_replaced_under_a_live_run_stops_that_run_and_is_left_to_the_n
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let t = Instant::now();
-    while metrics_lines(&dir) < 1 {
-        assert!(t.elapsed() < Duration::from_secs(120));
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    wait_for("1 iteration(s) in metrics.jsonl", || metrics_lines(&dir) >= 1);
     // Delete the directory under the live run and start another run at the same path: the lock
     // of the new directory is a new file, so the second run gets it.
     std::fs::remove_dir_all(&dir).unwrap();
@@ -356,11 +352,7 @@ fn sigterm_while_waiting_for_workers_is_recorded_in_status_json() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    let t = Instant::now();
-    while !dir.join("live.json").exists() {
-        assert!(t.elapsed() < Duration::from_secs(60));
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    wait_for_live(&dir);
     let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(sup.id() as i32), nix::sys::signal::Signal::SIGTERM);
     assert_eq!(sup.wait().unwrap().code(), Some(130));
     let status: serde_json::Value =
@@ -427,11 +419,7 @@ fn ctrl_c_stops_in_process_training_cleanly_and_it_resumes() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let t = Instant::now();
-    while metrics_lines(&dir) < 2 {
-        assert!(t.elapsed() < Duration::from_secs(60));
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    wait_for("2 iteration(s) in metrics.jsonl", || metrics_lines(&dir) >= 2);
     let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGINT);
     let o = child.wait_with_output().unwrap();
     assert_eq!(o.status.code(), Some(130), "{}", String::from_utf8_lossy(&o.stderr));
