@@ -1,8 +1,11 @@
 //! The hdca-farm wire protocol: the messages a supervisor and its workers exchange over iceoryx2,
 //! their service names, and the protocol version checked in the handshake.
 //!
-//! Only publish-subscribe and event services are used, so the same services could later be
-//! carried between hosts by iceoryx2's Zenoh tunnel (which relays just those two patterns).
+//! Only publish-subscribe and event services are used, on one host. iceoryx2 0.10's own
+//! link/tunnel is not the way across hosts: tried against this protocol it lost jobs, let
+//! notifications overtake their samples, and cannot bridge services limited to one publisher
+//! and one subscriber (the inboxes). Runs that span hosts are to relay these same headers and
+//! words between host agents over Zenoh instead.
 //!
 //! Services (names are relative to a per-run iceoryx2 namespace, see [`run_config`]):
 //! - `hdca/w<slot>/in`, pub-sub `[u64]` with [`InHeader`] plus an event service of the same name:
