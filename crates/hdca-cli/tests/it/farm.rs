@@ -31,8 +31,7 @@ fn policies_are_identical_for_one_two_and_three_workers() {
             .unwrap();
         assert!(o.status.success(), "workers={workers}: {}", String::from_utf8_lossy(&o.stderr));
         bytes.push((std::fs::read(dir.join("policy.json")).unwrap(), std::fs::read(dir.join("best.json")).unwrap()));
-        let metrics = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
-        assert_eq!(metrics.lines().count(), 3);
+        assert_eq!(metrics_lines(&dir), 3);
     }
     // The in-process trainer is the reference the farm must reproduce.
     let dir = tmp!("det-inproc");
@@ -62,7 +61,7 @@ fn sigterm_stops_the_run_removes_workers_and_shared_memory() {
         .unwrap();
     // Wait (bounded) for the first iteration to be recorded, so the farm is mid-run.
     let deadline = Instant::now() + Duration::from_secs(120);
-    while std::fs::read_to_string(dir.join("metrics.jsonl")).map_or(true, |m| m.is_empty()) {
+    while metrics_lines(&dir) == 0 {
         assert!(Instant::now() < deadline, "no iteration recorded within 120 s");
         assert!(child.try_wait().unwrap().is_none(), "supervisor exited early");
         std::thread::sleep(Duration::from_millis(50));
@@ -78,8 +77,7 @@ fn sigterm_stops_the_run_removes_workers_and_shared_memory() {
         assert!(!std::path::Path::new(&format!("/proc/{pid}")).exists(), "worker {pid} survived");
     }
     assert!(shm_files_with_prefix(&format!("hf{run_id}_")).is_empty(), "shared memory left behind");
-    let status: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("status.json")).unwrap()).unwrap();
+    let status = json(&dir.join("status.json"));
     assert_eq!(status["state"], "interrupted");
     assert!(status["iteration"].as_u64().unwrap() >= 1);
 }

@@ -39,11 +39,7 @@ fn assert_same_as_reference(dir: &Path) {
     let (p, b) = reference();
     assert!(std::fs::read(dir.join("policy.json")).unwrap() == *p, "policy.json differs from the fault-free run");
     assert!(std::fs::read(dir.join("best.json")).unwrap() == *b, "best.json differs from the fault-free run");
-    let iterations: Vec<u64> = std::fs::read_to_string(dir.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["iteration"].as_u64().unwrap())
-        .collect();
+    let iterations: Vec<u64> = metrics(dir).iter().map(|m| m["iteration"].as_u64().unwrap()).collect();
     assert_eq!(iterations, (0..ITERS.parse().unwrap()).collect::<Vec<u64>>(), "metrics.jsonl iterations");
 }
 
@@ -117,18 +113,13 @@ fn a_poisoned_request_is_recorded_as_failed_and_the_run_goes_on() {
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{e}");
     assert!(e.contains("recorded as a failed evaluation"), "{e}");
-    let lines: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let lines = metrics(&dir);
     assert_eq!(lines.len(), 4, "the run went on to its iteration limit");
     let failed = lines[1]["failed_evaluations"].as_u64().unwrap();
     assert!(failed >= 1, "{}", lines[1]);
     assert_ne!(lines[1]["best_candidate"], 2, "a failed candidate must never be chosen");
     assert_eq!(lines[1]["worker_restarts"], 3 * failed, "each poisoned job took 3 workers with it");
-    let status: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("status.json")).unwrap()).unwrap();
+    let status = json(&dir.join("status.json"));
     assert_eq!(status["state"], "finished");
 }
 
@@ -196,14 +187,9 @@ fn killed_and_resumed_runs_end_with_identical_policies() {
             "{f} differs after {kills} kills"
         );
     }
-    let iterations: Vec<u64> = std::fs::read_to_string(dir.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["iteration"].as_u64().unwrap())
-        .collect();
+    let iterations: Vec<u64> = metrics(&dir).iter().map(|m| m["iteration"].as_u64().unwrap()).collect();
     assert_eq!(iterations, (0..10).collect::<Vec<u64>>(), "metrics.jsonl after resumes");
-    let status: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("status.json")).unwrap()).unwrap();
+    let status = json(&dir.join("status.json"));
     assert_eq!(status["state"], "finished");
 }
 
@@ -273,7 +259,7 @@ fn a_second_supervisor_is_refused_and_status_sees_the_live_one() {
         .spawn()
         .unwrap();
     let t = Instant::now();
-    while std::fs::read_to_string(dir.join("metrics.jsonl")).map_or(true, |m| m.is_empty()) {
+    while metrics_lines(&dir) == 0 {
         assert!(t.elapsed() < Duration::from_secs(120));
         std::thread::sleep(Duration::from_millis(50));
     }
@@ -332,11 +318,7 @@ fn a_run_directory_replaced_under_a_live_run_stops_that_run_and_is_left_to_the_n
     assert_eq!(out.status.code(), Some(1), "{e}");
     assert!(e.contains("removed or replaced"), "{e}");
     // The new run's files are its own: 3 iterations, numbered from 0.
-    let its: Vec<u64> = std::fs::read_to_string(dir.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["iteration"].as_u64().unwrap())
-        .collect();
+    let its: Vec<u64> = metrics(&dir).iter().map(|m| m["iteration"].as_u64().unwrap()).collect();
     assert_eq!(its, vec![0, 1, 2]);
 }
 
@@ -355,8 +337,7 @@ fn sigterm_while_waiting_for_workers_is_recorded_in_status_json() {
     wait_for_live(&dir);
     let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(sup.id() as i32), nix::sys::signal::Signal::SIGTERM);
     assert_eq!(sup.wait().unwrap().code(), Some(130));
-    let status: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("status.json")).unwrap()).unwrap();
+    let status = json(&dir.join("status.json"));
     assert_eq!(status["state"], "interrupted", "{status}");
     let o = bin().args(["status", "--json"]).arg(&dir).output().unwrap();
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -375,7 +356,7 @@ fn a_version_1_checkpoint_still_resumes() {
     }
     let o = bin().arg("resume").arg(&dir).args(["--workers", "0", "--max-iterations", "2"]).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let lines = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap().lines().count();
+    let lines = metrics_lines(&dir);
     assert_eq!(lines, 2);
 }
 
@@ -423,8 +404,7 @@ fn ctrl_c_stops_in_process_training_cleanly_and_it_resumes() {
     let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGINT);
     let o = child.wait_with_output().unwrap();
     assert_eq!(o.status.code(), Some(130), "{}", String::from_utf8_lossy(&o.stderr));
-    let status: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("status.json")).unwrap()).unwrap();
+    let status = json(&dir.join("status.json"));
     assert_eq!(status["state"], "interrupted", "{status}");
     for d in [dir.to_path_buf(), dir.join("checkpoints")] {
         for e in std::fs::read_dir(&d).unwrap().flatten() {
