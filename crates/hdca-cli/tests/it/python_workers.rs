@@ -222,13 +222,9 @@ fn mixed_run_matches_rust_only(algo: &str, iterations: &str) {
     let py_out = py.wait_with_output().unwrap();
     let py_err = String::from_utf8_lossy(&py_out.stderr).into_owned();
     assert!(py_out.status.success(), "the Python worker failed: {py_err}");
-    let jobs: u64 = py_err
-        .split("after ")
-        .nth(1)
-        .and_then(|r| r.split(' ').next())
-        .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("the Python worker did not report its jobs: {py_err}\n{log}"));
-    assert!(jobs > 0, "the Python worker ran no job: {py_err}");
+    // The supervisor's count of results it took from the attached slot, not the worker's own log.
+    let attached = last_metrics(&mixed)["workers"]["attached_results"].as_u64().unwrap();
+    assert!(attached > 0, "no result came from the Python worker: {py_err}\n{log}");
     let (r, m) = (policy(&rust), policy(&mixed));
     assert_eq!(r.2, m.2, "{algo}: per-iteration statistics differ between Rust-only and mixed runs");
     assert!(r == m, "{algo}: policy bytes differ between Rust-only and mixed runs");

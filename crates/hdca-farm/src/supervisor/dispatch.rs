@@ -126,7 +126,8 @@ impl Farm {
             for (si, why) in unreachable {
                 lost.extend(self.replace_worker(si, Fault::Died(format!("unreachable: {why}")))?);
             }
-            let requeue = self.pump(Duration::from_millis(100), &mut |_slot, req, r| {
+            let mut attached_results = 0;
+            let requeue = self.pump(Duration::from_millis(100), &mut |slot, req, r| {
                 let want = proposal.evals[req].seeds.len();
                 if r.returns.len() != want || r.steps.len() != want {
                     return Err(format!("{} rollouts for a job of {want}", r.returns.len()));
@@ -152,8 +153,10 @@ impl Farm {
                     failed: false,
                 });
                 remaining -= 1;
+                attached_results += u64::from(slot.child.is_none());
                 Ok(())
             })?;
+            self.attached_results += attached_results;
             if let Some(p) = self.progress.as_mut() {
                 p(proposal.evals.len() - remaining, proposal.evals.len());
             }

@@ -99,6 +99,9 @@ pub struct Farm {
     pub jobs_failed_on_worker: u64,
     /// Results with a non-finite return (redone elsewhere; see [`MAX_ATTEMPTS`]).
     pub nonfinite_results: u64,
+    /// Results accepted from attached workers (external slots), counted by the supervisor: the
+    /// proof that an attached worker took part, whatever the worker itself logs.
+    pub attached_results: u64,
     /// Messages dropped because they could not be attributed to the worker holding the slot they
     /// name (sent by another process, for a slot that does not exist, or from a former occupant).
     pub unattributed: u64,
@@ -130,6 +133,8 @@ pub struct WorkerEvents {
     pub jobs_failed_on_worker: u64,
     /// Messages that no worker of the run sent (dropped).
     pub dropped_messages: u64,
+    /// Results accepted from attached workers.
+    pub attached_results: u64,
 }
 
 /// Attempts (workers lost while running it) after which a request is a failed evaluation.
@@ -178,6 +183,7 @@ impl Farm {
             refused: 0,
             jobs_failed_on_worker: 0,
             nonfinite_results: 0,
+            attached_results: 0,
             unattributed: 0,
             unattributed_note: (0, None),
             attempts: Vec::new(),
@@ -236,6 +242,7 @@ impl Farm {
             ready: self.ready_workers(),
             jobs_failed_on_worker: self.jobs_failed_on_worker,
             dropped_messages: self.unattributed,
+            attached_results: self.attached_results,
         }
     }
 
