@@ -397,22 +397,108 @@ SUCCESS_RULE = (
     "iterations count the updates made before the stopping iteration (the paper's count)."
 )
 
-METHODS_NOTE = (
-    "Methods: **HDCA (paper)** is `configs/paper/<task>.toml` (HDCA as in the paper's Algorithm 3 with fixed "
-    "evaluation; the values the paper does not give are ours) with `[verify] episodes = 100` added, merged "
-    "into one `--config` overlay in the runs folder. **HDCA (ours)** and **ARS**, **ES**, **GLD** run with the "
-    "task defaults (`configs/<task>.toml`, no `--config`): HDCA with screen-confirm evaluation and the settings "
-    "of docs/tuning.md, ARS with the published settings, ES and GLD with generic values. The \"paper's "
-    "iterations\" of HDCA (ours) is the paper's HDCA figure, for reference."
+METHODS_INTRO = (
+    "Rows: **HDCA (paper)** is HDCA as in the paper's Algorithm 3 (`configs/paper/<task>.toml`, where the "
+    "values the paper does not give are ours) with the verified stop added; **HDCA (ours)** and the baselines "
+    "run with the task defaults (`configs/<task>.toml`). Each task's settings below are read from its runs' "
+    "resolved `config.toml` and `policy.json`, so they say what actually ran."
 )
 
-LUNAR_NOTE = (
-    "Python workers (spawned by the supervisor). HDCA (paper): `configs/paper/lunarlander.toml` + verified "
-    "stop with `--candidates 5000` (the paper's HDCA-10 with 5000 perturbations on the MLP with one tanh "
-    "layer of 100 units, 1102 parameters; M = 4 is ours). ARS (paper): the same file on a linear policy "
-    "(`configs/lunarlander-linear.toml`, 16 parameters, 5000 directions) + verified stop. HDCA (ours), ARS, "
-    "ES, GLD: the task defaults."
-)
+
+def n_params(run):
+    """Parameters of a run's policy (policy.json), or None."""
+    pol = study.read_json(run.path / "policy.json")
+    if not isinstance(pol, dict):
+        return None
+    total = 0
+    for layer in pol.get("layers") or []:
+        for key in ("weight", "bias"):
+            rows = layer.get(key) or []
+            total += sum(len(r) if isinstance(r, list) else 1 for r in rows)
+    return total or None
+
+
+def _g(cfg, section, key, default=None):
+    return cfg.get(section, {}).get(key, default)
+
+
+def method_settings(run):
+    """What a row's runs were trained with, in words, from the first run's resolved config."""
+    cfg = run.cfg
+    if not cfg:
+        return "settings not recorded (an older run)"
+    pol = cfg.get("policy", {})
+    kind = pol.get("kind", "linear")
+    shape = f"MLP {pol.get('hidden')}" if kind == "mlp" else "linear"
+    params = n_params(run)
+    parts = [f"{shape} policy" + (f" ({params} parameters)" if params else "")
+             + (", observations normalised" if pol.get("normalize") else "")]
+    algo = run.algo
+    if algo in ("hdca", "abca"):
+        ev = _g(cfg, "hdca", "evaluation", "fixed")
+        parts.append(f"{ev} evaluation, n = {_g(cfg, 'hdca', 'candidates')} candidates, "
+                     f"block {_g(cfg, 'hdca', 'block-size')}, s = {_g(cfg, 'hdca', 'search-range')}, "
+                     f"M = {_g(cfg, 'hdca', 'rollouts')}, α = {_g(cfg, 'hdca', 'alpha')}")
+        if ev == "screen-confirm":
+            parts.append(f"{_g(cfg, 'screen', 'rounds')} screening rounds of {_g(cfg, 'screen', 'rollouts')} rollout(s), "
+                         f"{_g(cfg, 'screen', 'confirm-rollouts')} confirmation rollouts")
+        radii = _g(cfg, "geometry", "radii", [1.0])
+        if radii != [1.0]:
+            parts.append("radii " + "/".join(f"{r:g}" for r in radii) + " × s")
+    elif algo == "ars":
+        parts.append(f"N = {_g(cfg, 'ars', 'directions')} directions, top b = {_g(cfg, 'ars', 'top')}, "
+                     f"step {_g(cfg, 'ars', 'step-size')}, noise {_g(cfg, 'ars', 'noise')}")
+    elif algo == "es":
+        parts.append(f"{_g(cfg, 'es', 'pairs')} antithetic pairs, σ = {_g(cfg, 'es', 'sigma')}, "
+                     f"Adam {_g(cfg, 'es', 'learning-rate')}")
+    elif algo == "gld":
+        parts.append(f"{_g(cfg, 'hdca', 'candidates')} candidates, R = {_g(cfg, 'gld', 'max-radius')}, "
+                     f"K = {_g(cfg, 'gld', 'radii')} radii")
+    shift = _g(cfg, "objective", "shift-per-step", 0.0)
+    if shift:
+        parts.append(f"training returns shifted by −{shift:g} per step")
+    v = _g(cfg, "verify", "episodes", 0)
+    parts.append(f"verified stop over {v} episodes" if v else "no verified stop")
+    if str(cfg.get("task", "")).startswith("gym:"):
+        parts.append("Python workers")
+    return "; ".join(parts)
+
+
+def settings_lines(rows):
+    """One bullet per row: its settings and where they came from (the overlay, or the defaults)."""
+    out = []
+    for (method, legacy), rs in rows:
+        temps = command_templates(rs)
+        notes = {overlay_note(t) for t, _ in temps} - {None}
+        source = " + ".join(sorted(notes)) if notes else "task defaults"
+        text = method_settings(rs[0])
+        differ = {method_settings(r) for r in rs} - {text}
+        out.append(f"- **{row_label(method, legacy)}** ({source}): {text}"
+                   + (" (some seeds differ: see their config.toml)" if differ else "") + ".")
+    return out
+
+
+def summary_line(rows):
+    """A sentence on the task's outcome, from the table's own figures."""
+    parts, fastest = [], None
+    for (method, legacy), rs in rows:
+        if legacy:
+            continue
+        done = [r for r in rs if r.finished]
+        succ = [r for r in done if r.success]
+        parts.append(f"{row_label(method, legacy)} {len(succ)}/{len(done)}")
+        if len(succ) * 2 > len(done) and done:
+            med = statistics.median(r.env_steps for r in succ)
+            if fastest is None or med < fastest[1]:
+                fastest = (row_label(method, legacy), med)
+    if not parts:
+        return None
+    text = "Verified: " + ", ".join(parts) + "."
+    if fastest:
+        text += f" Fastest among rows verified on most seeds: {fastest[0]}, median {fmt_m(fastest[1])} env steps."
+    else:
+        text += " No row verified on most of its seeds."
+    return text
 
 
 def main(runs_dir, docs_dir):
@@ -430,13 +516,11 @@ def main(runs_dir, docs_dir):
         "`SEEDS_PAPER_<Task>`, `BUDGET_PAPER_<Task>`, `WORKERS`, `OUT`; defaults at the top of scripts/reproduce). "
         "The exact command of every row is listed under its table."
     )
-    out += ["", SUCCESS_RULE, "", METHODS_NOTE]
+    out += ["", SUCCESS_RULE, "", METHODS_INTRO]
     tasks = [t for t in TASKS if t in runs] + sorted(t for t in runs if t not in TASKS)
     for task in tasks:
         thr = target_of(runs[task].items())
         out += ["", f"## {TITLE.get(task, task)}" + (f" (target {thr:g})" if thr is not None else ""), ""]
-        if task == LUNAR:
-            out += [LUNAR_NOTE, ""]
         key = lambda k: (k[1], ORDER.index(k[0]) if k[0] in ORDER else len(ORDER), k[0])  # noqa: E731
         rows = sorted(runs[task].items(), key=lambda kv: key(kv[0]))
         present = {m for (m, legacy) in runs[task] if not legacy}
@@ -446,7 +530,9 @@ def main(runs_dir, docs_dir):
             seeds = " ".join(str(r.seed) for r in rs)
             btxt = "/".join(fmt_m(b).replace(" M", "M") for b in bs) if bs else "?"
             budgets.append(f"{row_label(method, legacy)} seed{'s' if len(rs) != 1 else ''} {seeds}, {btxt} env steps")
-        out += ["Runs: " + "; ".join(budgets) + ".", "", HEAD, "|---|---|---|---|---|---|---|---|"]
+        summary = summary_line(rows)
+        out += ([summary, ""] if summary else []) + ["Runs: " + "; ".join(budgets) + ".", ""]
+        out += ["Settings:", "", *settings_lines(rows), "", HEAD, "|---|---|---|---|---|---|---|---|"]
         footnote = False
         for (method, legacy), rs in rows:
             cells, no_verify = row_cells(task, method, legacy, rs, present)

@@ -193,6 +193,32 @@ class Report(Fixture):
         self.assertIn("Walker2d-v5 × HDCA (paper)", self.text)
         self.assertNotIn("## Swimmer", self.text)
 
+    def test_generated_prose(self):
+        """The summary and the settings come from the runs' files, not from text in the script."""
+        _, sec = table_rows(self.text, "Hopper-v5")
+        self.assertIn("Verified: HDCA (paper) 2/3, HDCA (ours) 1/1, ARS 0/1, GLD 0/1.", sec)
+        self.assertIn("Fastest among rows verified on most seeds: HDCA (ours), median 0.50 M env steps.", sec)
+        self.assertIn("- **HDCA (paper)** (configs/paper/hopper.toml + verify.episodes = 100): linear policy", sec)
+        self.assertIn("- **ARS** (task defaults):", sec)
+        self.assertIn("no verified stop", sec)  # GLD seed 2 ran with [verify] episodes = 0
+
+    def test_settings_from_config_and_policy(self):
+        d = self.out / "Hopper-hdca-paper-seed1"
+        (d / "config.toml").write_text(
+            'task = "gym:LunarLanderContinuous-v3"\nalgo = "hdca"\n[policy]\nkind = "mlp"\nhidden = 100\n'
+            'normalize = true\n[hdca]\nevaluation = "screen-confirm"\ncandidates = 64\nblock-size = 33\n'
+            'search-range = 0.1\nrollouts = 4\nalpha = 0.1\n[screen]\nrounds = 5\nrollouts = 1\n'
+            'confirm-rollouts = 6\n[objective]\nshift-per-step = 1.0\n[verify]\nepisodes = 100\n')
+        (d / "policy.json").write_text(json.dumps({"layers": [{"weight": [[0.0] * 8] * 100, "bias": [0.0] * 100},
+                                                              {"weight": [[0.0] * 100] * 2, "bias": [0.0] * 2}]}))
+        run = report.load_run(d, self.out / "commands")
+        text = report.method_settings(run)
+        for part in ("MLP 100 policy (1102 parameters), observations normalised",
+                     "screen-confirm evaluation, n = 64 candidates, block 33, s = 0.1, M = 4, α = 0.1",
+                     "5 screening rounds of 1 rollout(s), 6 confirmation rollouts",
+                     "training returns shifted by −1 per step", "verified stop over 100 episodes", "Python workers"):
+            self.assertIn(part, text)
+
     @unittest.skipUnless(HAVE_MPL, "matplotlib missing")
     def test_files(self):
         self.assertEqual((self.docs / "reproduction.md").read_text(), self.text)
