@@ -145,6 +145,21 @@ enum Command {
         #[arg(long)]
         best: bool,
     },
+    /// Draw the learning curves of one or more runs into a PNG or SVG file.
+    Plot {
+        /// Run directories.
+        #[arg(required = true)]
+        run_dirs: Vec<PathBuf>,
+        /// Output file: .png or .svg (default: curves.png here).
+        #[arg(short, long, default_value = "curves.png")]
+        out: PathBuf,
+        /// What the x axis counts.
+        #[arg(long, default_value = "iterations", value_parser = clap::builder::PossibleValuesParser::new(hdca_run::curves::XAxis::NAMES))]
+        x: String,
+        /// Draw runs that differ only by seed as one mean line with a min-max band.
+        #[arg(long)]
+        group: bool,
+    },
     /// Run a policy for some episodes and print mean, std and per-episode returns.
     Eval {
         /// A run directory (uses its policy.json and task); or give --env and --policy.
@@ -231,6 +246,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let doc = hdca_policy::PolicyFile::read(&src).map_err(|e| UserError(e.to_string()))?;
             doc.write(&out)?;
             eprintln!("wrote {} ({} policy for {})", out.display(), if best { "best" } else { "current" }, doc.task);
+            Ok(())
+        }
+        Command::Plot { run_dirs, out, x, group } => {
+            use hdca_run::curves;
+            let x: curves::XAxis = x.parse().map_err(UserError)?;
+            let runs = run_dirs
+                .iter()
+                .map(|d| curves::read_run(d, x).map_err(|e| UserError(format!("{e:#}"))))
+                .collect::<Result<Vec<_>, _>>()?;
+            let chart = curves::chart(&runs, x, group);
+            hdca_plot::render(&chart, &out, curves::SIZE).map_err(|e| UserError(e.to_string()))?;
+            eprintln!("wrote {} ({} run{})", out.display(), runs.len(), if runs.len() == 1 { "" } else { "s" });
             Ok(())
         }
         Command::Worker { run_id, slot, env, arch, normalize } => {

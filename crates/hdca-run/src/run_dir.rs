@@ -50,6 +50,10 @@ impl<'a> RunDir<'a> {
     pub fn lock(&self) -> PathBuf {
         self.0.join("lock")
     }
+    /// `curve.png`: the run's learning curve, redrawn now and then and at the end.
+    pub fn curve(&self) -> PathBuf {
+        self.0.join("curve.png")
+    }
     /// `checkpoints/`: the last few checkpoints.
     pub fn checkpoints(&self) -> PathBuf {
         self.0.join("checkpoints")

@@ -236,6 +236,7 @@ pub fn run(
         .with_context(|| format!("opening {}", metrics_path.display()))?;
     write_checkpoint(settings, run_dir, &s, s.elapsed_before, evaluator)?;
     let mut last = None;
+    let mut curve = crate::curves::CurveTicker::default();
     // A live progress bar when a person watches; plain per-iteration lines otherwise.
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     if tty {
@@ -293,6 +294,7 @@ pub fn run(
                     "elapsed_s": s.elapsed_before + started.elapsed().as_secs_f64(),
                 });
                 write_atomic(&RunDir::at(run_dir).status(), format!("{status:#}\n").as_bytes())?;
+                curve.tick(run_dir, true);
                 return Err(e);
             }
         };
@@ -354,6 +356,7 @@ pub fn run(
             .with_context(|| format!("appending to {}", metrics_path.display()))?;
         write_checkpoint(settings, run_dir, &s, total_elapsed, evaluator)?;
         write_live(run_dir, evaluator);
+        curve.tick(run_dir, false);
         if tty {
             eprint!("\r\x1b[2K");
         }
@@ -387,6 +390,7 @@ pub fn run(
         "elapsed_s": s.elapsed_before + started.elapsed().as_secs_f64(),
     });
     write_atomic(&RunDir::at(run_dir).status(), format!("{status:#}\n").as_bytes())?;
+    curve.tick(run_dir, true);
     Ok(Summary { iterations: s.opt.iteration(), last, run_dir: run_dir.to_path_buf() })
 }
 

@@ -11,3 +11,4 @@ mod faults;
 mod hostile;
 mod paper;
 mod python_workers;
+mod results;
