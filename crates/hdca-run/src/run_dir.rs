@@ -54,6 +54,10 @@ impl<'a> RunDir<'a> {
     pub fn curve(&self) -> PathBuf {
         self.0.join("curve.png")
     }
+    /// `tensorboard/`: one TensorBoard event file per session.
+    pub fn tensorboard(&self) -> PathBuf {
+        self.0.join("tensorboard")
+    }
     /// `checkpoints/`: the last few checkpoints.
     pub fn checkpoints(&self) -> PathBuf {
         self.0.join("checkpoints")

@@ -237,6 +237,7 @@ pub fn run(
     write_checkpoint(settings, run_dir, &s, s.elapsed_before, evaluator)?;
     let mut last = None;
     let mut curve = crate::curves::CurveTicker::default();
+    let mut scalars = crate::tensorboard::Scalars::open(run_dir);
     // A live progress bar when a person watches; plain per-iteration lines otherwise.
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     if tty {
@@ -354,6 +355,7 @@ pub fn run(
         writeln!(metrics, "{line}")
             .and_then(|_| metrics.flush())
             .with_context(|| format!("appending to {}", metrics_path.display()))?;
+        scalars.write(&line);
         write_checkpoint(settings, run_dir, &s, total_elapsed, evaluator)?;
         write_live(run_dir, evaluator);
         curve.tick(run_dir, false);

@@ -74,3 +74,36 @@ fn plot_names_what_is_wrong() {
     std::fs::write(&m, text).unwrap();
     check(bin().arg("plot").arg(&*a).arg("-o").arg(out.join("x.png")).output().unwrap(), "metrics.jsonl:1");
 }
+
+#[test]
+fn tensorboard_reads_the_scalars_of_metrics_jsonl() {
+    let dir = tmp_dir!("tensorboard");
+    swimmer(&dir, "1");
+    // A resumed session adds its own event file; TensorBoard reads the folder as one run.
+    let o = bin().arg("resume").arg(&*dir).args(["--max-iterations", "6"]).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let files = std::fs::read_dir(dir.join("tensorboard")).unwrap().count();
+    assert_eq!(files, 2, "one event file per session");
+    let o = python()
+        .arg(root().join("tests/python/tools/read_tensorboard.py"))
+        .arg(dir.join("tensorboard"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let tb: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let m = metrics(&dir);
+    assert_eq!(m.len(), 6);
+    for (tag, field) in [("return/mean", "mean"), ("return/std", "std"), ("progress/env_steps", "env_steps")] {
+        let series = tb[tag].as_array().unwrap_or_else(|| panic!("{tag} missing: {tb}"));
+        assert_eq!(series.len(), m.len(), "{tag}: {series:?}");
+        for (point, line) in series.iter().zip(&m) {
+            assert_eq!(point[0], line["iteration"], "{tag}");
+            // Event files hold 32-bit floats.
+            let (got, want) = (point[1].as_f64().unwrap(), line[field].as_f64().unwrap());
+            assert!((got - want).abs() <= 1e-6 * want.abs().max(1.0), "{tag} at {}: {got} vs {want}", point[0]);
+        }
+    }
+    let accepted: Vec<f64> = tb["test/accepted"].as_array().unwrap().iter().map(|p| p[1].as_f64().unwrap()).collect();
+    let want: Vec<f64> = m.iter().map(|l| if l["accepted"].as_bool().unwrap() { 1.0 } else { 0.0 }).collect();
+    assert_eq!(accepted, want);
+}
