@@ -7,6 +7,7 @@
 //! benchmark harness is a binary of its own (`hdca-bench`).
 
 mod eval;
+mod runs;
 mod status;
 
 use std::path::PathBuf;
@@ -145,6 +146,15 @@ enum Command {
         #[arg(long)]
         best: bool,
     },
+    /// List the run directories under DIR: task, method, state, iterations, best, env steps, age.
+    Runs {
+        /// Where to look (run directories may be nested, as studies make them).
+        #[arg(default_value = "runs")]
+        dir: PathBuf,
+        /// One JSON object per run (as `status --json`, plus `age_s`) instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
     /// Draw the learning curves of one or more runs into a PNG or SVG file.
     Plot {
         /// Run directories.
@@ -239,7 +249,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             print_summary(&session::resume(&run_dir, workers.shape(), opts)?);
             Ok(())
         }
-        Command::Status { run_dir, json } => status::run(&run_dir, json),
+        Command::Status { run_dir, json } => {
+            quiet_broken_pipe();
+            status::run(&run_dir, json)
+        }
+        Command::Runs { dir, json } => {
+            quiet_broken_pipe();
+            runs::run(&dir, json)
+        }
         Command::Export { run_dir, out, best } => {
             let dir = RunDir::at(&run_dir);
             let src = if best { dir.best() } else { dir.policy() };
@@ -288,7 +305,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
-/// One JSON line on stdout: where the run is and how it ended.
+/// For the listing commands: `hdca-farm runs | head` ends quietly, as Unix tools do, instead of
+/// panicking on a closed stdout. (Not for training: its end must be recorded whatever stdout is.)
+fn quiet_broken_pipe() {
+    use nix::sys::signal::{SigHandler, Signal, signal};
+    // SAFETY: the default disposition installs no handler code.
+    let _ = unsafe { signal(Signal::SIGPIPE, SigHandler::SigDfl) };
+}
+
+/// One JSON line on stdout: where the run is and how it ended (stdout stays data only); then a
+/// short summary for a person on stderr.
 fn print_summary(summary: &train::Summary) {
     let last = summary.last.as_ref();
     println!(
@@ -303,6 +329,46 @@ fn print_summary(summary: &train::Summary) {
             "env_steps": last.map(|r| r.env_steps),
         })
     );
+    human_summary(summary);
+}
+
+fn human_summary(summary: &train::Summary) {
+    let dir = &summary.run_dir;
+    let rd = RunDir::at(dir);
+    let doc = match status::describe(dir) {
+        Ok(status::Described::Run(doc, _)) => doc,
+        _ => return,
+    };
+    let last = summary.last.as_ref();
+    let num = |k: &str| doc[k].as_f64();
+    eprintln!("\n{}", last.and_then(|r| r.stop.as_ref()).map_or("stopped".into(), |s| format!("finished: {s}")));
+    if let Some(r) = last {
+        let verified = train::verified_json(r.stop.as_ref());
+        let v = Some(&verified).filter(|v| !v.is_null()).map_or(String::new(), |v| {
+            format!(
+                "; {} fresh episodes: {:.1} ± {:.1}",
+                v["episodes"],
+                v["mean"].as_f64().unwrap_or(f64::NAN),
+                v["std"].as_f64().unwrap_or(f64::NAN)
+            )
+        });
+        eprintln!("  final        {:.1} ± {:.1} over the iteration's rollouts{v}", r.current.mean, r.current.std());
+    }
+    if let (Some(best), Some(at)) = (num("best_mean_minus_std"), doc["best_iteration"].as_u64()) {
+        eprintln!("  best         mean − std {best:.1} at iteration {at}");
+    }
+    eprintln!(
+        "  spent        {:.2}M env steps, {} iterations, {} wall time",
+        num("env_steps").unwrap_or(0.0) / 1e6,
+        summary.iterations,
+        train::hms(num("elapsed_s").unwrap_or(0.0))
+    );
+    eprintln!("  policy       {} (best so far: {})", rd.policy().display(), rd.best().display());
+    if rd.curve().is_file() {
+        eprintln!("  curve        {}", rd.curve().display());
+    }
+    eprintln!("  metrics      {}", rd.metrics().display());
+    eprintln!("  tensorboard  tensorboard --logdir {}", rd.tensorboard().display());
 }
 
 fn main() -> ExitCode {

@@ -238,6 +238,7 @@ pub fn run(
     let mut last = None;
     let mut curve = crate::curves::CurveTicker::default();
     let mut scalars = crate::tensorboard::Scalars::open(run_dir);
+    let budget = Budget::new(&settings.hdca.termination, s.opt.iteration(), s.opt.state().env_steps);
     // A live progress bar when a person watches; plain per-iteration lines otherwise.
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     if tty {
@@ -364,7 +365,7 @@ pub fn run(
         }
         let _ = writeln!(
             crate::log::Tee,
-            "iter {:>4} | return {:>9.2} ± {:<8.2} | {} | margin {:>8} | {:>6.2}M steps | {:>7.0} rollouts/s | {}",
+            "iter {:>4} | return {:>9.2} ± {:<8.2} | {} | margin {:>8} | {:>6.2}M steps | {:>7.0} rollouts/s | {}{}",
             report.iteration,
             report.current.mean,
             report.current.std(),
@@ -374,6 +375,9 @@ pub fn run(
             report.env_steps as f64 / 1e6,
             rollouts_this / eval_secs.max(1e-9),
             hms(total_elapsed),
+            budget
+                .eta(report.iteration + 1, report.env_steps, started.elapsed().as_secs_f64())
+                .map_or(String::new(), |eta| format!(" | budget spent in ≤ {}", hms(eta))),
         );
         let stop = report.stop.clone();
         last = Some(report);
@@ -394,6 +398,40 @@ pub fn run(
     write_atomic(&RunDir::at(run_dir).status(), format!("{status:#}\n").as_bytes())?;
     curve.tick(run_dir, true);
     Ok(Summary { iterations: s.opt.iteration(), last, run_dir: run_dir.to_path_buf() })
+}
+
+/// The run's budgets (iterations, env steps) as this session found them: what the progress
+/// line's time-to-budget is computed from. The run may stop sooner, on its target.
+#[derive(Clone, Copy, Debug)]
+pub struct Budget {
+    max_iterations: Option<u64>,
+    max_env_steps: Option<u64>,
+    start: f64,
+}
+
+impl Budget {
+    /// The budgets, and the fraction of them spent when the session started.
+    pub fn new(t: &hdca_core::config::Termination, iteration: u64, env_steps: u64) -> Budget {
+        let mut b = Budget { max_iterations: t.max_iterations, max_env_steps: t.max_env_steps, start: 0.0 };
+        b.start = b.spent(iteration, env_steps).unwrap_or(0.0);
+        b
+    }
+
+    /// The larger fraction of a budget spent (the one that will end the run first).
+    fn spent(&self, iterations_done: u64, env_steps: u64) -> Option<f64> {
+        let f = |done: u64, limit: Option<u64>| limit.filter(|&l| l > 0).map(|l| done as f64 / l as f64);
+        match (f(iterations_done, self.max_iterations), f(env_steps, self.max_env_steps)) {
+            (Some(a), Some(b)) => Some(a.max(b)),
+            (a, b) => a.or(b),
+        }
+    }
+
+    /// Seconds until a budget is spent at this session's pace so far; None without a budget or
+    /// before any progress.
+    pub fn eta(&self, iterations_done: u64, env_steps: u64, session_secs: f64) -> Option<f64> {
+        let now = self.spent(iterations_done, env_steps)?.min(1.0);
+        (now > self.start).then(|| session_secs * (1.0 - now) / (now - self.start))
+    }
 }
 
 /// `status.json` at the start of a session: "running", until the session records how it ended.
@@ -481,4 +519,22 @@ fn finite_or_null(x: f64) -> serde_json::Value {
 pub fn hms(secs: f64) -> String {
     let s = secs as u64;
     format!("{:02}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
+}
+
+#[cfg(test)]
+mod budget_tests {
+    use super::Budget;
+    use hdca_core::config::Termination;
+
+    #[test]
+    fn time_to_budget_follows_the_budget_that_ends_first() {
+        let t = Termination { target: None, max_iterations: Some(100), max_env_steps: Some(1_000_000) };
+        // Resumed at iteration 10 with 0.5M steps: env steps are the nearer budget (50% spent).
+        let b = Budget::new(&t, 10, 500_000);
+        assert_eq!(b.eta(10, 500_000, 5.0), None);
+        // 10% more of the env-step budget in 20 s: 40% left, 80 s.
+        assert!((b.eta(12, 600_000, 20.0).unwrap() - 80.0).abs() < 1e-9);
+        assert_eq!(Budget::new(&Termination::default(), 0, 0).eta(5, 10, 1.0), None);
+        assert_eq!(b.eta(20, 1_200_000, 30.0), Some(0.0));
+    }
 }

@@ -107,3 +107,59 @@ fn tensorboard_reads_the_scalars_of_metrics_jsonl() {
     let want: Vec<f64> = m.iter().map(|l| if l["accepted"].as_bool().unwrap() { 1.0 } else { 0.0 }).collect();
     assert_eq!(accepted, want);
 }
+
+#[test]
+fn start_ends_with_a_summary_and_runs_lists_every_run() {
+    let root_dir = tmp_dir!("runs-list");
+    let a = root_dir.join("a");
+    let o = bin()
+        .args(["train", "--env", "Swimmer", "--max-iterations", "3", "--candidates", "8", "--run-dir"])
+        .arg(&a)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    // Stdout is data only: one JSON line. The person's summary and the time to budget are on stderr.
+    let out = String::from_utf8(o.stdout.clone()).unwrap();
+    assert_eq!(out.lines().count(), 1, "{out}");
+    serde_json::from_str::<serde_json::Value>(&out).unwrap();
+    let err = stderr(&o);
+    for needle in [
+        "budget spent in ≤",
+        "finished: iteration limit reached",
+        "best         mean − std",
+        "curve.png",
+        "tensorboard --logdir",
+    ] {
+        assert!(err.contains(needle), "{needle:?} missing from: {err}");
+    }
+    let b = root_dir.join("nested").join("b");
+    swimmer(&b, "2");
+    // A session that was interrupted says so in status.json.
+    let st = b.join("status.json");
+    let mut doc = json(&st);
+    doc["state"] = "interrupted".into();
+    std::fs::write(&st, doc.to_string()).unwrap();
+    std::fs::create_dir_all(root_dir.join("not-a-run")).unwrap();
+
+    let o = bin().arg("runs").arg(&*root_dir).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let table = String::from_utf8(o.stdout).unwrap();
+    let lines: Vec<&str> = table.lines().collect();
+    assert_eq!(lines.len(), 3, "{table}");
+    assert!(lines[0].starts_with("RUN") && lines[0].contains("BEST MEAN-STD"), "{table}");
+    let cells = |l: &str| l.split_whitespace().map(str::to_string).collect::<Vec<_>>();
+    assert_eq!(cells(lines[1])[..5], ["a", "Swimmer", "hdca", "finished", "3"], "{table}");
+    assert_eq!(cells(lines[2])[..5], ["nested/b", "Swimmer", "hdca", "interrupted", "4"], "{table}");
+
+    let o = bin().arg("runs").arg(&*root_dir).arg("--json").output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let docs: Vec<serde_json::Value> =
+        String::from_utf8(o.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(docs.len(), 2);
+    assert_eq!(docs[0]["iterations_done"], 3);
+    assert!(docs[0]["best_mean_minus_std"].as_f64().is_some() && docs[0]["age_s"].as_f64().unwrap() >= 0.0);
+
+    let o = bin().arg("runs").arg(root_dir.join("missing")).output().unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("is not a directory"), "{}", stderr(&o));
+}
