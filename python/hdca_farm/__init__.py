@@ -1,4 +1,9 @@
-"""Python workers for hdca-farm.
+"""Python side of hdca-farm: the public API for trained policies and metrics, and the workers.
+
+The API (``api``): ``load_policy(path)`` gives a callable numpy policy (``.obs_dim``,
+``.act_dim``, ``.task``, ``.gym_id``, ``.reset(env, seed)``), ``eval_seeds(seed, episodes)`` the
+episodes ``hdca-farm eval`` runs, and ``read_metrics(run_dir)`` a run's iterations as dicts. See
+python/examples/evaluate_in_gymnasium.py.
 
 A worker attaches to a running supervisor over iceoryx2 and evaluates jobs (policy
 perturbations and rollout seeds) on a Gymnasium environment, speaking the same protocol as the
@@ -7,5 +12,9 @@ Rust workers (crates/hdca-proto). Start one with ``python -m hdca_farm.worker --
 Modules: ``proto`` (messages, byte for byte the Rust ones), ``policy`` (the numpy forward pass
 of the policy file), ``envs`` (building and describing environments), ``worker`` (the loop).
 """
+
+from .api import LoadedPolicy, eval_seeds, load_policy, read_metrics
+
+__all__ = ["LoadedPolicy", "eval_seeds", "load_policy", "read_metrics"]
 
 __version__ = "0.1.0"

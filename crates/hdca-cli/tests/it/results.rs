@@ -163,3 +163,24 @@ fn start_ends_with_a_summary_and_runs_lists_every_run() {
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("is not a directory"), "{}", stderr(&o));
 }
+
+#[test]
+fn the_python_api_example_gets_the_returns_of_eval() {
+    let dir = tmp_dir!("py-api");
+    swimmer(&dir, "3");
+    let o = bin().arg("eval").arg(&*dir).args(["--episodes", "3", "--seed", "4", "--json"]).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let eval: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let o = python()
+        .arg(root().join("python/examples/evaluate_in_gymnasium.py"))
+        .arg(&*dir)
+        .args(["--episodes", "3", "--seed", "4", "--json"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let py: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    // Bit for bit: the same episodes from the same initial states with the same actions.
+    assert_eq!(py["returns"], eval["returns"], "python {py}\neval {eval}");
+    assert_eq!(py["steps"], eval["steps"]);
+    assert!(eval["returns"].as_array().unwrap().iter().any(|r| r.as_f64().unwrap().abs() > 1.0), "{eval}");
+}

@@ -76,10 +76,7 @@ impl Farm {
             "max_steps": self.opts.task.max_steps(),
             "arch": spec.arch,
             // A native task's reset noise, so Python workers start its episodes where Rust does.
-            "reset": self.opts.task.native().map(|t| {
-                let i = t.info();
-                serde_json::json!({"scale": i.reset_scale, "qvel": if i.reset_qvel_normal { "normal" } else { "uniform" }})
-            }),
+            "reset": self.opts.task.native().map(reset_doc),
             "normalize": self.opts.normalize,
             // Python workers compute actions bit for bit like Rust where both may share a run.
             "bitwise": self.opts.task.native().is_some(),
@@ -93,3 +90,42 @@ impl Farm {
             .map_err(|e| FarmError::Namespace(format!("cannot write {}: {e}", path.display())))
     }
 }
+
+/// A native task's reset noise as the Python side reads it (farm.json `reset`, and
+/// python/hdca_farm/native_tasks.json): `{"scale": s, "qvel": "uniform" | "normal"}`.
+pub fn reset_doc(task: hdca_tasks::TaskId) -> serde_json::Value {
+    let i = task.info();
+    serde_json::json!({"scale": i.reset_scale, "qvel": if i.reset_qvel_normal { "normal" } else { "uniform" }})
+}
+
+#[cfg(test)]
+mod tests {
+    /// What the public Python API (python/hdca_farm/api.py) needs to start a native task's episodes
+    /// where `hdca-farm eval` starts them: per task its Gymnasium id and reset noise, and the seed
+    /// path of evaluation episodes. Written by Rust into python/hdca_farm/native_tasks.json (a test
+    /// keeps the file current), so Python keeps no copy of these facts.
+    fn native_tasks_doc() -> serde_json::Value {
+        let tasks: serde_json::Map<String, serde_json::Value> = hdca_tasks::TaskId::ALL
+            .iter()
+            .map(|&t| (t.info().name.to_string(), serde_json::json!({"gym_id": t.info().gym_id, "reset": super::reset_doc(t)})))
+            .collect();
+        serde_json::json!({
+            "format": "hdca-farm-native-tasks",
+            "eval_seed_path": "derive(seed, [eval_kind, episode])",
+            "eval_kind": hdca_core::draws::kind::EVAL,
+            "tasks": tasks,
+        })
+    }
+
+    #[test]
+    fn the_python_task_file_is_what_rust_says() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../python/hdca_farm/native_tasks.json");
+        let fresh = native_tasks_doc();
+        if std::env::var_os("HDCA_REGEN_VECTORS").is_some() {
+            std::fs::write(path, serde_json::to_string_pretty(&fresh).unwrap() + "\n").unwrap();
+        }
+        let committed: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        assert_eq!(committed, fresh, "task facts changed: regenerate python/hdca_farm/native_tasks.json with HDCA_REGEN_VECTORS=1");
+    }
+}
+

@@ -1,0 +1,130 @@
+"""The public Python API: trained policies in your own loop, and a run's metrics as dicts.
+
+    import gymnasium as gym
+    import hdca_farm
+
+    policy = hdca_farm.load_policy("runs/swimmer")        # a run directory or a policy file
+    env = gym.make(policy.gym_id)                          # "Swimmer-v5"
+    for seed in hdca_farm.eval_seeds(0, episodes=10):      # the episodes of `hdca-farm eval --seed 0`
+        obs = policy.reset(env, seed)                      # where hdca-farm starts that episode
+        done = False
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(policy(obs))
+            done = terminated or truncated
+
+    rows = hdca_farm.read_metrics("runs/swimmer")          # [{"iteration": 0, "mean": ...}, ...]
+
+A native task (Hopper, Swimmer, HalfCheetah, Walker2d) starts its episodes with hdca-farm's own
+reset noise, drawn from the seed by the project's counter-based generator rather than numpy's, so
+``policy.reset`` is needed to get ``hdca-farm eval``'s returns; ``env.reset(seed=...)`` gives
+Gymnasium's own initial states, which are as valid but different. On native tasks the actions are
+computed bit for bit as in Rust. The facts used here (Gymnasium ids, reset noise, the evaluation
+seed path) come from native_tasks.json, which Rust writes (crates/hdca-farm, a test keeps it
+current).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Callable, Optional, Union
+
+import numpy as np
+
+from .draws import derive
+from .policy import Policy
+from .rollout import native_reset
+
+_NATIVE = json.loads((Path(__file__).with_name("native_tasks.json")).read_text())
+
+PathLike = Union[str, "os.PathLike[str]"]
+
+
+class LoadedPolicy:
+    """A trained policy: call it on an observation to get the action (clipped to the task's
+    bounds). ``obs_dim``, ``act_dim``, ``task`` (hdca-farm's name: ``Hopper`` or
+    ``gym:LunarLanderContinuous-v3``) and ``gym_id`` (what ``gymnasium.make`` takes)."""
+
+    def __init__(self, doc: dict, path: Path) -> None:
+        self.path = path
+        self.task: str = str(doc.get("task", ""))
+        native = _NATIVE["tasks"].get(self.task)
+        # Native tasks: Rust's operation order, so actions (and returns) are Rust's bit for bit.
+        self._policy, self._params, self._norm = Policy.from_file(doc, exact=native is not None)
+        self._views = self._policy.views(self._params)
+        self.obs_dim: int = self._policy.obs_dim
+        self.act_dim: int = self._policy.act_dim
+        if native is not None:
+            self.gym_id: str = native["gym_id"]
+        elif self.task.startswith("gym:"):
+            self.gym_id = self.task[len("gym:") :]
+        else:
+            raise ValueError(f"{path}: unknown task {self.task!r} (expected a native task or gym:<id>)")
+        self._reset: Optional[Callable[[Any, int], np.ndarray]] = native_reset(native["reset"]) if native else None
+
+    def __call__(self, obs: Any) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float64)
+        if obs.shape != (self.obs_dim,):
+            raise ValueError(f"observation of shape {obs.shape}; this policy takes ({self.obs_dim},)")
+        return self._policy.act(self._views, self._norm, obs)
+
+    def reset(self, env: Any, seed: int) -> np.ndarray:
+        """Reset ``env`` to the initial state hdca-farm uses for ``seed`` and return the
+        observation: its own reset noise on native tasks, ``env.reset(seed=seed)`` otherwise."""
+        if self._reset is not None:
+            return np.asarray(self._reset(env, seed), dtype=np.float64)
+        return np.asarray(env.reset(seed=seed)[0], dtype=np.float64)
+
+    def __repr__(self) -> str:
+        return f"LoadedPolicy(task={self.task!r}, obs_dim={self.obs_dim}, act_dim={self.act_dim}, path={str(self.path)!r})"
+
+
+def load_policy(path: PathLike) -> LoadedPolicy:
+    """A policy from a policy file, or from a run directory (its current ``policy.json``)."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "policy.json"
+    try:
+        doc = json.loads(p.read_text())
+    except OSError as e:
+        raise ValueError(f"cannot read the policy file {p}: {e.strerror}") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{p}: not JSON ({e})") from None
+    if not isinstance(doc, dict) or doc.get("format") != "hdca-farm-policy":
+        raise ValueError(f"{p}: not an hdca-farm policy file (its format must be \"hdca-farm-policy\")")
+    try:
+        return LoadedPolicy(doc, p)
+    except (KeyError, TypeError) as e:
+        raise ValueError(f"{p}: a malformed policy file ({type(e).__name__}: {e})") from None
+
+
+def eval_seeds(seed: int, episodes: int) -> list[int]:
+    """The episode seeds of ``hdca-farm eval --seed SEED --episodes EPISODES``."""
+    if episodes < 0:
+        raise ValueError("episodes must be >= 0")
+    return [derive(int(seed), [int(_NATIVE["eval_kind"]), e]) for e in range(episodes)]
+
+
+def read_metrics(run_dir: PathLike) -> list[dict]:
+    """A run's metrics.jsonl as a list of dicts, one per iteration (``pandas.DataFrame(rows)``
+    makes a table of it). A last line cut short by a crash is skipped; any other bad line is an
+    error naming it."""
+    path = Path(run_dir) / "metrics.jsonl"
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ValueError(f"cannot read {path}: {e.strerror}") from None
+    lines = text.splitlines()
+    rows = []
+    for i, line in enumerate(lines, 1):
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as e:
+            if i == len(lines) and not text.endswith("\n"):
+                break
+            raise ValueError(f"{path}:{i}: not a metrics line ({e})") from None
+        if not isinstance(row, dict):
+            raise ValueError(f"{path}:{i}: not a metrics line (a JSON object)")
+        rows.append(row)
+    return rows
