@@ -1,7 +1,8 @@
 //! `hdca-farm eval`: run a saved policy for N episodes and report the returns. Native tasks run
 //! in this process; a `gym:` task runs its episodes on one Python worker (a one-slot farm).
+//! With `--video` the provisioned Python renders the same episodes (python/hdca_farm/video.py).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use hdca_core::draws::{derive, kind};
 use hdca_core::{EvalRequest, Proposal};
@@ -11,8 +12,8 @@ use serde_json::json;
 
 use hdca_run::UserError;
 
-/// Episode returns of a policy file on a task.
-pub fn run(task: &str, policy: &Path, episodes: usize, seed: u64, as_json: bool) -> anyhow::Result<()> {
+/// The policy file read and checked against the task `--env` names (or the run's).
+fn checked(task: &str, policy: &Path, episodes: usize) -> anyhow::Result<(TaskRef, PolicyFile)> {
     let task_ref = hdca_run::settings::resolve_task(task)?;
     if episodes == 0 || episodes > hdca_core::config::limits::MAX_ROLLOUTS {
         let max = hdca_core::config::limits::MAX_ROLLOUTS;
@@ -28,6 +29,12 @@ pub fn run(task: &str, policy: &Path, episodes: usize, seed: u64, as_json: bool)
         ))
         .into());
     }
+    Ok((task_ref, doc))
+}
+
+/// Episode returns of a policy file on a task.
+pub fn run(task: &str, policy: &Path, episodes: usize, seed: u64, as_json: bool) -> anyhow::Result<()> {
+    let (task_ref, doc) = checked(task, policy, episodes)?;
     let (spec, params, norm) = doc
         .into_parts(task_ref.obs_dim(), task_ref.act_dim())
         .map_err(|why| UserError(format!("policy file {}: {why}", policy.display())))?;
@@ -87,4 +94,95 @@ fn gym_name(name: &str) -> String {
         Ok(t) => t.info().gym_id.to_string(),
         Err(_) => name.strip_prefix("gym:").unwrap_or(name).to_string(),
     }
+}
+
+/// `eval --video`: where the frames go and their size.
+pub struct Video {
+    /// The video file.
+    pub out: PathBuf,
+    /// Frame width (MuJoCo tasks).
+    pub width: Option<u32>,
+    /// Frame height (MuJoCo tasks).
+    pub height: Option<u32>,
+}
+
+/// The exit code of `python -m hdca_farm.video` when offscreen GL cannot start.
+const NO_GL: i32 = 3;
+
+/// Render eval's episodes into a video with the provisioned Python (python/hdca_farm/video.py),
+/// which also prints eval's summary: the same episodes, initial states and actions, so the same
+/// returns. MuJoCo renders through EGL, or OSMesa when EGL cannot start; a `MUJOCO_GL` the user
+/// set is used alone.
+pub fn run_video(
+    task: &str,
+    policy: &Path,
+    episodes: usize,
+    seed: u64,
+    as_json: bool,
+    v: &Video,
+) -> anyhow::Result<()> {
+    checked(task, policy, episodes)?;
+    for (name, px) in [("--width", v.width), ("--height", v.height)] {
+        if let Some(px) = px
+            && (!(16..=4096).contains(&px) || px % 2 == 1)
+        {
+            return Err(UserError(format!("{name} {px}: frames must be 16..=4096 pixels and even (H.264)")).into());
+        }
+    }
+    if let Some(dir) = v.out.parent().filter(|d| !d.as_os_str().is_empty())
+        && !dir.is_dir()
+    {
+        return Err(UserError(format!("--video {}: no directory {}", v.out.display(), dir.display())).into());
+    }
+    let user_gl = std::env::var("MUJOCO_GL").ok().filter(|g| !g.is_empty());
+    let tries: Vec<String> = match &user_gl {
+        Some(g) => vec![g.clone()],
+        None => vec!["egl".into(), "osmesa".into()],
+    };
+    let mut causes = Vec::new();
+    for gl in &tries {
+        let mut cmd = std::process::Command::new(hdca_tasks::python_exe());
+        cmd.args(["-m", "hdca_farm.video", "--policy"]).arg(policy).arg("--out").arg(&v.out);
+        cmd.args(["--episodes", &episodes.to_string(), "--seed", &seed.to_string()]);
+        if let Some(w) = v.width {
+            cmd.args(["--width", &w.to_string()]);
+        }
+        if let Some(h) = v.height {
+            cmd.args(["--height", &h.to_string()]);
+        }
+        if as_json {
+            cmd.arg("--json");
+        }
+        // Stdout (eval's summary) passes through; stderr is kept, so that a GL that cannot start
+        // ends as one line of ours instead of a loader's warnings.
+        cmd.env("MUJOCO_GL", gl).env("PYOPENGL_PLATFORM", gl).stderr(std::process::Stdio::piped());
+        let out = cmd.output().map_err(|e| {
+            UserError(format!(
+                "cannot run {} ({e}); run scripts/provision or set HDCA_FARM_PYTHON",
+                hdca_tasks::python_exe().display()
+            ))
+        })?;
+        let err = String::from_utf8_lossy(&out.stderr);
+        if out.status.code() != Some(NO_GL) {
+            use std::io::Write;
+            let _ = std::io::stdout().write_all(&out.stdout);
+            eprint!("{err}");
+        }
+        match out.status.code() {
+            Some(0) => return Ok(()),
+            Some(NO_GL) => {
+                let prefix = format!("cannot render offscreen with MUJOCO_GL={gl}: ");
+                let why = err.lines().rev().find_map(|l| l.split_once(&prefix).map(|(_, w)| w.to_string()));
+                causes.push(format!("{gl}: {}", why.unwrap_or_else(|| "no reason given".into())));
+            }
+            Some(2) => return Err(UserError("the video renderer refused its arguments (above)".into()).into()),
+            _ => anyhow::bail!("the video renderer failed ({}; its messages are above)", out.status),
+        }
+    }
+    anyhow::bail!(
+        "cannot render offscreen (tried MUJOCO_GL={}): install Mesa's EGL (Debian: apt-get install libegl1 libgl1-mesa-dri) \
+         or OSMesa (apt-get install libosmesa6) [{}]",
+        tries.join(", then "),
+        causes.join("; ")
+    )
 }

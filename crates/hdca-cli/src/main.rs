@@ -180,15 +180,25 @@ enum Command {
         /// Policy file (JSON, see README).
         #[arg(long)]
         policy: Option<PathBuf>,
-        /// Episodes to run.
-        #[arg(long, default_value_t = 10)]
-        episodes: usize,
+        /// Episodes to run [default: 10; 1 with --video].
+        #[arg(long)]
+        episodes: Option<usize>,
         /// Seed of the episodes' initial states.
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Print one JSON object on stdout instead of text.
         #[arg(long)]
         json: bool,
+        /// Also render the episodes offscreen into this video (.mp4, .webm or .gif), through
+        /// Gymnasium's rgb_array rendering in the provisioned Python (MuJoCo: EGL, else OSMesa).
+        #[arg(long)]
+        video: Option<PathBuf>,
+        /// Video frame width in pixels (MuJoCo tasks) [default: 480].
+        #[arg(long, requires = "video")]
+        width: Option<u32>,
+        /// Video frame height in pixels (MuJoCo tasks) [default: 480].
+        #[arg(long, requires = "video")]
+        height: Option<u32>,
     },
 }
 
@@ -289,7 +299,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             hdca_farm::worker::run(&args)?;
             Ok(())
         }
-        Command::Eval { run_dir, env, policy, episodes, seed, json } => {
+        Command::Eval { run_dir, env, policy, episodes, seed, json, video, width, height } => {
             let (env, policy) = match (run_dir, env, policy) {
                 (Some(dir), env, None) => {
                     let cfg = settings::ConfigFile::read(&RunDir::at(&dir).config())?;
@@ -300,7 +310,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     return Err(UserError("give a run directory, or both --env and --policy".into()).into());
                 }
             };
-            eval::run(&env, &policy, episodes, seed, json)
+            match video {
+                Some(out) => {
+                    let v = eval::Video { out, width, height };
+                    eval::run_video(&env, &policy, episodes.unwrap_or(1), seed, json, &v)
+                }
+                None => eval::run(&env, &policy, episodes.unwrap_or(10), seed, json),
+            }
         }
     }
 }

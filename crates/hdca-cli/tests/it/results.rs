@@ -184,3 +184,60 @@ fn the_python_api_example_gets_the_returns_of_eval() {
     assert_eq!(py["steps"], eval["steps"]);
     assert!(eval["returns"].as_array().unwrap().iter().any(|r| r.as_f64().unwrap().abs() > 1.0), "{eval}");
 }
+
+#[test]
+fn eval_renders_a_video_of_its_episodes() {
+    let dir = tmp_dir!("video");
+    let o = bin()
+        .args(["train", "--env", "Hopper", "--max-iterations", "1", "--candidates", "4", "--run-dir"])
+        .arg(&*dir)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let mp4 = dir.join("hop.mp4");
+    let o = bin()
+        .arg("eval")
+        .arg(&*dir)
+        .args(["--json", "--width", "64", "--height", "48", "--video"])
+        .arg(&mp4)
+        .env_remove("MUJOCO_GL")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let doc: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    // The episode is eval's own: the same return as without the video.
+    let plain = bin().arg("eval").arg(&*dir).args(["--episodes", "1", "--json"]).output().unwrap();
+    let plain: serde_json::Value = serde_json::from_slice(&plain.stdout).unwrap();
+    assert_eq!(doc["returns"], plain["returns"], "{doc}\n{plain}");
+    let steps = doc["steps"][0].as_u64().unwrap();
+    let o = python().arg(root().join("tests/python/tools/video_frames.py")).arg(&mp4).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    // The initial state, then one frame per step.
+    assert_eq!(v["frames"].as_u64().unwrap(), steps + 1, "{v}");
+    assert_eq!((v["width"].as_u64().unwrap(), v["height"].as_u64().unwrap()), (64, 48), "{v}");
+    assert!(v["distinct"].as_u64().unwrap() > steps / 2, "the frames hardly change: {v}");
+
+    // No usable GL: exit 1 and one line saying what to install.
+    let o = bin()
+        .arg("eval")
+        .arg(&*dir)
+        .arg("--video")
+        .arg(dir.join("x.mp4"))
+        .env("MUJOCO_GL", "glfw")
+        .env("DISPLAY", ":12345")
+        .env_remove("WAYLAND_DISPLAY")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("cannot render offscreen (tried MUJOCO_GL=glfw)") && stderr(&o).contains("apt-get install"),
+        "{}",
+        stderr(&o)
+    );
+    assert_eq!(stderr(&o).trim_end().lines().count(), 1, "{}", stderr(&o));
+    // Bad sizes are refused before anything runs.
+    let o = bin().arg("eval").arg(&*dir).args(["--width", "63", "--video"]).arg(dir.join("y.mp4")).output().unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--width 63"), "{}", stderr(&o));
+}

@@ -107,7 +107,12 @@ mod tests {
     fn native_tasks_doc() -> serde_json::Value {
         let tasks: serde_json::Map<String, serde_json::Value> = hdca_tasks::TaskId::ALL
             .iter()
-            .map(|&t| (t.info().name.to_string(), serde_json::json!({"gym_id": t.info().gym_id, "reset": super::reset_doc(t)})))
+            .map(|&t| {
+                (
+                    t.info().name.to_string(),
+                    serde_json::json!({"gym_id": t.info().gym_id, "reset": super::reset_doc(t)}),
+                )
+            })
             .collect();
         serde_json::json!({
             "format": "hdca-farm-native-tasks",
@@ -125,7 +130,9 @@ mod tests {
             std::fs::write(path, serde_json::to_string_pretty(&fresh).unwrap() + "\n").unwrap();
         }
         let committed: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-        assert_eq!(committed, fresh, "task facts changed: regenerate python/hdca_farm/native_tasks.json with HDCA_REGEN_VECTORS=1");
+        assert_eq!(
+            committed, fresh,
+            "task facts changed: regenerate python/hdca_farm/native_tasks.json with HDCA_REGEN_VECTORS=1"
+        );
     }
 }
-
