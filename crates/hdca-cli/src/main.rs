@@ -7,8 +7,10 @@
 //! benchmark harness is a binary of its own (`hdca-bench`).
 
 mod eval;
+mod plot;
 mod runs;
 mod status;
+mod summary;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -17,7 +19,7 @@ use clap::{Parser, Subcommand};
 use hdca_core::Algorithm;
 use hdca_run::session::{self, ResumeOptions};
 use hdca_run::settings::{self, Overrides};
-use hdca_run::{RunDir, Shape, UserError, train};
+use hdca_run::{RunDir, Shape, UserError};
 
 #[derive(Parser)]
 #[command(name = "hdca-farm", version, about = "Train control policies with Hypothesis-test Driven Coordinate Ascent")]
@@ -247,16 +249,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 )
                 .into());
             }
-            print_summary(&session::start(&args.overrides(), args.run_dir.clone(), workers.shape())?);
+            summary::print(&session::start(&args.overrides(), args.run_dir.clone(), workers.shape())?);
             Ok(())
         }
         Command::Train(args) => {
-            print_summary(&session::start(&args.overrides(), args.run_dir.clone(), Shape::default())?);
+            summary::print(&session::start(&args.overrides(), args.run_dir.clone(), Shape::default())?);
             Ok(())
         }
         Command::Resume { run_dir, workers, max_iterations, max_env_steps, force_config } => {
             let opts = ResumeOptions { max_iterations, max_env_steps, force_config };
-            print_summary(&session::resume(&run_dir, workers.shape(), opts)?);
+            summary::print(&session::resume(&run_dir, workers.shape(), opts)?);
             Ok(())
         }
         Command::Status { run_dir, json } => {
@@ -275,18 +277,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             eprintln!("wrote {} ({} policy for {})", out.display(), if best { "best" } else { "current" }, doc.task);
             Ok(())
         }
-        Command::Plot { run_dirs, out, x, group } => {
-            use hdca_run::curves;
-            let x: curves::XAxis = x.parse().map_err(UserError)?;
-            let runs = run_dirs
-                .iter()
-                .map(|d| curves::read_run(d, x).map_err(|e| UserError(format!("{e:#}"))))
-                .collect::<Result<Vec<_>, _>>()?;
-            let chart = curves::chart(&runs, x, group);
-            hdca_plot::render(&chart, &out, curves::SIZE).map_err(|e| UserError(e.to_string()))?;
-            eprintln!("wrote {} ({} run{})", out.display(), runs.len(), if runs.len() == 1 { "" } else { "s" });
-            Ok(())
-        }
+        Command::Plot { run_dirs, out, x, group } => plot::run(&run_dirs, &out, &x, group),
         Command::Worker { run_id, slot, env, arch, normalize } => {
             let task = env.parse().map_err(|e: hdca_tasks::TaskError| UserError(e.to_string()))?;
             let args = hdca_farm::WorkerArgs {
@@ -327,64 +318,6 @@ fn quiet_broken_pipe() {
     use nix::sys::signal::{SigHandler, Signal, signal};
     // SAFETY: the default disposition installs no handler code.
     let _ = unsafe { signal(Signal::SIGPIPE, SigHandler::SigDfl) };
-}
-
-/// One JSON line on stdout: where the run is and how it ended (stdout stays data only); then a
-/// short summary for a person on stderr.
-fn print_summary(summary: &train::Summary) {
-    let last = summary.last.as_ref();
-    println!(
-        "{}",
-        serde_json::json!({
-            "run_dir": summary.run_dir.display().to_string(),
-            "iterations": summary.iterations,
-            "last_mean": last.map(|r| r.current.mean),
-            "last_std": last.map(|r| r.current.std()),
-            "stop": last.and_then(|r| r.stop.as_ref()).map(|s| s.to_string()),
-            "verified": train::verified_json(last.and_then(|r| r.stop.as_ref())),
-            "env_steps": last.map(|r| r.env_steps),
-        })
-    );
-    human_summary(summary);
-}
-
-fn human_summary(summary: &train::Summary) {
-    let dir = &summary.run_dir;
-    let rd = RunDir::at(dir);
-    let doc = match status::describe(dir) {
-        Ok(status::Described::Run(doc, _)) => doc,
-        _ => return,
-    };
-    let last = summary.last.as_ref();
-    let num = |k: &str| doc[k].as_f64();
-    eprintln!("\n{}", last.and_then(|r| r.stop.as_ref()).map_or("stopped".into(), |s| format!("finished: {s}")));
-    if let Some(r) = last {
-        let verified = train::verified_json(r.stop.as_ref());
-        let v = Some(&verified).filter(|v| !v.is_null()).map_or(String::new(), |v| {
-            format!(
-                "; {} fresh episodes: {:.1} ± {:.1}",
-                v["episodes"],
-                v["mean"].as_f64().unwrap_or(f64::NAN),
-                v["std"].as_f64().unwrap_or(f64::NAN)
-            )
-        });
-        eprintln!("  final        {:.1} ± {:.1} over the iteration's rollouts{v}", r.current.mean, r.current.std());
-    }
-    if let (Some(best), Some(at)) = (num("best_mean_minus_std"), doc["best_iteration"].as_u64()) {
-        eprintln!("  best         mean − std {best:.1} at iteration {at}");
-    }
-    eprintln!(
-        "  spent        {:.2}M env steps, {} iterations, {} wall time",
-        num("env_steps").unwrap_or(0.0) / 1e6,
-        summary.iterations,
-        train::hms(num("elapsed_s").unwrap_or(0.0))
-    );
-    eprintln!("  policy       {} (best so far: {})", rd.policy().display(), rd.best().display());
-    if rd.curve().is_file() {
-        eprintln!("  curve        {}", rd.curve().display());
-    }
-    eprintln!("  metrics      {}", rd.metrics().display());
-    eprintln!("  tensorboard  tensorboard --logdir {}", rd.tensorboard().display());
 }
 
 fn main() -> ExitCode {
