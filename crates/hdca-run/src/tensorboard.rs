@@ -8,6 +8,9 @@ use std::io::BufWriter;
 use std::path::Path;
 
 use serde_json::Value;
+use tfrecord::protobuf::event::What;
+use tfrecord::protobuf::session_log::SessionStatus;
+use tfrecord::protobuf::{Event, SessionLog};
 use tfrecord::{EventWriter, EventWriterConfig};
 
 use crate::RunDir;
@@ -40,12 +43,29 @@ pub struct Scalars {
 
 impl Scalars {
     /// A new event file in `RUN/tensorboard/` (TensorBoard's file naming: prefix, time, host, and
-    /// the pid, so that two sessions in one second never share a file).
-    pub fn open(run_dir: &Path) -> Scalars {
+    /// the pid, so that two sessions in one second never share a file), for a session whose
+    /// first iteration is `first_iteration`.
+    ///
+    /// The file opens with a session-start event at that step. A session that was killed wrote
+    /// scalars for iterations its resume redoes (from the last checkpoint); on the start event
+    /// TensorBoard drops those, as it does for a restarted TensorFlow job, so each step shows once.
+    pub fn open(run_dir: &Path, first_iteration: u64) -> Scalars {
         let dir = RunDir::at(run_dir).tensorboard();
         let prefix = format!("{}/events.out.tfevents", dir.display());
         let writer = std::fs::create_dir_all(&dir).map_err(|e| e.to_string()).and_then(|_| {
             EventWriter::from_prefix(prefix, format!(".{}", std::process::id()), EventWriterConfig::default())
+                .map_err(|e| e.to_string())
+        });
+        let writer = writer.and_then(|mut w| {
+            let wall = now();
+            let start =
+                |what| Event { wall_time: wall, step: first_iteration as i64, what: Some(what), source_metadata: None };
+            w.write_event(start(What::FileVersion("brain.Event:2".into())))
+                .and_then(|_| {
+                    let log = SessionLog { status: SessionStatus::Start as i32, ..Default::default() };
+                    w.write_event(start(What::SessionLog(log)))
+                })
+                .map(|_| w)
                 .map_err(|e| e.to_string())
         });
         match writer {
@@ -64,7 +84,7 @@ impl Scalars {
     pub fn write(&mut self, line: &Value) {
         let Some(w) = self.writer.as_mut() else { return };
         let step = line["iteration"].as_i64().unwrap_or(0);
-        let wall = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
+        let wall = now();
         for (tag, pointer) in SCALARS {
             let value = match line.pointer(pointer) {
                 Some(Value::Bool(b)) => f64::from(u8::from(*b)),
@@ -81,4 +101,9 @@ impl Scalars {
             }
         }
     }
+}
+
+/// Seconds since the epoch, as event files record wall time.
+fn now() -> f64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())
 }

@@ -237,7 +237,7 @@ pub fn run(
     write_checkpoint(settings, run_dir, &s, s.elapsed_before, evaluator)?;
     let mut last = None;
     let mut curve = crate::curves::CurveTicker::default();
-    let mut scalars = crate::tensorboard::Scalars::open(run_dir);
+    let mut scalars = crate::tensorboard::Scalars::open(run_dir, s.opt.iteration());
     let budget = Budget::new(&settings.hdca.termination, s.opt.iteration(), s.opt.state().env_steps);
     // A live progress bar when a person watches; plain per-iteration lines otherwise.
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());

@@ -79,7 +79,15 @@ fn plot_names_what_is_wrong() {
 fn tensorboard_reads_the_scalars_of_metrics_jsonl() {
     let dir = tmp_dir!("tensorboard");
     swimmer(&dir, "1");
-    // A resumed session adds its own event file; TensorBoard reads the folder as one run.
+    // As after a kill: the newest checkpoints are gone, so the resume redoes iterations 2 and 3,
+    // whose scalars the first event file already holds. The resumed session adds its own file,
+    // and TensorBoard must show every iteration once.
+    let mut ckpts: Vec<_> = std::fs::read_dir(dir.join("checkpoints")).unwrap().map(|e| e.unwrap().path()).collect();
+    ckpts.sort();
+    assert!(ckpts.last().unwrap().ends_with("iter-00000004.json"), "{ckpts:?}");
+    for c in &ckpts[ckpts.len() - 2..] {
+        std::fs::remove_file(c).unwrap();
+    }
     let o = bin().arg("resume").arg(&*dir).args(["--max-iterations", "6"]).output().unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
     let files = std::fs::read_dir(dir.join("tensorboard")).unwrap().count();
