@@ -304,8 +304,9 @@ fn a_run_directory_replaced_under_a_live_run_stops_that_run_and_is_left_to_the_n
         .unwrap();
     wait_for("1 iteration(s) in metrics.jsonl", || metrics_lines(&dir) >= 1);
     // Delete the directory under the live run and start another run at the same path: the lock
-    // of the new directory is a new file, so the second run gets it.
-    std::fs::remove_dir_all(&dir).unwrap();
+    // of the new directory is a new file, so the second run gets it. The live run may add a
+    // file while the directory is being removed (as under `rm -rf`): remove again until gone.
+    wait_for("the run directory removed", || std::fs::remove_dir_all(&dir).is_ok() || !dir.exists());
     let o = bin()
         .args(["--log-level", "warn", "train", "--env", "Swimmer", "--max-iterations", "3", "--candidates", "4"])
         .arg("--run-dir")
