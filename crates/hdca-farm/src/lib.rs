@@ -27,9 +27,12 @@ pub enum FarmError {
     /// Bad farm settings.
     #[error("{0}")]
     Config(String),
-    /// iceoryx2 refused something.
+    /// iceoryx2 refused something (its own error is the source).
     #[error("iceoryx2: {0}")]
-    Ipc(String),
+    Ipc(#[from] IpcError),
+    /// A message was sent but no subscriber was there to get it.
+    #[error("iceoryx2: a message reached no subscriber")]
+    Undelivered,
     /// The run's namespace folder could not be made or is not safe to use (see
     /// [`hdca_proto::ensure_iox_root`]).
     #[error("{0}")]
@@ -63,18 +66,35 @@ pub enum FarmError {
     Interrupted,
 }
 
+/// An iceoryx2 call that failed: what the farm was doing, with iceoryx2's error as the source
+/// (kept typed, so a caller can walk `source()` instead of parsing a string).
+#[derive(Debug, thiserror::Error)]
+#[error("{op}: {source}")]
+pub struct IpcError {
+    /// What the farm was doing.
+    pub op: &'static str,
+    /// iceoryx2's error.
+    #[source]
+    pub source: Box<dyn std::error::Error + Send + Sync + 'static>,
+}
+
+/// `map_err` adapter: an iceoryx2 error, with what was being done, as a [`FarmError::Ipc`].
+pub(crate) fn ipc<E: std::error::Error + Send + Sync + 'static>(op: &'static str) -> impl FnOnce(E) -> FarmError {
+    move |e| FarmError::Ipc(IpcError { op, source: Box::new(e) })
+}
+
 /// Loan a slice, fill it with `words`, send. Shared by worker and supervisor.
 pub(crate) fn send_words<H: std::fmt::Debug + ZeroCopySend + Default + Copy>(
     publisher: &iceoryx2::port::publisher::Publisher<ipc::Service, [u64], H>,
     header: H,
     words: &[u64],
 ) -> Result<(), FarmError> {
-    let mut sample = publisher.loan_slice_uninit(words.len()).map_err(|e| FarmError::Ipc(format!("loan: {e:?}")))?;
+    let mut sample = publisher.loan_slice_uninit(words.len()).map_err(ipc("loan a sample"))?;
     *sample.user_header_mut() = header;
     let sample = sample.write_from_slice(words);
-    let delivered = sample.send().map_err(|e| FarmError::Ipc(format!("send: {e:?}")))?;
+    let delivered = sample.send().map_err(ipc("send a sample"))?;
     if delivered == 0 {
-        return Err(FarmError::Ipc("message reached no subscriber".into()));
+        return Err(FarmError::Undelivered);
     }
     Ok(())
 }

@@ -11,7 +11,7 @@ use hdca_tasks::{Runner, TaskId, models_dir};
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 
-use crate::{FarmError, send_words};
+use crate::{FarmError, ipc, send_words};
 
 /// What a worker is started with (from the hidden `worker` subcommand's flags).
 #[derive(Clone, Debug)]
@@ -95,17 +95,20 @@ fn inject(kind: &str) {
     }
 }
 
-fn open_retry<T, E: std::fmt::Debug>(what: &str, mut f: impl FnMut() -> Result<T, E>) -> Result<T, FarmError> {
+fn open_retry<T, E: std::error::Error + Send + Sync + 'static>(
+    what: &'static str,
+    mut f: impl FnMut() -> Result<T, E>,
+) -> Result<T, FarmError> {
     // The supervisor creates every service before it starts us, so this only rides out races.
-    let mut last = None;
-    for _ in 0..200 {
+    let mut tries = 0;
+    loop {
         match f() {
             Ok(v) => return Ok(v),
-            Err(e) => last = Some(format!("{e:?}")),
+            Err(e) if tries == 199 => return Err(ipc(what)(e)),
+            Err(_) => tries += 1,
         }
         std::thread::sleep(Duration::from_millis(10));
     }
-    Err(FarmError::Ipc(format!("worker could not open {what}: {}", last.unwrap_or_default())))
 }
 
 /// Serve jobs until shutdown. Returns Ok on an orderly stop.
@@ -123,35 +126,35 @@ pub fn run(args: &WorkerArgs) -> Result<(), FarmError> {
     let mut runner = Runner::new(task, spec, args.normalize);
 
     let cfg = run_config(&args.run_id);
-    let ipc = |e: &dyn std::fmt::Debug| FarmError::Ipc(format!("{e:?}"));
     let node = NodeBuilder::new()
-        .name(&NodeName::new(&format!("worker-{}", args.slot)).map_err(|e| ipc(&e))?)
+        .name(&NodeName::new(&format!("worker-{}", args.slot)).map_err(ipc("name the worker node"))?)
         .config(&cfg)
         .create::<ipc::Service>()
-        .map_err(|e| ipc(&e))?;
-    let inbox_name = ServiceName::new(&inbox_service(args.slot)).map_err(|e| ipc(&e))?;
-    let results_name = ServiceName::new(RESULTS_SERVICE).map_err(|e| ipc(&e))?;
-    let inbox = open_retry("inbox", || {
+        .map_err(ipc("create the worker node"))?;
+    let inbox_name = ServiceName::new(&inbox_service(args.slot)).map_err(ipc("name the inbox service"))?;
+    let results_name = ServiceName::new(RESULTS_SERVICE).map_err(ipc("name the results service"))?;
+    let inbox = open_retry("open the inbox", || {
         node.service_builder(&inbox_name).publish_subscribe::<[u64]>().user_header::<InHeader>().open()
     })?;
-    let inbox_ev = open_retry("inbox event", || node.service_builder(&inbox_name).event().open())?;
-    let results = open_retry("results", || {
+    let inbox_ev = open_retry("open the inbox event", || node.service_builder(&inbox_name).event().open())?;
+    let results = open_retry("open the results service", || {
         node.service_builder(&results_name).publish_subscribe::<[u64]>().user_header::<OutHeader>().open()
     })?;
-    let results_ev = open_retry("results event", || node.service_builder(&results_name).event().open())?;
-    let sub = inbox.subscriber_builder().create().map_err(|e| ipc(&e))?;
-    let listener = inbox_ev.listener_builder().create().map_err(|e| ipc(&e))?;
+    let results_ev = open_retry("open the results event", || node.service_builder(&results_name).event().open())?;
+    let sub = inbox.subscriber_builder().create().map_err(ipc("subscribe to the inbox"))?;
+    let listener = inbox_ev.listener_builder().create().map_err(ipc("listen for inbox events"))?;
     let publisher = results
         .publisher_builder()
         .initial_max_slice_len(64)
         .allocation_strategy(AllocationStrategy::PowerOfTwo)
         .create()
-        .map_err(|e| ipc(&e))?;
-    let notifier = results_ev.notifier_builder().default_event_id(EVENT_RESULT).create().map_err(|e| ipc(&e))?;
+        .map_err(ipc("publish results"))?;
+    let notifier =
+        results_ev.notifier_builder().default_event_id(EVENT_RESULT).create().map_err(ipc("notify result events"))?;
 
     let send = |h: OutHeader, words: &[u64]| -> Result<(), FarmError> {
         send_words(&publisher, h, words)?;
-        notifier.notify().map_err(|e| FarmError::Ipc(format!("{e:?}")))?;
+        notifier.notify().map_err(ipc("notify the supervisor"))?;
         Ok(())
     };
     let base_header = OutHeader {
@@ -174,13 +177,13 @@ pub fn run(args: &WorkerArgs) -> Result<(), FarmError> {
     let mut stop = false;
     let mut failure: Option<FarmError> = None;
 
-    let waitset = WaitSetBuilder::new().create::<ipc::Service>().map_err(|e| ipc(&e))?;
-    let guard = waitset.attach_notification(&listener).map_err(|e| ipc(&e))?;
+    let waitset = WaitSetBuilder::new().create::<ipc::Service>().map_err(ipc("create the worker's waitset"))?;
+    let guard = waitset.attach_notification(&listener).map_err(ipc("attach the inbox listener"))?;
     let mut handle = || -> Result<bool, FarmError> {
         // Level-triggered: drain the listener, then every waiting message.
-        listener.try_wait(|_| {}).map_err(|e| FarmError::Ipc(format!("{e:?}")))?;
+        listener.try_wait(|_| {}).map_err(ipc("drain inbox events"))?;
         loop {
-            let Some(sample) = sub.receive().map_err(|e| FarmError::Ipc(format!("{e:?}")))? else { return Ok(false) };
+            let Some(sample) = sub.receive().map_err(ipc("receive a job"))? else { return Ok(false) };
             let h = *sample.user_header();
             if h.protocol != PROTOCOL_VERSION {
                 let (len, w) = encode_text(&format!(
@@ -275,7 +278,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), FarmError> {
             Ok(WaitSetRunResult::TerminationRequest) => return Ok(()),
             Ok(_) if stop => return Ok(()),
             Ok(_) => {}
-            Err(e) => return Err(FarmError::Ipc(format!("worker wait failed: {e:?}"))),
+            Err(e) => return Err(ipc("wait for jobs")(e)),
         }
     }
 }

@@ -8,8 +8,9 @@ use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 
 use super::pool::{Fault, Held, Slot, pid_alive, proc_start_time, refuse};
-use super::{Farm, MAX_ATTEMPTS, ipc_err};
+use super::{Farm, MAX_ATTEMPTS};
 use crate::FarmError;
+use crate::ipc;
 
 /// The process that sent a sample, as iceoryx2 recorded it (the pid inside the sending node's
 /// unique id), not as the message's own header claims.
@@ -35,10 +36,12 @@ impl Farm {
         );
         let ports = self.ports.as_mut().expect("ports");
         {
-            let waitset = WaitSetBuilder::new().create::<ipc::Service>().map_err(ipc_err)?;
-            let _guard = waitset.attach_notification(&ports.listener).map_err(ipc_err)?;
-            let r =
-                waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout).map_err(ipc_err)?;
+            let waitset =
+                WaitSetBuilder::new().create::<ipc::Service>().map_err(ipc("create the supervisor's waitset"))?;
+            let _guard = waitset.attach_notification(&ports.listener).map_err(ipc("attach the results listener"))?;
+            let r = waitset
+                .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout)
+                .map_err(ipc("wait for results"))?;
             // Only a real SIGINT/SIGTERM stops the run. `Interrupt` is any EINTR, e.g. SIGCONT
             // after a Ctrl-Z or `kill -STOP`; a termination signal shows as TerminationRequest
             // on the next wait (iceoryx2 checks its flag first), so just go round again.
@@ -46,9 +49,9 @@ impl Farm {
                 return Err(FarmError::Interrupted);
             }
         }
-        ports.listener.try_wait(|_| {}).map_err(ipc_err)?;
+        ports.listener.try_wait(|_| {}).map_err(ipc("drain result events"))?;
         let mut dropped: Vec<String> = Vec::new();
-        while let Some(sample) = ports.results.receive().map_err(ipc_err)? {
+        while let Some(sample) = ports.results.receive().map_err(ipc("receive a result"))? {
             let h = *sample.user_header();
             let sender = sender_pid(sample.header());
             let words = sample.payload().to_vec();

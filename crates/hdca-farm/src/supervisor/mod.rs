@@ -142,10 +142,6 @@ pub const MAX_ATTEMPTS: u32 = 3;
 /// Replacements dying before their handshake, in a row, that make a crash loop.
 pub const MAX_EARLY_DEATHS: u32 = 3;
 
-fn ipc_err(e: impl std::fmt::Debug) -> FarmError {
-    FarmError::Ipc(format!("{e:?}"))
-}
-
 impl Farm {
     /// Create the run's services, start the workers and wait for each one's handshake.
     pub fn start(opts: FarmOptions) -> Result<Farm, FarmError> {

@@ -15,7 +15,8 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
 
-use super::{Farm, MAX_EARLY_DEATHS, ipc_err};
+use super::{Farm, MAX_EARLY_DEATHS};
+use crate::ipc;
 use crate::{FarmError, WorkerArgs, send_words};
 
 /// A job a worker holds: the job's id (unique in the run) and the request it evaluates.
@@ -110,11 +111,11 @@ impl Farm {
         let n = self.opts.workers + self.opts.external;
         let cfg = run_config(&self.run_id);
         let node = NodeBuilder::new()
-            .name(&NodeName::new("supervisor").map_err(ipc_err)?)
+            .name(&NodeName::new("supervisor").map_err(ipc("name the supervisor node"))?)
             .config(&cfg)
             .create::<ipc::Service>()
-            .map_err(ipc_err)?;
-        let results_name = ServiceName::new(RESULTS_SERVICE).map_err(ipc_err)?;
+            .map_err(ipc("create the supervisor node"))?;
+        let results_name = ServiceName::new(RESULTS_SERVICE).map_err(ipc("name the results service"))?;
         // Every in-flight job's result plus each worker's hello fits: no result can be dropped or
         // overwritten (safe overflow off), and no worker ever blocks on a full queue.
         let buffer = n * (self.opts.depth + 2) + 4;
@@ -131,7 +132,7 @@ impl Farm {
             .history_size(0)
             .enable_safe_overflow(false)
             .create()
-            .map_err(ipc_err)?;
+            .map_err(ipc("create the results service"))?;
         let results_ev = node
             .service_builder(&results_name)
             .event()
@@ -139,9 +140,9 @@ impl Farm {
             .max_listeners(1)
             .max_nodes(n + 6)
             .create()
-            .map_err(ipc_err)?;
-        let sub = results.subscriber_builder().buffer_size(buffer).create().map_err(ipc_err)?;
-        let listener = results_ev.listener_builder().create().map_err(ipc_err)?;
+            .map_err(ipc("create the results event service"))?;
+        let sub = results.subscriber_builder().buffer_size(buffer).create().map_err(ipc("subscribe to results"))?;
+        let listener = results_ev.listener_builder().create().map_err(ipc("listen for result events"))?;
         let mut slots = Vec::with_capacity(n);
         for id in 0..n as u32 {
             slots.push(self.create_slot(&node, id)?);
@@ -150,7 +151,7 @@ impl Farm {
     }
 
     pub(super) fn create_slot(&self, node: &Node<ipc::Service>, id: u32) -> Result<Slot, FarmError> {
-        let name = ServiceName::new(&inbox_service(id)).map_err(ipc_err)?;
+        let name = ServiceName::new(&inbox_service(id)).map_err(ipc("name an inbox service"))?;
         let inbox = node
             .service_builder(&name)
             .publish_subscribe::<[u64]>()
@@ -165,7 +166,7 @@ impl Farm {
             .history_size(0)
             .enable_safe_overflow(false)
             .create()
-            .map_err(ipc_err)?;
+            .map_err(ipc("create an inbox service"))?;
         let inbox_ev = node
             .service_builder(&name)
             .event()
@@ -173,7 +174,7 @@ impl Farm {
             .max_listeners(1)
             .max_nodes(4)
             .create()
-            .map_err(ipc_err)?;
+            .map_err(ipc("create an inbox event service"))?;
         let n_words = self.opts.spec.num_params() + 2 * self.opts.spec.obs_dim + 16;
         let publisher = inbox
             .publisher_builder()
@@ -189,8 +190,9 @@ impl Farm {
                 }
             })
             .create()
-            .map_err(ipc_err)?;
-        let notifier = inbox_ev.notifier_builder().default_event_id(EVENT_INBOX).create().map_err(ipc_err)?;
+            .map_err(ipc("publish to an inbox"))?;
+        let notifier =
+            inbox_ev.notifier_builder().default_event_id(EVENT_INBOX).create().map_err(ipc("notify an inbox"))?;
         let child = if self.external_slots().contains(&id) { None } else { Some(self.spawn_worker(id)?) };
         Ok(Slot {
             id,
