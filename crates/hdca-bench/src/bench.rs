@@ -60,21 +60,26 @@ pub fn run_loop(task_id: TaskId, seconds: f64, offset: u64) -> anyhow::Result<()
 }
 
 fn limit_steps_per_s(exe: &Path, task: TaskId, k: usize, seconds: f64) -> anyhow::Result<f64> {
-    let children: Vec<_> = (0..k)
-        .map(|i| {
-            Command::new(exe)
-                .args(["loop", "--env", &task.to_string(), "--seconds", &seconds.to_string()])
-                .args(["--offset", &i.to_string()])
-                .stdout(Stdio::piped())
-                .spawn()
-        })
-        .collect::<Result<_, _>>()?;
+    sum_of_loops("the no-IPC loop", k, |i| {
+        let mut c = Command::new(exe);
+        c.args(["loop", "--env", &task.to_string(), "--seconds", &seconds.to_string()])
+            .args(["--offset", &i.to_string()]);
+        c
+    })
+}
+
+/// Start K baseline loops side by side (`loop_k` builds the k-th command; each prints
+/// `{"steps", "secs"}`) and sum their steps per second.
+fn sum_of_loops(what: &str, k: usize, loop_k: impl Fn(usize) -> Command) -> anyhow::Result<f64> {
+    let children: Vec<_> = (0..k).map(|i| loop_k(i).stdout(Stdio::piped()).spawn()).collect::<Result<_, _>>()?;
     let mut total = 0.0;
     for c in children {
         let out = c.wait_with_output()?;
-        anyhow::ensure!(out.status.success(), "the no-IPC loop failed");
+        anyhow::ensure!(out.status.success(), "{what} failed");
         let v: serde_json::Value = serde_json::from_slice(&out.stdout)?;
-        total += v["steps"].as_f64().unwrap() / v["secs"].as_f64().unwrap();
+        let (steps, secs) = (v["steps"].as_f64(), v["secs"].as_f64());
+        let (Some(steps), Some(secs)) = (steps, secs) else { anyhow::bail!("{what} printed no steps and secs: {v}") };
+        total += steps / secs;
     }
     Ok(total)
 }
@@ -200,25 +205,14 @@ pub fn run(farm_exe: &Path, task: TaskId, workers: &[usize], seconds: f64, reps:
 
 /// K plain Gymnasium loops side by side (no IPC), summed steps per second.
 fn python_limit_steps_per_s(env: &str, policy: &Path, k: usize, seconds: f64) -> anyhow::Result<f64> {
-    let children: Vec<_> = (0..k)
-        .map(|i| {
-            Command::new(python_exe())
-                .args(["-m", "hdca_farm.bench_loop", "--env", env, "--seconds", &seconds.to_string()])
-                .arg("--policy")
-                .arg(policy)
-                .args(["--offset", &i.to_string()])
-                .stdout(Stdio::piped())
-                .spawn()
-        })
-        .collect::<Result<_, _>>()?;
-    let mut total = 0.0;
-    for c in children {
-        let out = c.wait_with_output()?;
-        anyhow::ensure!(out.status.success(), "hdca_farm.bench_loop failed");
-        let v: serde_json::Value = serde_json::from_slice(&out.stdout)?;
-        total += v["steps"].as_f64().unwrap_or(0.0) / v["secs"].as_f64().unwrap_or(1.0);
-    }
-    Ok(total)
+    sum_of_loops("hdca_farm.bench_loop", k, |i| {
+        let mut c = Command::new(python_exe());
+        c.args(["-m", "hdca_farm.bench_loop", "--env", env, "--seconds", &seconds.to_string()])
+            .arg("--policy")
+            .arg(policy);
+        c.args(["--offset", &i.to_string()]);
+        c
+    })
 }
 
 /// The Python-worker benchmark: a farm of K Python workers against K plain Gymnasium loops,
