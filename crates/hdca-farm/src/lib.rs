@@ -13,10 +13,12 @@
 //! do not depend on the number of workers or on scheduling.
 
 pub mod faults;
+pub mod pool;
 pub mod supervisor;
 pub mod worker;
 
-pub use supervisor::{Farm, FarmOptions, MAX_ATTEMPTS, MAX_EARLY_DEATHS, WorkerEvents, sweep_stale_namespaces};
+pub use pool::{Held, InFlight, LocalPool, PoolStats, sweep_stale_namespaces};
+pub use supervisor::{Farm, FarmOptions, MAX_ATTEMPTS, MAX_EARLY_DEATHS, WorkerEvents};
 pub use worker::WorkerArgs;
 
 use iceoryx2::prelude::*;

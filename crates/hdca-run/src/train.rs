@@ -45,7 +45,7 @@ pub trait Evaluator {
 
 /// (worker restarts, jobs re-queued) so far in this session: none in process.
 fn fault_counters(ev: &dyn Evaluator) -> (u64, u64) {
-    ev.farm().map_or((0, 0), |f| (f.worker_restarts, f.jobs_requeued))
+    ev.farm().map_or((0, 0), |f| (f.worker_restarts(), f.jobs_requeued()))
 }
 
 /// Evaluation in this process, one rollout after another.

@@ -8,9 +8,9 @@ use hdca_core::{EvalResult, Proposal, RunningStats};
 use hdca_policy::Normalizer;
 use hdca_proto::*;
 
-use super::pool::{Fault, Held, InFlight};
 use super::{Farm, MAX_ATTEMPTS};
-use crate::{FarmError, send_words};
+use crate::pool::{Fault, Held, InFlight};
+use crate::{FarmError, ipc, send_words};
 
 impl Farm {
     /// Evaluate every request of `proposal` on the farm; results come back in request order.
@@ -33,14 +33,14 @@ impl Farm {
             ..Default::default()
         };
         let m = proposal.evals.first().map_or(0, |e| e.seeds.len());
-        let obs_dim = self.opts.spec.obs_dim;
-        let normalize = self.opts.normalize;
+        let opts = self.pool.options();
+        let (obs_dim, normalize, depth) = (opts.spec.obs_dim, opts.normalize, opts.depth);
         // 0: a Gymnasium env without a time limit of its own (its worker picks one).
-        let max_steps = match self.opts.task.max_steps() {
+        let max_steps = match opts.task.max_steps() {
             0 => u64::MAX,
             m => m as u64,
         };
-        self.current_iteration = proposal.iteration;
+        self.pool.set_iteration(proposal.iteration);
         self.attempts = vec![0; proposal.evals.len()];
         let mut queue: VecDeque<usize> = (0..proposal.evals.len()).collect();
         let mut results: Vec<Option<EvalResult>> = vec![None; proposal.evals.len()];
@@ -51,12 +51,11 @@ impl Farm {
             // Hand out work in request order: every worker keeps up to `depth` jobs queued so it
             // never waits for the supervisor, except near the end of the queue, where a second
             // queued job would leave another worker idle while this one still has work.
-            let ports = self.ports.as_mut().expect("ports");
-            let ready = ports.slots.iter().filter(|s| s.ready).count();
+            let ready = self.pool.ready_workers();
             // Workers that could not be reached (an attached one that just left): theirs go back.
             let mut unreachable: Vec<(usize, String)> = Vec::new();
-            for (si, slot) in ports.slots.iter_mut().enumerate().filter(|(_, s)| s.ready) {
-                let depth = if queue.len() > ready { self.opts.depth } else { 1 };
+            for (si, slot) in self.pool.slots.iter_mut().enumerate().filter(|(_, s)| s.ready) {
+                let depth = if queue.len() > ready { depth } else { 1 };
                 let mut sent = false;
                 if slot.in_flight.is_empty() && !queue.is_empty() {
                     slot.last_progress = Instant::now();
@@ -110,24 +109,25 @@ impl Farm {
                 }
                 // Wake only a worker that got something: a result must not wake the whole farm.
                 if sent && let Err(e) = slot.notifier.notify() {
-                    unreachable.push((si, format!("{e:?}")));
+                    unreachable.push((si, ipc("notify an inbox")(e).to_string()));
                 }
             }
             if ready == 0 && !queue.is_empty() && last_wait_note.elapsed() > Duration::from_secs(10) {
                 tracing::warn!(
                     iteration = proposal.iteration,
                     waiting = queue.len(),
-                    run_id = %self.run_id,
+                    run_id = %self.pool.run_id(),
                     "no worker is ready; waiting for one to attach (python -m hdca_farm.worker --run RUN_DIR)"
                 );
                 last_wait_note = Instant::now();
             }
             let mut lost = Vec::new();
             for (si, why) in unreachable {
-                lost.extend(self.replace_worker(si, Fault::Died(format!("unreachable: {why}")))?);
+                lost.extend(self.pool.replace_worker(si, Fault::Died(format!("unreachable: {why}")))?);
             }
             let mut attached_results = 0;
-            let requeue = self.pump(Duration::from_millis(100), &mut |slot, req, r| {
+            let requeue = self.pool.pump(Duration::from_millis(100), &mut |job, r, attached| {
+                let req = job.request;
                 let want = proposal.evals[req].seeds.len();
                 if r.returns.len() != want || r.steps.len() != want {
                     return Err(format!("{} rollouts for a job of {want}", r.returns.len()));
@@ -153,7 +153,7 @@ impl Farm {
                     failed: false,
                 });
                 remaining -= 1;
-                attached_results += u64::from(slot.child.is_none());
+                attached_results += u64::from(attached);
                 Ok(())
             })?;
             self.attached_results += attached_results;
@@ -164,7 +164,7 @@ impl Farm {
             let mut again = requeue;
             again.extend(lost);
             if last_check.elapsed() > Duration::from_millis(100) {
-                again.extend(self.check_children(m)?);
+                again.extend(self.pool.check_children(m)?);
                 last_check = Instant::now();
             }
             again.sort_unstable();

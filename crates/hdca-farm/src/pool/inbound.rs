@@ -7,24 +7,24 @@ use hdca_proto::*;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 
-use super::pool::{Fault, Held, Slot, pid_alive, proc_start_time, refuse};
-use super::{Farm, MAX_ATTEMPTS};
-use crate::FarmError;
-use crate::ipc;
+use super::{Fault, Held, InFlight, LocalPool, pid_alive, proc_start_time, refuse};
+use crate::{FarmError, MAX_ATTEMPTS, ipc};
 
 /// The process that sent a sample, as iceoryx2 recorded it (the pid inside the sending node's
 /// unique id), not as the message's own header claims.
-pub(super) fn sender_pid(header: &iceoryx2::service::header::publish_subscribe::Header) -> Option<u32> {
+fn sender_pid(header: &iceoryx2::service::header::publish_subscribe::Header) -> Option<u32> {
     header.node_id().pid::<ipc::Service>().ok().map(|p| p.value() as u32)
 }
 
-impl Farm {
-    /// Wait up to `timeout` for messages and handle them; results go to `on_result`.
-    pub(super) fn pump(
-        &mut self,
-        timeout: Duration,
-        on_result: &mut dyn FnMut(&mut Slot, usize, JobResult) -> Result<(), String>,
-    ) -> Result<Vec<Held>, FarmError> {
+/// Where [`LocalPool::pump`] hands a checked result: the job it answers, the result, and whether
+/// an attached worker (an external slot) sent it. An `Err` names what is wrong with the result,
+/// and retires the worker that sent it.
+pub type OnResult<'a> = dyn FnMut(InFlight, JobResult, bool) -> Result<(), String> + 'a;
+
+impl LocalPool {
+    /// Wait up to `timeout` for messages and handle them; results go to `on_result`. Returns the
+    /// requests taken back from workers that failed (to run again elsewhere).
+    pub fn pump(&mut self, timeout: Duration, on_result: &mut OnResult<'_>) -> Result<Vec<Held>, FarmError> {
         let mut bad: Vec<(usize, String)> = Vec::new();
         let mut requeue: Vec<Held> = Vec::new();
         let current_iteration = self.current_iteration;
@@ -34,11 +34,10 @@ impl Farm {
             self.opts.spec.act_dim as u32,
             self.opts.spec.num_params() as u32,
         );
-        let ports = self.ports.as_mut().expect("ports");
         {
             let waitset =
                 WaitSetBuilder::new().create::<ipc::Service>().map_err(ipc("create the supervisor's waitset"))?;
-            let _guard = waitset.attach_notification(&ports.listener).map_err(ipc("attach the results listener"))?;
+            let _guard = waitset.attach_notification(&self.listener).map_err(ipc("attach the results listener"))?;
             let r = waitset
                 .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout)
                 .map_err(ipc("wait for results"))?;
@@ -49,9 +48,9 @@ impl Farm {
                 return Err(FarmError::Interrupted);
             }
         }
-        ports.listener.try_wait(|_| {}).map_err(ipc("drain result events"))?;
+        self.listener.try_wait(|_| {}).map_err(ipc("drain result events"))?;
         let mut dropped: Vec<String> = Vec::new();
-        while let Some(sample) = ports.results.receive().map_err(ipc("receive a result"))? {
+        while let Some(sample) = self.results.receive().map_err(ipc("receive a result"))? {
             let h = *sample.user_header();
             let sender = sender_pid(sample.header());
             let words = sample.payload().to_vec();
@@ -60,14 +59,14 @@ impl Farm {
             // holds the slot it names. Anything else (another process naming a slot, a slot that
             // does not exist, a former occupant) is dropped and counted; it never gets the
             // slot's worker replaced, or anyone signalled.
-            let Some(idx) = ports.slots.iter().position(|s| s.id == h.worker) else {
+            let Some(idx) = self.slots.iter().position(|s| s.id == h.worker) else {
                 dropped.push(format!("a message for slot {}, which this run does not have", h.worker));
                 continue;
             };
             if bad.iter().any(|(i, _)| *i == idx) {
                 continue; // already condemned; its later messages are not trusted either
             }
-            let slot = &mut ports.slots[idx];
+            let slot = &mut self.slots[idx];
             let attached = slot.child.is_none();
             let holder = if attached { slot.pid } else { slot.child.as_ref().map(std::process::Child::id) };
             if sender.is_none() || (sender != holder && !(attached && h.kind == MSG_HELLO)) {
@@ -113,7 +112,7 @@ impl Farm {
                     // A worker that does not fit this run is turned away; the run goes on.
                     tracing::warn!(slot = slot.id, pid = h.pid, "refused a worker that attached with {why}");
                     refuse(slot, &format!("refused by the supervisor of run {}: {why}", self.run_id));
-                    self.refused += 1;
+                    self.stats.refused += 1;
                 } else {
                     bad.push((idx, why));
                 }
@@ -126,8 +125,8 @@ impl Farm {
                             // The previous occupant died before we noticed, and this worker
                             // claimed its freed slot: the dead one's jobs go back.
                             let held = slot.take_held();
-                            self.jobs_requeued += held.len() as u64;
-                            self.external_left += 1;
+                            self.stats.jobs_requeued += held.len() as u64;
+                            self.stats.external_left += 1;
                             tracing::warn!(
                                 slot = slot.id,
                                 jobs = held.len(),
@@ -137,7 +136,7 @@ impl Farm {
                         }
                         slot.pid = Some(h.pid);
                         slot.start_time = proc_start_time(h.pid);
-                        self.external_attached += 1;
+                        self.stats.external_attached += 1;
                         tracing::info!(slot = slot.id, pid = h.pid, "worker attached");
                     }
                     slot.ready = true;
@@ -157,7 +156,8 @@ impl Farm {
                             Ok(r)
                         }
                     });
-                    let req = slot.in_flight[pos].request;
+                    let job = slot.in_flight[pos];
+                    let req = job.request;
                     if let Ok(r) = &checked
                         && let Some(x) = r.returns.iter().find(|x| !x.is_finite())
                     {
@@ -174,11 +174,11 @@ impl Farm {
                         slot.in_flight.remove(pos);
                         slot.last_progress = Instant::now();
                         requeue.push(Held { request: req, was_running: true });
-                        self.jobs_requeued += 1;
-                        self.nonfinite_results += 1;
+                        self.stats.jobs_requeued += 1;
+                        self.stats.nonfinite_results += 1;
                         continue;
                     }
-                    match checked.and_then(|r| on_result(slot, req, r)) {
+                    match checked.and_then(|r| on_result(job, r, attached)) {
                         Ok(()) => {
                             slot.in_flight.remove(pos);
                             slot.last_progress = Instant::now();
@@ -200,8 +200,8 @@ impl Farm {
                             "job failed on the worker and is re-queued: {msg}"
                         );
                         requeue.push(Held { request: req, was_running: true });
-                        self.jobs_failed_on_worker += 1;
-                        self.jobs_requeued += 1;
+                        self.stats.jobs_failed_on_worker += 1;
+                        self.stats.jobs_requeued += 1;
                         slot.last_progress = Instant::now();
                     } else {
                         tracing::error!(slot = h.worker, "worker reported: {msg}");
@@ -220,15 +220,15 @@ impl Farm {
 
     /// Count dropped messages, and warn about them at most once per 10 s (with the latest reason
     /// and the count since the last warning), so a flood cannot fill the log.
-    pub(super) fn note_unattributed(&mut self, dropped: Vec<String>) {
+    fn note_unattributed(&mut self, dropped: Vec<String>) {
         let Some(last) = dropped.last() else { return };
-        self.unattributed += dropped.len() as u64;
+        self.stats.unattributed += dropped.len() as u64;
         let (pending, when) = &mut self.unattributed_note;
         *pending += dropped.len() as u64;
         if when.is_none_or(|t| t.elapsed() > Duration::from_secs(10)) {
             tracing::warn!(
                 dropped = *pending,
-                total = self.unattributed,
+                total = self.stats.unattributed,
                 "dropped messages that no worker of this run sent (latest: {last})"
             );
             *pending = 0;

@@ -5,9 +5,8 @@ use std::time::Duration;
 
 use hdca_proto::*;
 
-use super::Farm;
-use super::pool::pid_alive;
-use crate::FarmError;
+use super::{external_slots, pid_alive};
+use crate::{FarmError, FarmOptions};
 
 pub(super) fn new_run_id() -> String {
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
@@ -42,7 +41,7 @@ pub fn sweep_stale_namespaces() -> usize {
     removed
 }
 
-pub(super) fn remove_namespace(run_id: &str) {
+fn remove_namespace(run_id: &str) {
     let prefix = shm_prefix(run_id);
     if let Ok(entries) = std::fs::read_dir("/dev/shm") {
         for e in entries.flatten() {
@@ -54,41 +53,71 @@ pub(super) fn remove_namespace(run_id: &str) {
     let _ = std::fs::remove_dir_all(namespace_dir(run_id));
 }
 
-impl Farm {
-    /// The run description an attaching worker reads ([`FARM_FILE`]).
-    pub(super) fn write_farm_file(&self) -> Result<(), FarmError> {
-        let bound = |v: &[f64]| {
-            v.iter()
-                .map(|&x| if x.is_finite() { serde_json::json!(x) } else { serde_json::Value::Null })
-                .collect::<Vec<_>>()
-        };
-        let spec = &self.opts.spec;
-        let doc = serde_json::json!({
-            "format": "hdca-farm-farm",
-            "protocol": PROTOCOL_VERSION,
-            "run_id": self.run_id,
-            "task": self.opts.task.name(),
-            "env": self.opts.task.gym_id(),
-            "obs_dim": spec.obs_dim,
-            "act_dim": spec.act_dim,
-            "act_low": bound(&spec.act_low),
-            "act_high": bound(&spec.act_high),
-            "max_steps": self.opts.task.max_steps(),
-            "arch": spec.arch,
-            // A native task's reset noise, so Python workers start its episodes where Rust does.
-            "reset": self.opts.task.native().map(reset_doc),
-            "normalize": self.opts.normalize,
-            // Python workers compute actions bit for bit like Rust where both may share a run.
-            "bitwise": self.opts.task.native().is_some(),
-            "supervisor_pid": std::process::id(),
-            "external_slots": self.external_slots().collect::<Vec<_>>(),
-        });
-        let path = namespace_dir(&self.run_id).join(FARM_FILE);
-        let tmp = path.with_extension("json.partial");
-        std::fs::write(&tmp, format!("{doc:#}\n"))
-            .and_then(|_| std::fs::rename(&tmp, &path))
-            .map_err(|e| FarmError::Namespace(format!("cannot write {}: {e}", path.display())))
+/// The run's namespace folder, owned: made by [`Namespace::create`], removed (with the run's
+/// shared-memory files) when dropped.
+pub(super) struct Namespace {
+    run_id: String,
+}
+
+impl Namespace {
+    /// Sweep dead runs' leftovers, then make this run's folder with its `owner.pid` and the run
+    /// description an attaching worker reads ([`FARM_FILE`]).
+    pub(super) fn create(run_id: &str, opts: &FarmOptions) -> Result<Namespace, FarmError> {
+        ensure_iox_root().map_err(FarmError::Namespace)?;
+        let swept = sweep_stale_namespaces();
+        if swept > 0 {
+            tracing::info!(swept, "removed iceoryx2 resources of dead earlier runs");
+        }
+        let ns = namespace_dir(run_id);
+        std::fs::create_dir(&ns).map_err(|e| FarmError::Namespace(format!("cannot create {}: {e}", ns.display())))?;
+        // From here on the folder is ours: a failure below removes it again.
+        let guard = Namespace { run_id: run_id.to_string() };
+        std::fs::write(ns.join("owner.pid"), std::process::id().to_string())
+            .map_err(|e| FarmError::Namespace(format!("cannot write {}: {e}", ns.join("owner.pid").display())))?;
+        write_farm_file(run_id, opts)?;
+        Ok(guard)
     }
+}
+
+impl Drop for Namespace {
+    fn drop(&mut self) {
+        remove_namespace(&self.run_id);
+    }
+}
+
+/// The run description an attaching worker reads ([`FARM_FILE`]).
+fn write_farm_file(run_id: &str, opts: &FarmOptions) -> Result<(), FarmError> {
+    let bound = |v: &[f64]| {
+        v.iter()
+            .map(|&x| if x.is_finite() { serde_json::json!(x) } else { serde_json::Value::Null })
+            .collect::<Vec<_>>()
+    };
+    let spec = &opts.spec;
+    let doc = serde_json::json!({
+        "format": "hdca-farm-farm",
+        "protocol": PROTOCOL_VERSION,
+        "run_id": run_id,
+        "task": opts.task.name(),
+        "env": opts.task.gym_id(),
+        "obs_dim": spec.obs_dim,
+        "act_dim": spec.act_dim,
+        "act_low": bound(&spec.act_low),
+        "act_high": bound(&spec.act_high),
+        "max_steps": opts.task.max_steps(),
+        "arch": spec.arch,
+        // A native task's reset noise, so Python workers start its episodes where Rust does.
+        "reset": opts.task.native().map(reset_doc),
+        "normalize": opts.normalize,
+        // Python workers compute actions bit for bit like Rust where both may share a run.
+        "bitwise": opts.task.native().is_some(),
+        "supervisor_pid": std::process::id(),
+        "external_slots": external_slots(opts).collect::<Vec<_>>(),
+    });
+    let path = namespace_dir(run_id).join(FARM_FILE);
+    let tmp = path.with_extension("json.partial");
+    std::fs::write(&tmp, format!("{doc:#}\n"))
+        .and_then(|_| std::fs::rename(&tmp, &path))
+        .map_err(|e| FarmError::Namespace(format!("cannot write {}: {e}", path.display())))
 }
 
 /// A native task's reset noise as the Python side reads it (farm.json `reset`, and
