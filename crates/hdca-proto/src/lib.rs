@@ -1,11 +1,11 @@
 //! The hdca-farm wire protocol: the messages a supervisor and its workers exchange over iceoryx2,
 //! their service names, and the protocol version checked in the handshake.
 //!
-//! Only publish-subscribe and event services are used, on one host. iceoryx2 0.10's own
-//! link/tunnel is not the way across hosts: tried against this protocol it lost jobs, let
-//! notifications overtake their samples, and cannot bridge services limited to one publisher
-//! and one subscriber (the inboxes). Runs that span hosts are to relay these same headers and
-//! words between host agents over Zenoh instead.
+//! Only publish-subscribe and event services are used, on one host. Between hosts, hdca-remote
+//! relays these same headers and words over Zenoh, batched by [`frames`]. (iceoryx2 0.10's own
+//! link/tunnel is not used: tried against this protocol it lost jobs, let notifications
+//! overtake their samples, and cannot bridge services limited to one publisher and one
+//! subscriber, which is what the inboxes are.)
 //!
 //! Services (names are relative to a per-run iceoryx2 namespace, see [`run_config`]):
 //! - `hdca/w<slot>/in`, pub-sub `[u64]` with [`InHeader`] plus an event service of the same name:
@@ -33,6 +33,8 @@
 //! slot's inbox admits a single subscriber, so claiming a slot is creating its subscriber. The
 //! run's [`FARM_FILE`] in the namespace folder tells an attaching worker what the run is.
 
+pub mod frames;
+
 use iceoryx2::prelude::*;
 use std::path::PathBuf;
 
@@ -53,6 +55,9 @@ pub const MSG_HELLO: u32 = 10;
 pub const MSG_RESULT: u32 = 11;
 /// Worker → supervisor: the worker could not do something (message in payload).
 pub const MSG_ERROR: u32 = 12;
+/// Host agent → head: a job the agent took back without running it (its worker died with the
+/// job still queued behind another): the head runs it elsewhere, and it is not an attempt.
+pub const MSG_RETURNED: u32 = 13;
 
 /// Event id a supervisor notifies after writing to an inbox.
 pub const EVENT_INBOX: EventId = EventId::new(1);
