@@ -18,7 +18,9 @@ pub mod supervisor;
 pub mod worker;
 
 pub use pool::{Held, InFlight, LocalPool, PoolStats, sweep_stale_namespaces};
-pub use supervisor::{Farm, FarmOptions, MAX_ATTEMPTS, MAX_EARLY_DEATHS, WorkerEvents};
+pub use supervisor::{
+    Farm, FarmOptions, HostId, MAX_ATTEMPTS, MAX_EARLY_DEATHS, MAX_HOST_LOSSES, Remote, RemoteEvent, WorkerEvents,
+};
 pub use worker::WorkerArgs;
 
 use iceoryx2::prelude::*;

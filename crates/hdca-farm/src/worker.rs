@@ -49,7 +49,8 @@ impl WorkerArgs {
     }
 }
 
-fn arch_arg(a: Architecture) -> String {
+/// The `--arch` value for `a` (what [`parse_arch`] reads back).
+pub fn arch_arg(a: Architecture) -> String {
     match a {
         Architecture::Linear { bias: false } => "linear".into(),
         Architecture::Linear { bias: true } => "linear-bias".into(),

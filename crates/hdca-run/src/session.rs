@@ -17,15 +17,22 @@ pub const MAX_WORKER_SLOTS: usize = 256;
 
 /// A new run (`start`, or `train` with `workers == 0`): settings, lock, log, first state.
 /// Which workers a session has: spawned, reserved for attaching, and how many to wait for.
-#[derive(Clone, Copy, Default)]
+#[derive(Clone, Default)]
 pub struct Shape {
     /// Worker processes to start.
     pub workers: usize,
     /// Slots kept for workers that attach on their own.
     pub external: usize,
-    /// Workers (spawned plus attached) to wait for before the first iteration.
+    /// Workers (spawned plus attached, plus those of remote hosts) to wait for before the first
+    /// iteration.
     pub wait_workers: usize,
+    /// Remote hosts serve the run too, through the link this builds once the farm exists.
+    pub remote: Option<RemoteHook>,
 }
+
+/// Builds the link to remote hosts for a farm (hdca-cli's `--listen`, in builds with remote
+/// hosts: hdca-remote's Zenoh head). This crate knows only the farm's [`hdca_farm::Remote`].
+pub type RemoteHook = std::sync::Arc<dyn Fn(&hdca_farm::Farm) -> anyhow::Result<Box<dyn hdca_farm::Remote>>>;
 
 impl Shape {
     /// The documented limits, and a wait that the slots can satisfy.
@@ -41,7 +48,7 @@ impl Shape {
                 self.workers, self.external
             )));
         }
-        if self.wait_workers > self.workers + self.external {
+        if self.wait_workers > self.workers + self.external && self.remote.is_none() {
             return Err(UserError(format!(
                 "--wait-workers {} exceeds the {} worker slots (--workers {} + --external {})",
                 self.wait_workers,
@@ -199,8 +206,8 @@ fn farm_or_in_process(
     session: train::Session,
     shape: Shape,
 ) -> anyhow::Result<train::Summary> {
-    let Shape { workers, external, wait_workers } = shape;
-    let summary = if let (0, 0, Some(task)) = (workers, external, settings.task.native()) {
+    let Shape { workers, external, wait_workers, remote } = shape;
+    let summary = if let (0, 0, Some(task), None) = (workers, external, settings.task.native(), &remote) {
         let task = task.load(&models_dir())?;
         let mut evaluator = train::InProcess::new(task, spec.clone(), settings.normalize);
         train::run(settings, spec, dir, session, &mut evaluator)?
@@ -209,8 +216,14 @@ fn farm_or_in_process(
             external,
             min_ready: wait_workers,
             normalize: settings.normalize,
+            remote_hosts: remote.is_some(),
             ..hdca_farm::FarmOptions::new(settings.task.clone(), spec.clone(), workers, worker_exe())
         })?;
+        let mut farm = farm;
+        if let Some(make) = remote {
+            let link = make(&farm)?;
+            farm.attach_remote(link);
+        }
         let mut evaluator = train::OnFarm(farm);
         let summary = train::run(settings, spec, dir, session, &mut evaluator)?;
         evaluator.0.shutdown();
@@ -222,7 +235,7 @@ fn farm_or_in_process(
 /// The executable workers are started from: this very binary image. /proc/self/exe stays valid
 /// even if the file is replaced or deleted during a long run (a rebuild, an upgrade), so
 /// replacement workers always speak the supervisor's protocol.
-fn worker_exe() -> PathBuf {
+pub fn worker_exe() -> PathBuf {
     let proc_exe = PathBuf::from("/proc/self/exe");
     if proc_exe.exists() { proc_exe } else { std::env::current_exe().unwrap_or(proc_exe) }
 }

@@ -173,7 +173,7 @@ impl LocalPool {
                         );
                         slot.in_flight.remove(pos);
                         slot.last_progress = Instant::now();
-                        requeue.push(Held { request: req, was_running: true });
+                        requeue.push(Held { request: req, was_running: true, job: h.job_id });
                         self.stats.jobs_requeued += 1;
                         self.stats.nonfinite_results += 1;
                         continue;
@@ -199,7 +199,7 @@ impl LocalPool {
                             request = req,
                             "job failed on the worker and is re-queued: {msg}"
                         );
-                        requeue.push(Held { request: req, was_running: true });
+                        requeue.push(Held { request: req, was_running: true, job: h.job_id });
                         self.stats.jobs_failed_on_worker += 1;
                         self.stats.jobs_requeued += 1;
                         slot.last_progress = Instant::now();

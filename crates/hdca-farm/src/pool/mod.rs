@@ -50,6 +50,8 @@ pub struct Held {
     pub request: usize,
     /// Whether the worker was running it (an attempt), not only holding it in its queue.
     pub was_running: bool,
+    /// The job that carried it.
+    pub job: u64,
 }
 
 pub(crate) type InboxPublisher = Publisher<ipc::Service, [u64], InHeader>;
@@ -79,7 +81,11 @@ impl Slot {
     /// Take back the requests this worker held, in dispatch order, each with whether it was the
     /// one being run (the first) rather than only queued behind it.
     pub(crate) fn take_held(&mut self) -> Vec<Held> {
-        self.in_flight.drain(..).enumerate().map(|(k, j)| Held { request: j.request, was_running: k == 0 }).collect()
+        self.in_flight
+            .drain(..)
+            .enumerate()
+            .map(|(k, j)| Held { request: j.request, was_running: k == 0, job: j.job })
+            .collect()
     }
 }
 
@@ -167,8 +173,10 @@ impl LocalPool {
     /// Make the run's namespace and its description for attaching workers, create the services
     /// and every slot, start the spawned workers, and wait for each one's handshake.
     pub fn start(opts: FarmOptions) -> Result<LocalPool, FarmError> {
-        if opts.workers + opts.external == 0 {
-            return Err(FarmError::Config("a farm needs --workers or --external slots".into()));
+        if opts.workers + opts.external == 0 && !opts.remote_hosts {
+            return Err(FarmError::Config(
+                "a farm needs --workers, --external slots or remote hosts (--listen)".into(),
+            ));
         }
         if opts.workers > 0 && opts.task.native().is_some() {
             // The test-only fault rules the spawned Rust workers will read: refused here, with
@@ -572,5 +580,65 @@ impl Drop for LocalPool {
     /// Stop the workers; then the ports drop, and last the namespace folder goes (see the struct).
     fn drop(&mut self) {
         self.stop_workers();
+    }
+}
+
+/// Wakes a pool's wait ([`LocalPool::pump`]) from any thread, for arrivals the pool does not see
+/// itself (remote hosts' messages): a thread of its own notifies the run's results event
+/// service, which the pool's wait listens to. Wakes coalesce; the thread ends with the last
+/// clone.
+#[derive(Clone)]
+pub struct Waker {
+    tx: std::sync::mpsc::SyncSender<()>,
+}
+
+impl Waker {
+    /// Wake the pool's wait (at once if it is waiting, else its next wait returns at once).
+    pub fn wake(&self) {
+        let _ = self.tx.try_send(());
+    }
+}
+
+impl LocalPool {
+    /// A [`Waker`] for this pool.
+    pub fn waker(&self) -> Result<Waker, FarmError> {
+        let run_id = self.run_id.clone();
+        // One pending wake is enough: the pool drains everything each time it wakes.
+        let (tx, rx) = std::sync::mpsc::sync_channel::<()>(1);
+        let (made_tx, made_rx) = std::sync::mpsc::channel();
+        std::thread::Builder::new()
+            .name("hdca-waker".into())
+            .spawn(move || {
+                // iceoryx2 ports stay on the thread that made them.
+                let made = (|| {
+                    let node = NodeBuilder::new()
+                        .config(&run_config(&run_id))
+                        .create::<ipc::Service>()
+                        .map_err(ipc("create the waker's node"))?;
+                    let name = ServiceName::new(RESULTS_SERVICE).map_err(ipc("name the results service"))?;
+                    let events =
+                        node.service_builder(&name).event().open().map_err(ipc("open the results event service"))?;
+                    let notifier = events
+                        .notifier_builder()
+                        .default_event_id(EVENT_RESULT)
+                        .create()
+                        .map_err(ipc("notify the results event service"))?;
+                    Ok::<_, FarmError>((node, events, notifier))
+                })();
+                match made {
+                    Ok((_node, _events, notifier)) => {
+                        let _ = made_tx.send(Ok(()));
+                        while rx.recv().is_ok() {
+                            let _ = notifier.notify();
+                        }
+                    }
+                    Err(e) => {
+                        let _ = made_tx.send(Err(e));
+                    }
+                }
+            })
+            .map_err(|e| FarmError::Spawn(format!("the waker thread: {e}")))?;
+        made_rx.recv().map_err(|_| FarmError::Spawn("the waker thread ended at its start".into()))??;
+        Ok(Waker { tx })
     }
 }

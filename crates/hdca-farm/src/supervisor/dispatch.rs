@@ -1,5 +1,6 @@
 //! One proposal's evaluation on the farm: the queue of requests, handed out in request order
-//! with `depth` jobs per worker, attempts per request, and results placed by request index.
+//! with `depth` jobs per local worker and `workers × depth` credits per remote host, attempts
+//! per request, and results placed by request index (so no result depends on who ran it).
 
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
@@ -8,9 +9,71 @@ use hdca_core::{EvalResult, Proposal, RunningStats};
 use hdca_policy::Normalizer;
 use hdca_proto::*;
 
+use super::remote::{HostId, MAX_HOST_LOSSES, RemoteEvent, RemoteHost};
 use super::{Farm, MAX_ATTEMPTS};
 use crate::pool::{Fault, Held, InFlight};
 use crate::{FarmError, ipc, send_words};
+
+/// What a proposal's results must look like, to check each one as it arrives.
+struct Expect {
+    normalize: bool,
+    obs_dim: usize,
+    max_steps: u64,
+}
+
+impl Expect {
+    /// A checked result for request `req`, or what is wrong with it.
+    fn check(
+        &self,
+        proposal: &Proposal,
+        results: &[Option<EvalResult>],
+        req: usize,
+        r: JobResult,
+    ) -> Result<EvalResult, String> {
+        let want = proposal.evals[req].seeds.len();
+        if r.returns.len() != want || r.steps.len() != want {
+            return Err(format!("{} rollouts for a job of {want}", r.returns.len()));
+        }
+        if let Some(s) = r.steps.iter().find(|&&s| s > self.max_steps) {
+            return Err(format!("an episode of {s} steps (the task's episodes end at {})", self.max_steps));
+        }
+        if results[req].is_some() {
+            return Err(format!("a second result for request {req}"));
+        }
+        let obs_stats = match (self.normalize, r.stats) {
+            (true, Some((count, mean, m2))) if mean.len() == self.obs_dim && m2.len() == self.obs_dim => {
+                Some(RunningStats { count, mean, m2 })
+            }
+            (false, None) => None,
+            _ => return Err("wrong observation statistics".into()),
+        };
+        Ok(EvalResult { returns: r.returns, steps: r.steps, obs_stats, sim_warnings: r.sim_warnings, failed: false })
+    }
+}
+
+/// The job message for request `req` of `proposal`.
+fn job_message(proposal: &Proposal, req: usize, job_id: u64, n_params: usize, normalize: bool) -> (InHeader, Vec<u64>) {
+    let e = &proposal.evals[req];
+    let block: &[u32] = e.block_in(proposal);
+    let (dense, words) = match &e.noise {
+        Some(n) => (if n.ball { JOB_BALL } else { JOB_GAUSSIAN }, encode_dense_job(n.seed, n.scale, &e.seeds)),
+        None => (JOB_SPARSE, encode_job(block, &e.deltas, &e.seeds)),
+    };
+    let h = InHeader {
+        protocol: PROTOCOL_VERSION,
+        kind: MSG_JOB,
+        version: proposal.iteration,
+        job_id,
+        iteration: proposal.iteration,
+        n_params: n_params as u32,
+        obs_dim: normalize as u32,
+        n_block: if e.noise.is_some() { 0 } else { block.len() as u32 },
+        n_seeds: e.seeds.len() as u32,
+        request: req as u32,
+        dense,
+    };
+    (h, words)
+}
 
 impl Farm {
     /// Evaluate every request of `proposal` on the farm; results come back in request order.
@@ -21,7 +84,7 @@ impl Farm {
         norm: Option<&Normalizer>,
     ) -> Result<Vec<EvalResult>, FarmError> {
         let version = proposal.iteration;
-        // Encoded only if some worker lacks this version (once per version, not per job).
+        // Encoded only if some worker or host lacks this version (once per version, not per job).
         let mut policy_words: Option<Vec<u64>> = None;
         let policy_header = InHeader {
             protocol: PROTOCOL_VERSION,
@@ -34,14 +97,19 @@ impl Farm {
         };
         let m = proposal.evals.first().map_or(0, |e| e.seeds.len());
         let opts = self.pool.options();
-        let (obs_dim, normalize, depth) = (opts.spec.obs_dim, opts.normalize, opts.depth);
-        // 0: a Gymnasium env without a time limit of its own (its worker picks one).
-        let max_steps = match opts.task.max_steps() {
-            0 => u64::MAX,
-            m => m as u64,
+        let (normalize, depth) = (opts.normalize, opts.depth);
+        let expect = Expect {
+            normalize,
+            obs_dim: opts.spec.obs_dim,
+            // 0: a Gymnasium env without a time limit of its own (its worker picks one).
+            max_steps: match opts.task.max_steps() {
+                0 => u64::MAX,
+                m => m as u64,
+            },
         };
         self.pool.set_iteration(proposal.iteration);
         self.attempts = vec![0; proposal.evals.len()];
+        self.host_losses = vec![0; proposal.evals.len()];
         let mut queue: VecDeque<usize> = (0..proposal.evals.len()).collect();
         let mut results: Vec<Option<EvalResult>> = vec![None; proposal.evals.len()];
         let mut remaining = proposal.evals.len();
@@ -51,7 +119,7 @@ impl Farm {
             // Hand out work in request order: every worker keeps up to `depth` jobs queued so it
             // never waits for the supervisor, except near the end of the queue, where a second
             // queued job would leave another worker idle while this one still has work.
-            let ready = self.pool.ready_workers();
+            let ready = self.pool.ready_workers() + self.hosts.iter().map(|h| h.workers).sum::<usize>();
             // Workers that could not be reached (an attached one that just left): theirs go back.
             let mut unreachable: Vec<(usize, String)> = Vec::new();
             for (si, slot) in self.pool.slots.iter_mut().enumerate().filter(|(_, s)| s.ready) {
@@ -75,29 +143,9 @@ impl Farm {
                         slot.version = Some(version);
                         self.policies_sent += 1;
                     }
-                    let e = &proposal.evals[req];
-                    let block: &[u32] = e.block_in(proposal);
                     let job_id = self.next_job;
                     self.next_job += 1;
-                    let (dense, words) = match &e.noise {
-                        Some(n) => {
-                            (if n.ball { JOB_BALL } else { JOB_GAUSSIAN }, encode_dense_job(n.seed, n.scale, &e.seeds))
-                        }
-                        None => (JOB_SPARSE, encode_job(block, &e.deltas, &e.seeds)),
-                    };
-                    let h = InHeader {
-                        protocol: PROTOCOL_VERSION,
-                        kind: MSG_JOB,
-                        version,
-                        job_id,
-                        iteration: proposal.iteration,
-                        n_params: params.len() as u32,
-                        obs_dim: normalize as u32,
-                        n_block: if e.noise.is_some() { 0 } else { block.len() as u32 },
-                        n_seeds: e.seeds.len() as u32,
-                        request: req as u32,
-                        dense,
-                    };
+                    let (h, words) = job_message(proposal, req, job_id, params.len(), normalize);
                     if let Err(e) = send_words(&slot.publisher, h, &words) {
                         queue.push_front(req);
                         unreachable.push((si, e.to_string()));
@@ -112,12 +160,55 @@ impl Farm {
                     unreachable.push((si, ipc("notify an inbox")(e).to_string()));
                 }
             }
+            // Remote hosts: the same order, one batch per host, at most workers × depth in flight.
+            let mut lost_hosts: Vec<(HostId, String)> = Vec::new();
+            if let Some(remote) = self.remote.as_mut() {
+                for host in &mut self.hosts {
+                    let credits = if queue.len() > ready { host.workers * depth } else { host.workers };
+                    let mut batch: Vec<(InHeader, Vec<u64>)> = Vec::new();
+                    let mut placed = Vec::new();
+                    while host.in_flight.len() + placed.len() < credits
+                        && let Some(req) = queue.pop_front()
+                    {
+                        if host.version != Some(version) && batch.is_empty() {
+                            let words = policy_words.get_or_insert_with(|| {
+                                encode_policy(params, norm.map(|n| (n.mean.as_slice(), n.std.as_slice())))
+                            });
+                            batch.push((policy_header, words.clone()));
+                        }
+                        let job_id = self.next_job;
+                        self.next_job += 1;
+                        batch.push(job_message(proposal, req, job_id, params.len(), normalize));
+                        placed.push(InFlight { job: job_id, request: req });
+                    }
+                    if batch.is_empty() {
+                        continue;
+                    }
+                    match remote.send(host.id, &batch) {
+                        Ok(()) => {
+                            if host.version != Some(version) {
+                                host.version = Some(version);
+                                self.policies_sent += 1;
+                            }
+                            self.jobs_sent += placed.len() as u64;
+                            host.in_flight.extend(placed);
+                        }
+                        Err(why) => {
+                            // Not sent: back to the front, in order; the host is given up on.
+                            for j in placed.into_iter().rev() {
+                                queue.push_front(j.request);
+                            }
+                            lost_hosts.push((host.id, format!("cannot be reached: {why}")));
+                        }
+                    }
+                }
+            }
             if ready == 0 && !queue.is_empty() && last_wait_note.elapsed() > Duration::from_secs(10) {
                 tracing::warn!(
                     iteration = proposal.iteration,
                     waiting = queue.len(),
                     run_id = %self.pool.run_id(),
-                    "no worker is ready; waiting for one to attach (python -m hdca_farm.worker --run RUN_DIR)"
+                    "no worker is ready; waiting for one to attach (python -m hdca_farm.worker --run RUN_DIR) or a host to join"
                 );
                 last_wait_note = Instant::now();
             }
@@ -128,47 +219,128 @@ impl Farm {
             let mut attached_results = 0;
             let requeue = self.pool.pump(Duration::from_millis(100), &mut |job, r, attached| {
                 let req = job.request;
-                let want = proposal.evals[req].seeds.len();
-                if r.returns.len() != want || r.steps.len() != want {
-                    return Err(format!("{} rollouts for a job of {want}", r.returns.len()));
-                }
-                if let Some(s) = r.steps.iter().find(|&&s| s > max_steps) {
-                    return Err(format!("an episode of {s} steps (the task's episodes end at {max_steps})"));
-                }
-                if results[req].is_some() {
-                    return Err(format!("a second result for request {req}"));
-                }
-                let obs_stats = match (normalize, r.stats) {
-                    (true, Some((count, mean, m2))) if mean.len() == obs_dim && m2.len() == obs_dim => {
-                        Some(RunningStats { count, mean, m2 })
-                    }
-                    (false, None) => None,
-                    _ => return Err("wrong observation statistics".into()),
-                };
-                results[req] = Some(EvalResult {
-                    returns: r.returns,
-                    steps: r.steps,
-                    obs_stats,
-                    sim_warnings: r.sim_warnings,
-                    failed: false,
-                });
+                results[req] = Some(expect.check(proposal, &results, req, r)?);
                 remaining -= 1;
                 attached_results += u64::from(attached);
                 Ok(())
             })?;
             self.attached_results += attached_results;
+            // Remote arrivals (the pump woke for them, or timed out).
+            let mut again = requeue;
+            again.extend(lost);
+            let mut host_requeue: Vec<usize> = Vec::new();
+            for (host, why) in lost_hosts {
+                host_requeue.extend(self.drop_host(host, &why));
+            }
+            for event in self.remote.as_mut().map_or_else(Vec::new, |r| r.poll()) {
+                match event {
+                    RemoteEvent::Messages { host, messages } => {
+                        let Some(hi) = self.hosts.iter().position(|h| h.id == host) else {
+                            self.stale_results += messages.len() as u64; // a session given up on
+                            continue;
+                        };
+                        for (h, words) in messages {
+                            let Some(pos) = self.hosts[hi].in_flight.iter().position(|j| j.job == h.job_id) else {
+                                self.stale_results += 1; // answered already, or re-queued since
+                                continue;
+                            };
+                            let req = self.hosts[hi].in_flight[pos].request;
+                            let outcome = match h.kind {
+                                MSG_RESULT => decode_result(&h, &words)
+                                    .map_err(|e| e.0)
+                                    .and_then(|r| {
+                                        if h.iteration != proposal.iteration {
+                                            Err(format!(
+                                                "a result for iteration {} during {}",
+                                                h.iteration, proposal.iteration
+                                            ))
+                                        } else {
+                                            Ok(r)
+                                        }
+                                    })
+                                    .map(Some),
+                                MSG_ERROR => {
+                                    // Its worker failed running it (crashed, or the env raised).
+                                    tracing::warn!(host = %self.hosts[hi].name, request = req, "a remote job failed: {}", decode_text(h.n_rollouts, &words));
+                                    again.push(Held { request: req, was_running: true, job: h.job_id });
+                                    self.remote_requeued += 1;
+                                    Ok(None)
+                                }
+                                MSG_RETURNED => {
+                                    again.push(Held { request: req, was_running: false, job: h.job_id });
+                                    self.remote_requeued += 1;
+                                    Ok(None)
+                                }
+                                k => Err(format!("message kind {k}")),
+                            };
+                            let outcome = outcome.and_then(|r| match r {
+                                Some(r) if r.returns.iter().any(|x| !x.is_finite()) => {
+                                    // As on a local worker: redone elsewhere, an attempt.
+                                    again.push(Held { request: req, was_running: true, job: h.job_id });
+                                    self.remote_requeued += 1;
+                                    Ok(())
+                                }
+                                Some(r) => {
+                                    results[req] = Some(expect.check(proposal, &results, req, r)?);
+                                    remaining -= 1;
+                                    self.remote_results += 1;
+                                    Ok(())
+                                }
+                                None => Ok(()),
+                            });
+                            match outcome {
+                                Ok(()) => {
+                                    self.hosts[hi].in_flight.remove(pos);
+                                }
+                                Err(why) => {
+                                    // A host that sends a wrong result is not trusted again: the
+                                    // offending request counts an attempt, the rest go back.
+                                    let why = format!("sent a bad message: {why}");
+                                    let name = self.hosts[hi].name.clone();
+                                    tracing::warn!(host = %name, "remote host {why}; retiring it");
+                                    if let Some(r) = self.remote.as_mut() {
+                                        r.retire(host, &why);
+                                    }
+                                    self.hosts[hi].in_flight.remove(pos);
+                                    again.push(Held { request: req, was_running: true, job: h.job_id });
+                                    self.remote_requeued += 1;
+                                    host_requeue.extend(self.drop_host(host, &why));
+                                    break;
+                                }
+                            }
+                        }
+                    }
+                    other => host_requeue.extend(self.host_event(other)),
+                }
+            }
+            for r in host_requeue {
+                if results[r].is_some() {
+                    continue;
+                }
+                self.host_losses[r] += 1;
+                if self.host_losses[r] >= MAX_HOST_LOSSES {
+                    tracing::error!(
+                        request = r,
+                        losses = self.host_losses[r],
+                        "request was on {MAX_HOST_LOSSES} hosts that were lost; recorded as a failed evaluation"
+                    );
+                    results[r] = Some(EvalResult::failed());
+                    remaining -= 1;
+                    self.failed_evaluations += 1;
+                } else {
+                    again.push(Held { request: r, was_running: false, job: 0 });
+                }
+            }
             if let Some(p) = self.progress.as_mut() {
                 p(proposal.evals.len() - remaining, proposal.evals.len());
             }
             // Requeued requests go first, in request order; a result never depends on who ran it.
-            let mut again = requeue;
-            again.extend(lost);
             if last_check.elapsed() > Duration::from_millis(100) {
                 again.extend(self.pool.check_children(m)?);
                 last_check = Instant::now();
             }
             again.sort_unstable();
-            for Held { request: r, was_running } in again.into_iter().rev() {
+            for Held { request: r, was_running, .. } in again.into_iter().rev() {
                 if results[r].is_some() {
                     continue;
                 }
@@ -193,5 +365,32 @@ impl Farm {
             }
         }
         Ok(results.into_iter().map(|r| r.expect("all filled")).collect())
+    }
+
+    /// A host joined or was lost; returns the requests a lost host held.
+    pub(super) fn host_event(&mut self, event: RemoteEvent) -> Vec<usize> {
+        match event {
+            RemoteEvent::Joined { host, name, workers } => {
+                tracing::info!(host = %name, workers, "remote host joined");
+                self.hosts.push(RemoteHost { id: host, name, workers, version: None, in_flight: Vec::new() });
+                vec![]
+            }
+            RemoteEvent::Lost { host, why } => self.drop_host(host, &why),
+            RemoteEvent::Messages { messages, .. } => {
+                // Between iterations nothing is in flight: whatever came is stale.
+                self.stale_results += messages.len() as u64;
+                vec![]
+            }
+        }
+    }
+
+    /// Forget host session `host` (lost or retired) and return the requests it held.
+    fn drop_host(&mut self, host: HostId, why: &str) -> Vec<usize> {
+        let Some(hi) = self.hosts.iter().position(|h| h.id == host) else { return vec![] };
+        let h = self.hosts.remove(hi);
+        self.hosts_lost += 1;
+        self.remote_requeued += h.in_flight.len() as u64;
+        tracing::warn!(host = %h.name, jobs = h.in_flight.len(), "remote host lost ({why}); re-queueing its jobs");
+        h.in_flight.into_iter().map(|j| j.request).collect()
     }
 }

@@ -5,9 +5,13 @@
 //! dispatcher over it.
 //!
 //! - `mod.rs` (here): the [`Farm`] and its life: start, wait for workers, shut down.
-//! - `dispatch`: one proposal's evaluation: the queue, attempts, request order.
+//! - `dispatch`: one proposal's evaluation: the queue, attempts, request order, credits.
+//! - `remote`: the [`Remote`] link to other hosts, and the dispatcher's view of each host.
 
 mod dispatch;
+mod remote;
+
+pub use remote::{HostId, MAX_HOST_LOSSES, Remote, RemoteEvent};
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -42,6 +46,9 @@ pub struct FarmOptions {
     pub worker_command: Vec<String>,
     /// Jobs queued per worker at once (2 keeps a worker busy while its last result travels).
     pub depth: usize,
+    /// Remote hosts will serve this farm too ([`Farm::attach_remote`]): it may have no local
+    /// slot, and may wait for more workers than it has slots.
+    pub remote_hosts: bool,
 }
 
 impl FarmOptions {
@@ -61,12 +68,17 @@ impl FarmOptions {
             exe,
             worker_command: vec!["worker".into()],
             depth: 2,
+            remote_hosts: false,
         }
     }
 }
 
 /// A running farm of worker processes.
 pub struct Farm {
+    /// Declared before the pool, so it is dropped first: its threads hold iceoryx2 ports in the
+    /// pool's namespace.
+    remote: Option<Box<dyn Remote>>,
+    hosts: Vec<remote::RemoteHost>,
     pool: LocalPool,
     next_job: u64,
     /// Jobs sent so far.
@@ -78,8 +90,19 @@ pub struct Farm {
     /// Results accepted from attached workers (external slots), counted by the supervisor: the
     /// proof that an attached worker took part, whatever the worker itself logs.
     pub attached_results: u64,
+    /// Results that came from remote hosts.
+    pub remote_results: u64,
+    /// Remote messages dropped as stale: from a host session given up on, or for a job answered
+    /// or re-queued since.
+    pub stale_results: u64,
+    /// Remote host sessions lost (or retired).
+    pub hosts_lost: u64,
+    /// Jobs taken back from remote hosts.
+    remote_requeued: u64,
     /// Attempts per request of the current proposal.
     attempts: Vec<u32>,
+    /// Lost hosts per request of the current proposal (see [`MAX_HOST_LOSSES`]).
+    host_losses: Vec<u32>,
     /// Called with (results in, requests) as an iteration's results arrive.
     pub progress: Option<Box<dyn FnMut(usize, usize)>>,
 }
@@ -111,7 +134,7 @@ pub const MAX_EARLY_DEATHS: u32 = 3;
 impl Farm {
     /// Create the run's services, start the workers and wait for each one's handshake.
     pub fn start(opts: FarmOptions) -> Result<Farm, FarmError> {
-        if opts.min_ready > opts.workers + opts.external {
+        if opts.min_ready > opts.workers + opts.external && !opts.remote_hosts {
             return Err(FarmError::Config(format!(
                 "waiting for {} workers, but the farm has only {} slots",
                 opts.min_ready,
@@ -129,7 +152,14 @@ impl Farm {
             );
         }
         Ok(Farm {
+            remote: None,
+            hosts: Vec::new(),
             pool,
+            remote_results: 0,
+            stale_results: 0,
+            hosts_lost: 0,
+            remote_requeued: 0,
+            host_losses: Vec::new(),
             next_job: 0,
             jobs_sent: 0,
             policies_sent: 0,
@@ -146,6 +176,9 @@ impl Farm {
         let mut last_note = Instant::now();
         let want = self.pool.options().min_ready;
         while self.ready_workers() < want {
+            for event in self.remote.as_mut().map_or_else(Vec::new, |r| r.poll()) {
+                self.host_event(event);
+            }
             if last_note.elapsed() > Duration::from_secs(10) {
                 tracing::info!(ready = self.ready_workers(), want, "still waiting for workers");
                 last_note = Instant::now();
@@ -176,9 +209,24 @@ impl Farm {
         self.pool.stats.worker_restarts
     }
 
-    /// Jobs handed to another worker because theirs failed.
+    /// Jobs handed to another worker because theirs failed, or to another host.
     pub fn jobs_requeued(&self) -> u64 {
-        self.pool.stats.jobs_requeued
+        self.pool.stats.jobs_requeued + self.remote_requeued
+    }
+
+    /// A [`crate::pool::Waker`] for the farm's wait: a [`Remote`] link wakes the dispatcher with it.
+    pub fn waker(&self) -> Result<crate::pool::Waker, FarmError> {
+        self.pool.waker()
+    }
+
+    /// The options the farm was built with.
+    pub fn options(&self) -> &FarmOptions {
+        self.pool.options()
+    }
+
+    /// Serve remote hosts too, through `remote` (built for this farm's [`Farm::run_id`]).
+    pub fn attach_remote(&mut self, remote: Box<dyn Remote>) {
+        self.remote = Some(remote);
     }
 
     /// The run's iceoryx2 namespace id.
@@ -191,9 +239,9 @@ impl Farm {
         self.pool.worker_pids()
     }
 
-    /// Workers ready for jobs now.
+    /// Workers ready for jobs now, here and on remote hosts.
     pub fn ready_workers(&self) -> usize {
-        self.pool.ready_workers()
+        self.pool.ready_workers() + self.hosts.iter().map(|h| h.workers).sum::<usize>()
     }
 
     /// Stop the workers and remove every iceoryx2 resource of the run (what dropping the farm

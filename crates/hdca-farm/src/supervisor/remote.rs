@@ -1,0 +1,67 @@
+//! Hosts beyond this one, as the head's dispatcher sees them: a [`Remote`] link (hdca-remote
+//! implements it over Zenoh; this crate knows nothing of the network) and the dispatcher's
+//! bookkeeping per host: its credits, the policy version it holds, the jobs in flight there.
+
+use hdca_proto::{InHeader, OutHeader};
+
+use crate::pool::InFlight;
+
+/// A host's session: a new id each time a host joins, so that messages from a session the head
+/// has given up on are recognised as stale and dropped.
+pub type HostId = u64;
+
+/// Hosts beyond this one. The implementation delivers what arrives through [`Remote::poll`],
+/// and wakes the local pool's wait when something arrives (by notifying the run's results event
+/// service), so the dispatcher never sleeps through a remote result.
+pub trait Remote {
+    /// What arrived since the last call, in arrival order, without blocking.
+    fn poll(&mut self) -> Vec<RemoteEvent>;
+    /// Send `messages` (a policy and jobs, in order) to `host` in one batch. An error means the
+    /// host cannot be reached; the dispatcher then treats it as lost.
+    fn send(&mut self, host: HostId, messages: &[(InHeader, Vec<u64>)]) -> Result<(), String>;
+    /// Stop serving `host` (it sent something wrong), telling it why if it can be told.
+    fn retire(&mut self, host: HostId, why: &str);
+}
+
+/// Something that happened on a remote host.
+#[derive(Debug)]
+pub enum RemoteEvent {
+    /// A host passed its handshake and serves `workers` workers.
+    Joined {
+        /// Its session.
+        host: HostId,
+        /// Its name, for logs.
+        name: String,
+        /// Its workers.
+        workers: usize,
+    },
+    /// A host is gone (its liveliness token went: crashed, cut off, frozen past its lease).
+    Lost {
+        /// Its session.
+        host: HostId,
+        /// Why, for the log.
+        why: String,
+    },
+    /// Results, errors and returned jobs from a host's workers.
+    Messages {
+        /// The session they came from.
+        host: HostId,
+        /// The messages, with their payloads.
+        messages: Vec<(OutHeader, Vec<u64>)>,
+    },
+}
+
+/// The dispatcher's view of one remote host.
+pub(super) struct RemoteHost {
+    pub(super) id: HostId,
+    pub(super) name: String,
+    pub(super) workers: usize,
+    /// The policy version the host holds (it keeps the latest one it was sent).
+    pub(super) version: Option<u64>,
+    /// The jobs sent there and not yet answered, in dispatch order.
+    pub(super) in_flight: Vec<InFlight>,
+}
+
+/// Host losses after which a request is a failed evaluation: far more than a poisoned job gets
+/// ([`crate::MAX_ATTEMPTS`]), because a lost host is the network's doing, not the job's.
+pub const MAX_HOST_LOSSES: u32 = 5;
