@@ -8,6 +8,7 @@
 
 mod eval;
 mod plot;
+mod remote;
 mod runs;
 mod status;
 mod summary;
@@ -68,7 +69,7 @@ struct RunArgs {
 }
 
 /// Which workers a session has (`start` and `resume`).
-#[derive(clap::Args, Clone, Copy)]
+#[derive(clap::Args, Clone)]
 struct WorkerFlags {
     /// Simulator processes to fork: Rust workers, or Python ones for gym: tasks (`resume
     /// --workers 0` with no --external trains in this process).
@@ -77,14 +78,26 @@ struct WorkerFlags {
     /// Slots kept for Python workers that attach themselves: `python -m hdca_farm.worker --run RUN_DIR`.
     #[arg(long, default_value_t = 0)]
     external: usize,
-    /// Start the first iteration only once this many workers (spawned + attached) are ready.
+    /// Start the first iteration only once this many workers (spawned + attached + on remote
+    /// hosts) are ready.
     #[arg(long, default_value_t = 0)]
     wait_workers: usize,
+    /// Serve host agents too, on this endpoint: tcp/ADDR:PORT, or tls/ADDR:PORT with --tls-dir
+    /// (agents run `hdca-farm host-agent --connect ...`).
+    #[arg(long)]
+    listen: Option<String>,
+    /// Folder with ca.pem, host.pem and host.key for --listen (mutual TLS; see scripts/certs).
+    #[arg(long, requires = "listen")]
+    tls_dir: Option<PathBuf>,
 }
 
 impl WorkerFlags {
-    fn shape(self) -> Shape {
-        Shape { workers: self.workers, external: self.external, wait_workers: self.wait_workers }
+    fn shape(self) -> Result<Shape, UserError> {
+        let remote = match self.listen {
+            Some(listen) => Some(remote::head_hook(listen, self.tls_dir)?),
+            None => None,
+        };
+        Ok(Shape { workers: self.workers, external: self.external, wait_workers: self.wait_workers, remote })
     }
 }
 
@@ -113,6 +126,8 @@ enum Command {
     },
     /// Train in this process (no farm): the reference loop, handy for small runs and tests.
     Train(RunArgs),
+    /// Serve a head on another host with this host's workers (`start --listen` on the head).
+    HostAgent(remote::AgentArgs),
     /// Continue a stopped or killed run from its newest checkpoint.
     Resume {
         /// The run directory.
@@ -243,13 +258,13 @@ impl RunArgs {
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Start { run: args, workers } => {
-            if workers.workers + workers.external == 0 {
+            if workers.workers + workers.external == 0 && workers.listen.is_none() {
                 return Err(UserError(
-                    "--workers must be at least 1, or --external at least 1 (or use `train` for in-process)".into(),
+                    "--workers must be at least 1, or --external at least 1, or --listen for remote hosts (or use `train` for in-process)".into(),
                 )
                 .into());
             }
-            summary::print(&session::start(&args.overrides(), args.run_dir.clone(), workers.shape())?);
+            summary::print(&session::start(&args.overrides(), args.run_dir.clone(), workers.shape()?)?);
             Ok(())
         }
         Command::Train(args) => {
@@ -258,7 +273,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Resume { run_dir, workers, max_iterations, max_env_steps, force_config } => {
             let opts = ResumeOptions { max_iterations, max_env_steps, force_config };
-            summary::print(&session::resume(&run_dir, workers.shape(), opts)?);
+            summary::print(&session::resume(&run_dir, workers.shape()?, opts)?);
             Ok(())
         }
         Command::Status { run_dir, json } => {
@@ -278,6 +293,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Plot { run_dirs, out, x, group } => plot::run(&run_dirs, &out, &x, group),
+        Command::HostAgent(args) => remote::agent(args),
         Command::Worker { run_id, slot, env, arch, normalize } => {
             let task = env.parse().map_err(|e: hdca_tasks::TaskError| UserError(e.to_string()))?;
             let args = hdca_farm::WorkerArgs {

@@ -1,0 +1,102 @@
+//! Remote hosts from the command line: `start --listen` (the head serves host agents) and
+//! `host-agent --connect`. The Zenoh transport (hdca-remote) is compiled in only with the
+//! `remote` feature, so the plain build the README's first command makes stays small;
+//! `scripts/hdca-farm` builds the remote-capable binary on first use of either flag.
+
+use std::path::PathBuf;
+#[cfg(feature = "remote")]
+use std::time::Duration;
+
+use hdca_run::UserError;
+use hdca_run::session::RemoteHook;
+
+/// What a build without the `remote` feature says when asked for remote hosts.
+#[cfg(not(feature = "remote"))]
+const NOT_BUILT: &str = "this hdca-farm was built without remote hosts: run it through scripts/hdca-farm, which builds \
+     the remote-capable binary on first use of --listen or host-agent (or `cargo build --release -p hdca-cli --features remote --target-dir target/remote`)";
+
+/// `start --listen ENDPOINT [--tls-dir DIR]`: the hook that makes the head's Zenoh side once the
+/// farm exists.
+pub fn head_hook(listen: String, tls_dir: Option<PathBuf>) -> Result<RemoteHook, UserError> {
+    #[cfg(feature = "remote")]
+    {
+        // Bad endpoints and certificate folders are refused before any worker starts.
+        let security = hdca_remote::Security { tls_dir };
+        hdca_remote::check(&listen, &security).map_err(UserError)?;
+        Ok(std::sync::Arc::new(move |farm: &hdca_farm::Farm| {
+            let o = farm.options();
+            let head = hdca_remote::Head::listen(hdca_remote::HeadOptions {
+                run_id: farm.run_id().to_string(),
+                listen: listen.clone(),
+                security: security.clone(),
+                task: o.task.clone(),
+                spec: o.spec.clone(),
+                normalize: o.normalize,
+                depth: o.depth,
+                waker: farm.waker()?,
+            })
+            .map_err(UserError)?;
+            Ok(Box::new(head) as Box<dyn hdca_farm::Remote>)
+        }))
+    }
+    #[cfg(not(feature = "remote"))]
+    {
+        let _ = (listen, tls_dir);
+        Err(UserError(NOT_BUILT.into()))
+    }
+}
+
+/// `host-agent`'s flags.
+#[derive(clap::Args)]
+pub struct AgentArgs {
+    /// The head's endpoint: tcp/HOST:PORT, or tls/HOST:PORT with --tls-dir.
+    #[arg(long)]
+    connect: String,
+    /// Worker processes to fork on this host.
+    #[arg(long, default_value_t = 2)]
+    workers: usize,
+    /// This host's name in the head's log [default: hostname-pid].
+    #[arg(long)]
+    name: Option<String>,
+    /// Folder with ca.pem, host.pem and host.key (mutual TLS; make them with scripts/certs).
+    #[arg(long)]
+    tls_dir: Option<PathBuf>,
+    /// The run to serve, when the endpoint reaches more than one (its id, as the head logs it).
+    #[arg(long)]
+    run: Option<String>,
+    /// Seconds to keep trying to reach the head at the start.
+    #[arg(long, default_value_t = 30.0)]
+    wait: f64,
+}
+
+/// Run a host agent until its head ends the run or goes away.
+pub fn agent(args: AgentArgs) -> anyhow::Result<()> {
+    if args.workers == 0 || args.workers > hdca_run::session::MAX_WORKER_SLOTS {
+        return Err(
+            UserError(format!("--workers must be between 1 and {}", hdca_run::session::MAX_WORKER_SLOTS)).into()
+        );
+    }
+    if !(args.wait.is_finite() && args.wait >= 0.0) {
+        return Err(UserError(format!("--wait {}: a number of seconds", args.wait)).into());
+    }
+    #[cfg(feature = "remote")]
+    {
+        let security = hdca_remote::Security { tls_dir: args.tls_dir };
+        hdca_remote::check(&args.connect, &security).map_err(UserError)?;
+        hdca_remote::run_agent(hdca_remote::AgentOptions {
+            connect: args.connect,
+            workers: args.workers,
+            name: args.name,
+            security,
+            run: args.run,
+            wait: Duration::from_secs_f64(args.wait),
+            exe: hdca_run::session::worker_exe(),
+        })
+        .map_err(|e| anyhow::anyhow!(e))
+    }
+    #[cfg(not(feature = "remote"))]
+    {
+        let _ = (args.name, args.tls_dir, args.run, args.connect);
+        Err(UserError(NOT_BUILT.into()).into())
+    }
+}

@@ -1,0 +1,288 @@
+//! A host agent: a Zenoh client that serves one head with a local worker pool. It forks and
+//! supervises its workers exactly as the head does (the same [`LocalPool`]: pdeathsig, liveness,
+//! hang deadlines, respawns), and relays between the head's batches and its workers.
+
+use std::collections::{HashMap, VecDeque};
+use std::path::PathBuf;
+use std::sync::mpsc::channel;
+use std::time::{Duration, Instant};
+
+use hdca_farm::{FarmOptions, Held, LocalPool};
+use hdca_proto::frames::{decode_batch, encode_batch};
+use hdca_proto::*;
+use hdca_tasks::{TaskId, TaskRef};
+use zenoh::Wait;
+use zenoh::qos::CongestionControl;
+use zenoh::sample::SampleKind;
+
+use crate::head::{Answer, Description, Hello};
+use crate::link::{Security, config, key};
+
+/// How to run an agent.
+pub struct AgentOptions {
+    /// The head's endpoint, e.g. `tcp/10.0.0.1:7447`.
+    pub connect: String,
+    /// Worker processes to fork here.
+    pub workers: usize,
+    /// This host's name in the head's log (default: the hostname and the agent's pid).
+    pub name: Option<String>,
+    /// TLS or not.
+    pub security: Security,
+    /// The run to serve, when the endpoint reaches more than one.
+    pub run: Option<String>,
+    /// How long to keep trying to reach the head at the start.
+    pub wait: Duration,
+    /// The executable workers are started from (normally this binary).
+    pub exe: PathBuf,
+}
+
+enum Inbound {
+    Batch(Vec<u8>),
+    HeadGone,
+}
+
+/// Serve the head until it says stop or goes away. Errors name what went wrong (no head, a
+/// refusal with the head's reason, a crash loop of local workers).
+pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
+    let session = open_session(&opts)?;
+    let desc = describe(&session, &opts)?;
+    if desc.protocol != PROTOCOL_VERSION {
+        return Err(format!(
+            "the head speaks protocol {}, this agent {PROTOCOL_VERSION}: use the same build on every host",
+            desc.protocol
+        ));
+    }
+    let task: TaskId = desc.task.parse().map_err(|e: hdca_tasks::TaskError| format!("the head's task: {e}"))?;
+    let arch = hdca_farm::worker::parse_arch(&desc.arch)?;
+    let spec = task.load(&hdca_tasks::models_dir()).map_err(|e| format!("cannot load {task}: {e}"))?.policy_spec(arch);
+    let reference = crate::reference::reference_hash(task, &spec)?;
+    if reference != desc.reference {
+        return Err(format!(
+            "this host's simulator gives different bits for the reference rollout (hash {reference:#018x}, the head's {:#018x}): \
+             another CPU, libc or MuJoCo build would change the results; the head would refuse this host",
+            desc.reference
+        ));
+    }
+    let run = desc.run_id.clone();
+    let name = opts.name.clone().unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()));
+    let pool_opts = FarmOptions {
+        normalize: desc.normalize,
+        depth: desc.depth,
+        ..FarmOptions::new(TaskRef::Native(task), spec, opts.workers, opts.exe.clone())
+    };
+    let mut pool = LocalPool::start(pool_opts).map_err(|e| format!("local workers: {e}"))?;
+    let waker = pool.waker().map_err(|e| e.to_string())?;
+    let sid = session_id();
+    let z = |what: &str, e: zenoh::Error| format!("Zenoh: {what}: {e}");
+    let _token = session
+        .liveliness()
+        .declare_token(key(&run, &format!("hosts/{sid}")))
+        .wait()
+        .map_err(|e| z("declare this host's token", e))?;
+    let (tx, rx) = channel();
+    let (tx2, w2) = (tx.clone(), waker.clone());
+    let _inbox = session
+        .declare_subscriber(key(&run, &format!("hosts/{sid}/in")))
+        .callback(move |s| {
+            let _ = tx2.send(Inbound::Batch(s.payload().to_bytes().into_owned()));
+            w2.wake();
+        })
+        .wait()
+        .map_err(|e| z("subscribe to this host's inbox", e))?;
+    let (tx3, w3) = (tx, waker);
+    let _head = session
+        .liveliness()
+        .declare_subscriber(key(&run, "head"))
+        .callback(move |s| {
+            if s.kind() == SampleKind::Delete {
+                let _ = tx3.send(Inbound::HeadGone);
+                w3.wake();
+            }
+        })
+        .wait()
+        .map_err(|e| z("watch the head", e))?;
+    let outbox = session
+        .declare_publisher(key(&run, &format!("hosts/{sid}/out")))
+        .congestion_control(CongestionControl::Block)
+        .express(true)
+        .wait()
+        .map_err(|e| z("open this host's outbox", e))?;
+    let hello = Hello {
+        protocol: PROTOCOL_VERSION,
+        session: sid,
+        name: name.clone(),
+        workers: opts.workers,
+        task: task.to_string(),
+        reference,
+    };
+    let replies = session
+        .get(key(&run, "join"))
+        .payload(serde_json::to_string(&hello).expect("plain data"))
+        .timeout(Duration::from_secs(10))
+        .wait()
+        .map_err(|e| z("join", e))?;
+    let answer: Answer = replies
+        .recv()
+        .ok()
+        .and_then(|r| r.result().ok().map(|s| s.payload().to_bytes().into_owned()))
+        .and_then(|b| serde_json::from_slice(&b).ok())
+        .ok_or("the head did not answer the join (it may have ended)")?;
+    if !answer.accepted {
+        return Err(format!("refused by the head: {}", answer.why));
+    }
+    tracing::info!(host = %name, session = sid, run = %run, workers = opts.workers, task = %task, "joined the head");
+
+    let mut policy: Option<(InHeader, Vec<u64>)> = None;
+    let mut queue: VecDeque<(InHeader, Vec<u64>)> = VecDeque::new();
+    let mut held: HashMap<u64, InHeader> = HashMap::new();
+    let mut last_check = Instant::now();
+    loop {
+        for msg in rx.try_iter() {
+            let Inbound::Batch(bytes) = msg else {
+                tracing::warn!("the head is gone; stopping this host's workers");
+                return Ok(());
+            };
+            for (h, words) in decode_batch::<InHeader>(&bytes).map_err(|e| format!("a batch from the head: {}", e.0))? {
+                match h.kind {
+                    MSG_POLICY => policy = Some((h, words)),
+                    MSG_JOB => {
+                        held.insert(h.job_id, h);
+                        queue.push_back((h, words));
+                    }
+                    MSG_SHUTDOWN => {
+                        tracing::info!("the head ended the run");
+                        return Ok(());
+                    }
+                    MSG_REFUSE => return Err(format!("retired by the head: {}", decode_text(h.n_seeds, &words))),
+                    k => return Err(format!("the head sent message kind {k}")),
+                }
+            }
+        }
+        let mut out: Vec<(OutHeader, Vec<u64>)> = Vec::new();
+        let mut lost: Vec<Held> = Vec::new();
+        while let Some((h, words)) = queue.front() {
+            let Some((ph, pw)) = policy.as_ref().filter(|(p, _)| p.version == h.version) else {
+                return Err(format!(
+                    "the head sent job {} for policy version {} without that policy",
+                    h.job_id, h.version
+                ));
+            };
+            pool.set_iteration(h.iteration);
+            if !pool.submit(h, words, (ph, pw), &mut lost).map_err(|e| e.to_string())? {
+                break;
+            }
+            queue.pop_front();
+        }
+        let mut failed = pool
+            .pump(Duration::from_millis(100), &mut |job, r, _| {
+                let h = held
+                    .remove(&job.job)
+                    .ok_or_else(|| format!("a result for job {}, which this host does not hold", job.job))?;
+                let stats = r.stats.as_ref().map(|(c, m, m2)| (*c, m.as_slice(), m2.as_slice()));
+                let header = OutHeader {
+                    protocol: PROTOCOL_VERSION,
+                    kind: MSG_RESULT,
+                    n_rollouts: r.returns.len() as u32,
+                    job_id: job.job,
+                    iteration: h.iteration,
+                    version: h.version,
+                    obs_dim: r.stats.as_ref().map_or(0, |(_, m, _)| m.len() as u32),
+                    sim_warnings: r.sim_warnings.min(u32::MAX as u64) as u32,
+                    ..Default::default()
+                };
+                out.push((header, encode_result(&r.returns, &r.steps, stats)));
+                Ok(())
+            })
+            .map_err(|e| e.to_string())?;
+        if last_check.elapsed() > Duration::from_millis(100) {
+            let m = held.values().next().map_or(0, |h| h.n_seeds as usize);
+            failed.extend(pool.check_children(m).map_err(|e| e.to_string())?);
+            last_check = Instant::now();
+        }
+        failed.extend(lost);
+        // What a failed worker held goes back to the head, which decides where it runs next
+        // (attempts are counted there, for every host alike).
+        for f in failed {
+            let Some(h) = held.remove(&f.job) else { continue };
+            let kind = if f.was_running { MSG_ERROR } else { MSG_RETURNED };
+            let (len, words) = encode_text("the host's worker running it failed");
+            let header = OutHeader {
+                protocol: PROTOCOL_VERSION,
+                kind,
+                n_rollouts: if kind == MSG_ERROR { len } else { 0 },
+                job_id: f.job,
+                iteration: h.iteration,
+                version: h.version,
+                ..Default::default()
+            };
+            out.push((header, if kind == MSG_ERROR { words } else { vec![] }));
+        }
+        if !out.is_empty() {
+            outbox.put(encode_batch(&out)).wait().map_err(|e| z("send results", e))?;
+        }
+    }
+}
+
+/// A Zenoh client session to the head, retried until `opts.wait` has passed.
+fn open_session(opts: &AgentOptions) -> Result<zenoh::Session, String> {
+    let deadline = Instant::now() + opts.wait;
+    loop {
+        match zenoh::open(config("client", None, Some(&opts.connect), &opts.security)?).wait() {
+            Ok(s) => return Ok(s),
+            Err(e) if Instant::now() > deadline => {
+                return Err(format!("cannot reach the head at {} within {:?}: {e}", opts.connect, opts.wait));
+            }
+            Err(_) => std::thread::sleep(Duration::from_millis(500)),
+        }
+    }
+}
+
+/// The run this agent serves: the one run answering at the endpoint, or the one named.
+fn describe(session: &zenoh::Session, opts: &AgentOptions) -> Result<Description, String> {
+    let deadline = Instant::now() + opts.wait;
+    let run = opts.run.as_deref().unwrap_or("*");
+    loop {
+        let replies = session
+            .get(key(run, "describe"))
+            .timeout(Duration::from_secs(2))
+            .wait()
+            .map_err(|e| format!("Zenoh: ask the head for its run: {e}"))?;
+        let mut runs: Vec<Description> = Vec::new();
+        while let Ok(reply) = replies.recv() {
+            if let Ok(sample) = reply.result() {
+                match serde_json::from_slice::<Description>(&sample.payload().to_bytes()) {
+                    Ok(d) if d.format == "hdca-farm-remote" => runs.push(d),
+                    _ => tracing::warn!(key = %sample.key_expr(), "a reply that is not a farm's run description"),
+                }
+            }
+        }
+        match runs.len() {
+            1 => return Ok(runs.remove(0)),
+            0 if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(300)),
+            0 => {
+                return Err(format!(
+                    "no run answers at {} (is `hdca-farm start --listen` running there?)",
+                    opts.connect
+                ));
+            }
+            n => {
+                let ids: Vec<&str> = runs.iter().map(|d| d.run_id.as_str()).collect();
+                return Err(format!("{n} runs answer at {}: {}; pick one with --run", opts.connect, ids.join(", ")));
+            }
+        }
+    }
+}
+
+fn hostname() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname").map(|h| h.trim().to_string()).unwrap_or_else(|_| "host".into())
+}
+
+/// A session id no other session of the run has (time and pid mixed).
+fn session_id() -> u64 {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
+    let mut x = nanos ^ ((std::process::id() as u64) << 40);
+    // splitmix64's finaliser: nearby times and pids give unrelated ids.
+    x = (x ^ (x >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    (x ^ (x >> 31)) >> 1 // kept below 2^63: it travels through JSON
+}

@@ -1,0 +1,107 @@
+//! Zenoh sessions as the farm opens them: explicit endpoints only (no multicast or gossip
+//! scouting, so nothing on the network is found or announced by accident), a short lease so a
+//! lost host is noticed in about two seconds, and mutual TLS when a certificate folder is given.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// The links' lease: a peer silent for this long is gone (its liveliness tokens go with it).
+pub const LEASE: Duration = Duration::from_secs(2);
+
+/// How a session proves who it is.
+#[derive(Clone, Debug, Default)]
+pub struct Security {
+    /// A folder with `ca.pem` (the cluster's CA), `host.pem` and `host.key` (this host's
+    /// certificate and key, signed by that CA): TLS links with both sides authenticated. Use
+    /// `tls/` endpoints with it. None: plain TCP (a trusted network only).
+    pub tls_dir: Option<PathBuf>,
+}
+
+/// The key of `rest` in run `run`'s key space.
+pub(crate) fn key(run: &str, rest: &str) -> String {
+    format!("hdca/{run}/{rest}")
+}
+
+/// A Zenoh configuration: `mode` ("peer" for the head, "client" for agents) with the given
+/// endpoints.
+pub(crate) fn config(
+    mode: &str,
+    listen: Option<&str>,
+    connect: Option<&str>,
+    security: &Security,
+) -> Result<zenoh::Config, String> {
+    let mut c = zenoh::Config::default();
+    let mut set = |k: &str, v: serde_json::Value| {
+        c.insert_json5(k, &v.to_string()).map_err(|e| format!("Zenoh setting {k} = {v}: {e}"))
+    };
+    set("mode", mode.into())?;
+    for (k, endpoint) in [("listen/endpoints", listen), ("connect/endpoints", connect)] {
+        if let Some(e) = endpoint {
+            check_endpoint(e, security)?;
+            set(k, serde_json::json!([e]))?;
+        }
+    }
+    set("scouting/multicast/enabled", false.into())?;
+    set("scouting/gossip/enabled", false.into())?;
+    set("transport/link/tx/lease", (LEASE.as_millis() as u64).into())?;
+    set("transport/link/tx/keep_alive", 4.into())?;
+    if let Some(dir) = &security.tls_dir {
+        for f in ["ca.pem", "host.pem", "host.key"] {
+            if !dir.join(f).is_file() {
+                return Err(format!("{}: no {f} (make them with scripts/certs)", dir.display()));
+            }
+        }
+        let p = |f: &str| serde_json::Value::from(dir.join(f).to_string_lossy().into_owned());
+        set("transport/link/tls/root_ca_certificate", p("ca.pem"))?;
+        set("transport/link/tls/listen_certificate", p("host.pem"))?;
+        set("transport/link/tls/listen_private_key", p("host.key"))?;
+        set("transport/link/tls/connect_certificate", p("host.pem"))?;
+        set("transport/link/tls/connect_private_key", p("host.key"))?;
+        set("transport/link/tls/enable_mtls", true.into())?;
+    }
+    Ok(c)
+}
+
+/// Whether `endpoint` and `security` make a configuration (the flags' check, before anything
+/// starts): an error names what is wrong.
+pub fn check(endpoint: &str, security: &Security) -> Result<(), String> {
+    config("peer", Some(endpoint), None, security).map(|_| ())
+}
+
+/// An endpoint the farm can use: `tcp/HOST:PORT`, or `tls/HOST:PORT` with a certificate folder.
+fn check_endpoint(e: &str, security: &Security) -> Result<(), String> {
+    let (proto, addr) =
+        e.split_once('/').ok_or_else(|| format!("endpoint {e:?}: expected tcp/HOST:PORT or tls/HOST:PORT"))?;
+    if !addr.rsplit_once(':').is_some_and(|(h, p)| !h.is_empty() && p.parse::<u16>().is_ok()) {
+        return Err(format!("endpoint {e:?}: expected HOST:PORT after {proto}/"));
+    }
+    match (proto, security.tls_dir.is_some()) {
+        ("tcp", false) | ("tls", true) => Ok(()),
+        ("tls", false) => Err(format!("endpoint {e:?} is TLS: give --tls-dir with ca.pem, host.pem and host.key")),
+        ("tcp", true) => Err(format!("endpoint {e:?} is plain TCP, but --tls-dir was given: use tls/{addr}")),
+        _ => Err(format!("endpoint {e:?}: the farm speaks tcp/ and tls/ only")),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn endpoints_are_checked_before_zenoh_sees_them() {
+        let plain = Security::default();
+        assert!(config("peer", Some("tcp/10.0.0.1:7447"), None, &plain).is_ok());
+        for (e, says) in [
+            ("10.0.0.1:7447", "expected tcp/"),
+            ("tcp/10.0.0.1", "HOST:PORT"),
+            ("udp/10.0.0.1:7447", "tcp/ and tls/ only"),
+            ("tls/10.0.0.1:7447", "--tls-dir"),
+        ] {
+            let err = config("peer", Some(e), None, &plain).unwrap_err();
+            assert!(err.contains(says), "{e}: {err}");
+        }
+        let tls = Security { tls_dir: Some("/nonexistent".into()) };
+        assert!(config("peer", Some("tcp/10.0.0.1:7447"), None, &tls).unwrap_err().contains("use tls/"));
+        assert!(config("peer", Some("tls/10.0.0.1:7447"), None, &tls).unwrap_err().contains("no ca.pem"));
+    }
+}

@@ -1,0 +1,26 @@
+//! The reference rollout: two episodes of a fixed policy, hashed bit for bit. A head and an
+//! agent whose simulators give different bits (another CPU, libc or MuJoCo build) would train
+//! different policies from the same seeds, so an agent with a different hash is refused.
+
+use hdca_policy::{PolicySpec, Workspace};
+use hdca_tasks::TaskId;
+
+/// The hash of `task`'s reference rollouts with a policy of shape `spec`.
+pub fn reference_hash(task: TaskId, spec: &PolicySpec) -> Result<u64, String> {
+    let mut sim = task.load(&hdca_tasks::models_dir()).map_err(|e| format!("cannot load {task}: {e}"))?;
+    // A small fixed policy that moves every joint (zero actions would test less of the simulator).
+    let params: Vec<f64> = (0..spec.num_params()).map(|i| 0.05 * (((i * 7919) % 13) as f64 - 6.0) / 6.0).collect();
+    let mut ws = Workspace::new(spec);
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    let mut mix = |x: u64| {
+        for b in x.to_le_bytes() {
+            h = (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    };
+    for seed in [11, 12] {
+        let out = hdca_tasks::rollout(&mut sim, spec, &params, None, seed, None, &mut ws);
+        mix(out.ret.to_bits());
+        mix(out.steps as u64);
+    }
+    Ok(h)
+}
