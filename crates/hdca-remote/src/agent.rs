@@ -195,6 +195,14 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
             })
             .map_err(|e| e.to_string())?;
         if last_check.elapsed() > Duration::from_millis(100) {
+            // A client whose only link (to the head) closed has lost the head, whether or not
+            // the head's token deletion reached it: a link closes when the head's host dies,
+            // or after the lease when it is cut off or frozen.
+            let info = session.info();
+            if info.routers_zid().wait().count() + info.peers_zid().wait().count() == 0 {
+                tracing::warn!("the head is gone (its link closed); stopping this host's workers");
+                return Ok(());
+            }
             let m = held.values().next().map_or(0, |h| h.n_seeds as usize);
             failed.extend(pool.check_children(m).map_err(|e| e.to_string())?);
             last_check = Instant::now();

@@ -11,4 +11,6 @@ mod faults;
 mod hostile;
 mod paper;
 mod python_workers;
+#[cfg(feature = "remote")]
+mod remote;
 mod results;

@@ -1,0 +1,331 @@
+//! Runs that span hosts (the `remote` build only): a head and host agents in "hosts" made of
+//! Linux namespaces on this machine (tests/netns-hosts.sh: own network, PID, mount and IPC
+//! namespaces, private /dev/shm and /tmp, joined by veth pairs on a private bridge). Only
+//! addresses inside those namespaces are used. Needs root, `ip`, `unshare`, `nsenter` and
+//! `pgrep`; without them each test says why it skipped.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{Duration, Instant};
+
+use crate::common::*;
+
+/// A set of namespace hosts, removed when dropped.
+struct Hosts {
+    env: Vec<(String, String)>,
+}
+
+static NEXT: AtomicU32 = AtomicU32::new(0);
+
+impl Hosts {
+    /// Hosts `names` on a bridge of their own (None, with the reason printed, when this machine
+    /// cannot make them).
+    fn up(names: &[&str]) -> Option<Hosts> {
+        if !nix::unistd::geteuid().is_root() {
+            eprintln!("skipped: multi-host tests make network namespaces, which needs root");
+            return None;
+        }
+        for tool in ["ip", "unshare", "nsenter", "pgrep"] {
+            if Command::new("sh")
+                .args(["-c", &format!("command -v {tool}")])
+                .output()
+                .map_or(true, |o| !o.status.success())
+            {
+                eprintln!("skipped: {tool} is not installed (apt-get install iproute2 util-linux procps)");
+                return None;
+            }
+        }
+        // A prefix per test process and test: parallel tests never share a bridge or a name.
+        let prefix = format!("h{:x}{}", std::process::id() % 0xfff, NEXT.fetch_add(1, Ordering::Relaxed));
+        let hosts = Hosts { env: vec![("HF_NS".into(), prefix), ("HF_HOSTS".into(), names.join(" "))] };
+        let out = hosts.script(&["up"]).output().unwrap();
+        assert!(out.status.success(), "netns-hosts.sh up: {}", String::from_utf8_lossy(&out.stderr));
+        Some(hosts)
+    }
+
+    fn script(&self, args: &[&str]) -> Command {
+        let mut c = Command::new(root().join("tests/netns-hosts.sh"));
+        c.args(args).envs(self.env.iter().map(|(k, v)| (k, v)));
+        c
+    }
+
+    fn ip(&self, host: &str) -> String {
+        let out = self.script(&["ip", host]).output().unwrap();
+        String::from_utf8(out.stdout).unwrap().trim().to_string()
+    }
+
+    /// hdca-farm with `args` inside `host`, its output to `log`.
+    fn farm(&self, host: &str, args: &[&str], log: &Path) -> Child {
+        let f = std::fs::File::create(log).unwrap();
+        self.script(&["on", host, env!("CARGO_BIN_EXE_hdca-farm")])
+            .args(args)
+            .stdout(Stdio::from(f.try_clone().unwrap()))
+            .stderr(Stdio::from(f))
+            .spawn()
+            .unwrap()
+    }
+
+    fn fault(&self, kind: &str, host: &str) {
+        assert!(self.script(&["fault", kind, host]).status().unwrap().success(), "fault {kind} {host}");
+    }
+
+    /// The processes of `host` other than its init.
+    fn procs(&self, host: &str) -> Vec<String> {
+        let out = self.script(&["procs", host]).output().unwrap();
+        String::from_utf8(out.stdout).unwrap().split_whitespace().map(String::from).collect()
+    }
+}
+
+impl Drop for Hosts {
+    fn drop(&mut self) {
+        let _ = self.script(&["down"]).status();
+    }
+}
+
+/// A folder every host sees (the tests' temporary folder is under /tmp, which each host has its
+/// own of), removed when the test passes.
+struct Shared(PathBuf);
+
+impl Shared {
+    fn new(name: &str) -> Shared {
+        let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("remote-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        Shared(d)
+    }
+}
+
+impl Drop for Shared {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+}
+
+/// A plain single-host run's policy bytes: what every spread of the same run must give.
+fn plain_policy(dir: &Path, iterations: &str) -> Vec<u8> {
+    let out = bin()
+        .args([
+            "--log-level",
+            "warn",
+            "start",
+            "--env",
+            "Swimmer",
+            "--workers",
+            "2",
+            "--max-iterations",
+            iterations,
+            "--run-dir",
+        ])
+        .arg(dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "plain run: {}", String::from_utf8_lossy(&out.stderr));
+    std::fs::read(dir.join("policy.json")).unwrap()
+}
+
+fn wait_exit(child: &mut Child, what: &str, log: &Path) -> std::process::ExitStatus {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "{what} did not end; its log:\n{}",
+            std::fs::read_to_string(log).unwrap_or_default()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// When the first log line containing `what` was written (tracing's RFC 3339 UTC stamp).
+fn log_time(log: &str, what: &str) -> Option<std::time::SystemTime> {
+    let line = log.lines().find(|l| l.contains(what))?;
+    let stamp = line.split_whitespace().next()?; // 2026-12-15T06:25:51.229393Z
+    let (date, time) = stamp.strip_suffix('Z')?.split_once('T')?;
+    let d: Vec<i64> = date.split('-').map(|x| x.parse().ok()).collect::<Option<_>>()?;
+    let (hms, frac) = time.split_once('.')?;
+    let t: Vec<i64> = hms.split(':').map(|x| x.parse().ok()).collect::<Option<_>>()?;
+    // Days since 1970-01-01 of a proleptic Gregorian date (Howard Hinnant's days_from_civil).
+    let (y, m) = if d[1] <= 2 { (d[0] - 1, d[1] + 9) } else { (d[0], d[1] - 3) };
+    let era = y.div_euclid(400);
+    let yoe = y - era * 400;
+    let doy = (153 * m + 2) / 5 + d[2] - 1;
+    let days = era * 146_097 + yoe * 365 + yoe / 4 - yoe / 100 + doy - 719_468;
+    let secs = days * 86_400 + t[0] * 3600 + t[1] * 60 + t[2];
+    let nanos: u32 = format!("{frac:0<9}")[..9].parse().ok()?;
+    Some(std::time::UNIX_EPOCH + Duration::new(secs as u64, nanos))
+}
+
+fn log_of(p: &Path) -> String {
+    std::fs::read_to_string(p).unwrap_or_default()
+}
+
+#[test]
+fn remote_workers_give_the_bytes_of_a_single_host_run() {
+    let Some(hosts) = Hosts::up(&["head", "b"]) else { return };
+    let tmp = Shared::new("bytes");
+    let plain = plain_policy(&tmp.0.join("plain"), "4");
+    let listen = format!("tcp/{}:7447", hosts.ip("head"));
+    // All workers remote, then a mix of local and remote ones.
+    for (local, remote) in [("0", "2"), ("1", "1")] {
+        let run = tmp.0.join(format!("run-{local}-{remote}"));
+        let (head_log, agent_log) = (tmp.0.join(format!("head-{local}.log")), tmp.0.join(format!("agent-{local}.log")));
+        let mut head = hosts.farm(
+            "head",
+            &[
+                "start",
+                "--env",
+                "Swimmer",
+                "--workers",
+                local,
+                "--listen",
+                &listen,
+                "--wait-workers",
+                "2",
+                "--max-iterations",
+                "4",
+                "--run-dir",
+                run.to_str().unwrap(),
+            ],
+            &head_log,
+        );
+        let mut agent =
+            hosts.farm("b", &["host-agent", "--connect", &listen, "--workers", remote, "--name", "b"], &agent_log);
+        let st = wait_exit(&mut head, "the head", &head_log);
+        assert!(st.success(), "head failed:\n{}\nagent:\n{}", log_of(&head_log), log_of(&agent_log));
+        let st = wait_exit(&mut agent, "the agent", &agent_log);
+        assert!(st.success(), "agent failed:\n{}", log_of(&agent_log));
+        assert!(log_of(&agent_log).contains("the head ended the run"), "{}", log_of(&agent_log));
+        assert_eq!(std::fs::read(run.join("policy.json")).unwrap(), plain, "{local} local + {remote} remote workers");
+        assert!(hosts.procs("b").is_empty(), "host b keeps processes: {:?}", hosts.procs("b"));
+    }
+}
+
+#[test]
+fn a_host_that_crashes_mid_run_loses_nothing() {
+    let Some(hosts) = Hosts::up(&["head", "b"]) else { return };
+    let tmp = Shared::new("crash");
+    let plain = plain_policy(&tmp.0.join("plain"), "8");
+    let listen = format!("tcp/{}:7447", hosts.ip("head"));
+    let run = tmp.0.join("run");
+    let (head_log, agent_log) = (tmp.0.join("head.log"), tmp.0.join("agent.log"));
+    let mut head = hosts.farm(
+        "head",
+        &[
+            "start",
+            "--env",
+            "Swimmer",
+            "--workers",
+            "1",
+            "--listen",
+            &listen,
+            "--wait-workers",
+            "3",
+            "--max-iterations",
+            "8",
+            "--run-dir",
+            run.to_str().unwrap(),
+        ],
+        &head_log,
+    );
+    let _agent = Reap(vec![hosts.farm("b", &["host-agent", "--connect", &listen, "--workers", "2"], &agent_log)]);
+    wait_for("two iterations", || metrics_lines(&run) >= 2);
+    // Every process of host b dies at once (SIGKILL of its PID namespace's init).
+    let crashed = std::time::SystemTime::now();
+    hosts.fault("crash", "b");
+    let st = wait_exit(&mut head, "the head", &head_log);
+    assert!(st.success(), "head failed:\n{}", log_of(&head_log));
+    let log = log_of(&head_log);
+    assert!(log.contains("remote host lost"), "the loss is logged:\n{log}");
+    if let Some(seen) = log_time(&log, "remote host lost") {
+        // A figure for the closing note and docs/benchmarks.md, not a bound: machines are noisy.
+        eprintln!("a crashed host was seen lost after {:?}", seen.duration_since(crashed).unwrap_or_default());
+    }
+    assert_eq!(std::fs::read(run.join("policy.json")).unwrap(), plain, "the crash changed the result");
+    let last = last_metrics(&run);
+    assert_eq!(last["failed_evaluations"], 0, "a lost host is not a failed evaluation: {last}");
+}
+
+#[test]
+fn agents_leave_with_their_head() {
+    let Some(hosts) = Hosts::up(&["head", "b"]) else { return };
+    let tmp = Shared::new("leave");
+    let listen = format!("tcp/{}:7447", hosts.ip("head"));
+    let run = tmp.0.join("run");
+    let (head_log, agent_log) = (tmp.0.join("head.log"), tmp.0.join("agent.log"));
+    let _head = Reap(vec![hosts.farm(
+        "head",
+        &[
+            "start",
+            "--env",
+            "Swimmer",
+            "--workers",
+            "0",
+            "--listen",
+            &listen,
+            "--max-iterations",
+            "100000",
+            "--run-dir",
+            run.to_str().unwrap(),
+        ],
+        &head_log,
+    )]);
+    let _agent = Reap(vec![hosts.farm("b", &["host-agent", "--connect", &listen, "--workers", "2"], &agent_log)]);
+    wait_for("an iteration on the remote workers", || metrics_lines(&run) >= 1);
+    assert!(hosts.procs("b").len() >= 3, "the agent and its 2 workers run on b: {:?}", hosts.procs("b"));
+    // The head's host dies whole: nobody tells the agent; it sees the head's token go.
+    let crashed = Instant::now();
+    hosts.fault("crash", "head");
+    wait_for("host b to have no process left", || hosts.procs("b").is_empty());
+    eprintln!("host b had no process left {:?} after its head's host died", crashed.elapsed());
+    assert!(log_of(&agent_log).contains("the head is gone"), "{}", log_of(&agent_log));
+}
+
+#[test]
+fn two_runs_on_one_network_do_not_mix() {
+    let Some(hosts) = Hosts::up(&["h1", "a1", "h2", "a2"]) else { return };
+    let tmp = Shared::new("two");
+    let plain = plain_policy(&tmp.0.join("plain"), "4");
+    let mut heads = Vec::new();
+    let mut agents = Reap(vec![]);
+    for (h, a) in [("h1", "a1"), ("h2", "a2")] {
+        let listen = format!("tcp/{}:7447", hosts.ip(h));
+        let run = tmp.0.join(format!("run-{h}"));
+        let log = tmp.0.join(format!("{h}.log"));
+        let child = hosts.farm(
+            h,
+            &[
+                "start",
+                "--env",
+                "Swimmer",
+                "--workers",
+                "0",
+                "--listen",
+                &listen,
+                "--wait-workers",
+                "2",
+                "--max-iterations",
+                "4",
+                "--run-dir",
+                run.to_str().unwrap(),
+            ],
+            &log,
+        );
+        heads.push((child, run, log));
+        agents.0.push(hosts.farm(
+            a,
+            &["host-agent", "--connect", &listen, "--workers", "2"],
+            &tmp.0.join(format!("{a}.log")),
+        ));
+    }
+    for (mut child, run, log) in heads {
+        assert!(wait_exit(&mut child, "a head", &log).success(), "{}", log_of(&log));
+        assert_eq!(std::fs::read(run.join("policy.json")).unwrap(), plain);
+        let stale = log_of(&log);
+        assert!(!stale.contains("refused a remote host"), "{stale}");
+    }
+}
