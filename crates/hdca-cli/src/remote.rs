@@ -67,6 +67,10 @@ pub struct AgentArgs {
     /// Seconds to keep trying to reach the head at the start.
     #[arg(long, default_value_t = 30.0)]
     wait: f64,
+    /// Seconds to keep trying to rejoin the run after the link to the head is lost (then the
+    /// agent stops its workers and exits).
+    #[arg(long, default_value_t = 3.0)]
+    rejoin: f64,
 }
 
 /// Run a host agent until its head ends the run or goes away.
@@ -76,8 +80,10 @@ pub fn agent(args: AgentArgs) -> anyhow::Result<()> {
             UserError(format!("--workers must be between 1 and {}", hdca_run::session::MAX_WORKER_SLOTS)).into()
         );
     }
-    if !(args.wait.is_finite() && args.wait >= 0.0) {
-        return Err(UserError(format!("--wait {}: a number of seconds", args.wait)).into());
+    for (flag, v) in [("--wait", args.wait), ("--rejoin", args.rejoin)] {
+        if !(v.is_finite() && (0.0..=86_400.0).contains(&v)) {
+            return Err(UserError(format!("{flag} {v}: a number of seconds from 0 to 86400")).into());
+        }
     }
     #[cfg(feature = "remote")]
     {
@@ -90,6 +96,7 @@ pub fn agent(args: AgentArgs) -> anyhow::Result<()> {
             security,
             run: args.run,
             wait: Duration::from_secs_f64(args.wait),
+            rejoin: Duration::from_secs_f64(args.rejoin),
             exe: hdca_run::session::worker_exe(),
         })
         .map_err(|e| anyhow::anyhow!(e))

@@ -2,11 +2,12 @@
 //! supervises its workers exactly as the head does (the same [`LocalPool`]: pdeathsig, liveness,
 //! hang deadlines, respawns), and relays between the head's batches and its workers.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::{HashMap, HashSet, VecDeque};
 use std::path::PathBuf;
 use std::sync::mpsc::channel;
 use std::time::{Duration, Instant};
 
+use hdca_farm::pool::Waker;
 use hdca_farm::{FarmOptions, Held, LocalPool};
 use hdca_proto::frames::{decode_batch, encode_batch};
 use hdca_proto::*;
@@ -16,7 +17,7 @@ use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 
 use crate::head::{Answer, Description, Hello};
-use crate::link::{Security, config, key};
+use crate::link::{LEASE, Security, config, key};
 
 /// How to run an agent.
 pub struct AgentOptions {
@@ -32,6 +33,8 @@ pub struct AgentOptions {
     pub run: Option<String>,
     /// How long to keep trying to reach the head at the start.
     pub wait: Duration,
+    /// How long to keep trying to rejoin after the link to the head is lost.
+    pub rejoin: Duration,
     /// The executable workers are started from (normally this binary).
     pub exe: PathBuf,
 }
@@ -43,9 +46,14 @@ enum Inbound {
 
 /// Serve the head until it says stop or goes away. Errors name what went wrong (no head, a
 /// refusal with the head's reason, a crash loop of local workers).
+///
+/// A lost link (the head's host died, or the network between cut it off past the lease) is not
+/// the end at once: for `opts.rejoin` the agent tries to join the same run again, with a new
+/// session, its workers and their models kept. Results of the old session's jobs are dropped
+/// when they come (the head re-queued those jobs when it lost the host).
 pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
-    let session = open_session(&opts)?;
-    let desc = describe(&session, &opts)?;
+    let session = open_session(&opts.connect, &opts.security, opts.wait)?;
+    let desc = describe(&session, &opts.connect, opts.run.as_deref(), opts.wait)?;
     if desc.protocol != PROTOCOL_VERSION {
         return Err(format!(
             "the head speaks protocol {}, this agent {PROTOCOL_VERSION}: use the same build on every host",
@@ -63,7 +71,6 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
             desc.reference
         ));
     }
-    let run = desc.run_id.clone();
     let name = opts.name.clone().unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()));
     let pool_opts = FarmOptions {
         normalize: desc.normalize,
@@ -72,27 +79,90 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
     };
     let mut pool = LocalPool::start(pool_opts).map_err(|e| format!("local workers: {e}"))?;
     let waker = pool.waker().map_err(|e| e.to_string())?;
-    let sid = session_id();
+    let hello = |session: u64| Hello {
+        protocol: PROTOCOL_VERSION,
+        session,
+        name: name.clone(),
+        workers: opts.workers,
+        task: task.to_string(),
+        reference,
+    };
+    let mut stale: HashSet<u64> = HashSet::new();
+    let mut session = Some(session);
+    loop {
+        let s = match session.take() {
+            Some(s) => s,
+            None => match rejoin(&opts, &desc.run_id) {
+                Some(s) => s,
+                None => {
+                    tracing::warn!("the head did not come back within {:?}; stopping this host's workers", opts.rejoin);
+                    return Ok(());
+                }
+            },
+        };
+        match serve(&s, &desc.run_id, &hello(session_id()), &mut pool, &waker, &mut stale)? {
+            Ended::Shutdown => return Ok(()),
+            Ended::LinkLost(why) => {
+                tracing::warn!("the head is gone ({why}); trying to rejoin for {:?}", opts.rejoin);
+                let _ = s.close().wait();
+            }
+        }
+    }
+}
+
+/// How a session with the head ended (other than by an error).
+enum Ended {
+    /// The head ended the run.
+    Shutdown,
+    /// The link to the head is gone.
+    LinkLost(&'static str),
+}
+
+/// A new session to the head of run `run`, if it answers within `opts.rejoin`.
+fn rejoin(opts: &AgentOptions, run: &str) -> Option<zenoh::Session> {
+    let deadline = Instant::now() + opts.rejoin;
+    while Instant::now() < deadline {
+        let left = deadline.saturating_duration_since(Instant::now());
+        if let Ok(s) = open_session(&opts.connect, &opts.security, left)
+            && describe(&s, &opts.connect, Some(run), left.min(Duration::from_secs(1))).is_ok()
+        {
+            return Some(s);
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    None
+}
+
+/// One session with the head: declare this host, join, then relay until the session ends.
+fn serve(
+    session: &zenoh::Session,
+    run: &str,
+    hello: &Hello,
+    pool: &mut LocalPool,
+    waker: &Waker,
+    stale: &mut HashSet<u64>,
+) -> Result<Ended, String> {
+    let sid = hello.session;
     let z = |what: &str, e: zenoh::Error| format!("Zenoh: {what}: {e}");
     let _token = session
         .liveliness()
-        .declare_token(key(&run, &format!("hosts/{sid}")))
+        .declare_token(key(run, &format!("hosts/{sid}")))
         .wait()
         .map_err(|e| z("declare this host's token", e))?;
     let (tx, rx) = channel();
     let (tx2, w2) = (tx.clone(), waker.clone());
     let _inbox = session
-        .declare_subscriber(key(&run, &format!("hosts/{sid}/in")))
+        .declare_subscriber(key(run, &format!("hosts/{sid}/in")))
         .callback(move |s| {
             let _ = tx2.send(Inbound::Batch(s.payload().to_bytes().into_owned()));
             w2.wake();
         })
         .wait()
         .map_err(|e| z("subscribe to this host's inbox", e))?;
-    let (tx3, w3) = (tx, waker);
+    let (tx3, w3) = (tx, waker.clone());
     let _head = session
         .liveliness()
-        .declare_subscriber(key(&run, "head"))
+        .declare_subscriber(key(run, "head"))
         .callback(move |s| {
             if s.kind() == SampleKind::Delete {
                 let _ = tx3.send(Inbound::HeadGone);
@@ -101,46 +171,48 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
         })
         .wait()
         .map_err(|e| z("watch the head", e))?;
+    let beat = std::sync::Arc::new(std::sync::Mutex::new(Instant::now()));
+    let heard = beat.clone();
+    let _beat = session
+        .declare_subscriber(key(run, "beat"))
+        .callback(move |_| *heard.lock().expect("not poisoned") = Instant::now())
+        .wait()
+        .map_err(|e| z("listen to the head's heartbeat", e))?;
     let outbox = session
-        .declare_publisher(key(&run, &format!("hosts/{sid}/out")))
+        .declare_publisher(key(run, &format!("hosts/{sid}/out")))
         .congestion_control(CongestionControl::Block)
         .express(true)
         .wait()
         .map_err(|e| z("open this host's outbox", e))?;
-    let hello = Hello {
-        protocol: PROTOCOL_VERSION,
-        session: sid,
-        name: name.clone(),
-        workers: opts.workers,
-        task: task.to_string(),
-        reference,
-    };
     let replies = session
-        .get(key(&run, "join"))
-        .payload(serde_json::to_string(&hello).expect("plain data"))
+        .get(key(run, "join"))
+        .payload(serde_json::to_string(hello).expect("plain data"))
         .timeout(Duration::from_secs(10))
         .wait()
         .map_err(|e| z("join", e))?;
-    let answer: Answer = replies
+    let Some(answer) = replies
         .recv()
         .ok()
         .and_then(|r| r.result().ok().map(|s| s.payload().to_bytes().into_owned()))
-        .and_then(|b| serde_json::from_slice(&b).ok())
-        .ok_or("the head did not answer the join (it may have ended)")?;
+        .and_then(|b| serde_json::from_slice::<Answer>(&b).ok())
+    else {
+        return Ok(Ended::LinkLost("it did not answer the join"));
+    };
     if !answer.accepted {
         return Err(format!("refused by the head: {}", answer.why));
     }
-    tracing::info!(host = %name, session = sid, run = %run, workers = opts.workers, task = %task, "joined the head");
+    tracing::info!(host = %hello.name, session = sid, run = %run, workers = hello.workers, task = %hello.task, "joined the head");
 
     let mut policy: Option<(InHeader, Vec<u64>)> = None;
     let mut queue: VecDeque<(InHeader, Vec<u64>)> = VecDeque::new();
     let mut held: HashMap<u64, InHeader> = HashMap::new();
     let mut last_check = Instant::now();
-    loop {
+    let ended = loop {
+        let mut ended = None;
         for msg in rx.try_iter() {
             let Inbound::Batch(bytes) = msg else {
-                tracing::warn!("the head is gone; stopping this host's workers");
-                return Ok(());
+                ended = Some(Ended::LinkLost("its liveliness token went"));
+                break;
             };
             for (h, words) in decode_batch::<InHeader>(&bytes).map_err(|e| format!("a batch from the head: {}", e.0))? {
                 match h.kind {
@@ -151,12 +223,15 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
                     }
                     MSG_SHUTDOWN => {
                         tracing::info!("the head ended the run");
-                        return Ok(());
+                        return Ok(Ended::Shutdown);
                     }
                     MSG_REFUSE => return Err(format!("retired by the head: {}", decode_text(h.n_seeds, &words))),
                     k => return Err(format!("the head sent message kind {k}")),
                 }
             }
+        }
+        if let Some(e) = ended {
+            break e;
         }
         let mut out: Vec<(OutHeader, Vec<u64>)> = Vec::new();
         let mut lost: Vec<Held> = Vec::new();
@@ -167,7 +242,6 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
                     h.job_id, h.version
                 ));
             };
-            pool.set_iteration(h.iteration);
             if !pool.submit(h, words, (ph, pw), &mut lost).map_err(|e| e.to_string())? {
                 break;
             }
@@ -175,6 +249,9 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
         }
         let mut failed = pool
             .pump(Duration::from_millis(100), &mut |job, r, _| {
+                if stale.remove(&job.job) {
+                    return Ok(()); // a job of a session the head has given up on
+                }
                 let h = held
                     .remove(&job.job)
                     .ok_or_else(|| format!("a result for job {}, which this host does not hold", job.job))?;
@@ -200,8 +277,10 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
             // or after the lease when it is cut off or frozen.
             let info = session.info();
             if info.routers_zid().wait().count() + info.peers_zid().wait().count() == 0 {
-                tracing::warn!("the head is gone (its link closed); stopping this host's workers");
-                return Ok(());
+                break Ended::LinkLost("its link closed");
+            }
+            if beat.lock().expect("not poisoned").elapsed() > LEASE {
+                break Ended::LinkLost("no heartbeat within the lease");
             }
             let m = held.values().next().map_or(0, |h| h.n_seeds as usize);
             failed.extend(pool.check_children(m).map_err(|e| e.to_string())?);
@@ -211,6 +290,9 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
         // What a failed worker held goes back to the head, which decides where it runs next
         // (attempts are counted there, for every host alike).
         for f in failed {
+            if stale.remove(&f.job) {
+                continue;
+            }
             let Some(h) = held.remove(&f.job) else { continue };
             let kind = if f.was_running { MSG_ERROR } else { MSG_RETURNED };
             let (len, words) = encode_text("the host's worker running it failed");
@@ -228,17 +310,21 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
         if !out.is_empty() {
             outbox.put(encode_batch(&out)).wait().map_err(|e| z("send results", e))?;
         }
-    }
+    };
+    // The jobs this session's workers still hold are the head's to re-queue now; their results
+    // are dropped when they come. Jobs not yet given to a worker are simply forgotten.
+    stale.extend(held.keys().filter(|j| !queue.iter().any(|(q, _)| q.job_id == **j)));
+    Ok(ended)
 }
 
-/// A Zenoh client session to the head, retried until `opts.wait` has passed.
-fn open_session(opts: &AgentOptions) -> Result<zenoh::Session, String> {
-    let deadline = Instant::now() + opts.wait;
+/// A Zenoh client session to the head, retried until `wait` has passed.
+fn open_session(connect: &str, security: &Security, wait: Duration) -> Result<zenoh::Session, String> {
+    let deadline = Instant::now() + wait;
     loop {
-        match zenoh::open(config("client", None, Some(&opts.connect), &opts.security)?).wait() {
+        match zenoh::open(config("client", None, Some(connect), security)?).wait() {
             Ok(s) => return Ok(s),
             Err(e) if Instant::now() > deadline => {
-                return Err(format!("cannot reach the head at {} within {:?}: {e}", opts.connect, opts.wait));
+                return Err(format!("cannot reach the head at {connect} within {wait:?}: {e}"));
             }
             Err(_) => std::thread::sleep(Duration::from_millis(500)),
         }
@@ -246,9 +332,9 @@ fn open_session(opts: &AgentOptions) -> Result<zenoh::Session, String> {
 }
 
 /// The run this agent serves: the one run answering at the endpoint, or the one named.
-fn describe(session: &zenoh::Session, opts: &AgentOptions) -> Result<Description, String> {
-    let deadline = Instant::now() + opts.wait;
-    let run = opts.run.as_deref().unwrap_or("*");
+fn describe(session: &zenoh::Session, connect: &str, run: Option<&str>, wait: Duration) -> Result<Description, String> {
+    let deadline = Instant::now() + wait;
+    let run = run.unwrap_or("*");
     loop {
         let replies = session
             .get(key(run, "describe"))
@@ -268,14 +354,11 @@ fn describe(session: &zenoh::Session, opts: &AgentOptions) -> Result<Description
             1 => return Ok(runs.remove(0)),
             0 if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(300)),
             0 => {
-                return Err(format!(
-                    "no run answers at {} (is `hdca-farm start --listen` running there?)",
-                    opts.connect
-                ));
+                return Err(format!("no run answers at {} (is `hdca-farm start --listen` running there?)", connect));
             }
             n => {
                 let ids: Vec<&str> = runs.iter().map(|d| d.run_id.as_str()).collect();
-                return Err(format!("{n} runs answer at {}: {}; pick one with --run", opts.connect, ids.join(", ")));
+                return Err(format!("{n} runs answer at {}: {}; pick one with --run", connect, ids.join(", ")));
             }
         }
     }

@@ -17,7 +17,7 @@ use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 
-use crate::link::{Security, config, key};
+use crate::link::{BEAT, Security, config, key};
 
 /// What the head serves.
 pub struct HeadOptions {
@@ -92,6 +92,8 @@ impl Shared {
 /// The head's Zenoh side, as the farm's [`Remote`].
 pub struct Head {
     session: zenoh::Session,
+    /// Stops the heartbeat thread when dropped.
+    _beat: std::sync::mpsc::Sender<()>,
     shared: Arc<Mutex<Shared>>,
     events: Receiver<RemoteEvent>,
     _token: zenoh::liveliness::LivelinessToken,
@@ -188,9 +190,27 @@ impl Head {
             })
             .wait()
             .map_err(|e| z("watch hosts' liveliness", e))?;
+        // A heartbeat for the agents: a client does not always notice a cut link within the
+        // lease (a blocked send can hold its transport open for longer), but it always notices
+        // that beats stopped coming.
+        let (beat, stop) = channel::<()>();
+        let publisher = session
+            .declare_publisher(key(&run, "beat"))
+            .congestion_control(CongestionControl::Drop)
+            .wait()
+            .map_err(|e| z("declare the heartbeat", e))?;
+        std::thread::Builder::new()
+            .name("hdca-beat".into())
+            .spawn(move || {
+                while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) = stop.recv_timeout(BEAT) {
+                    let _ = publisher.put(Vec::<u8>::new()).wait();
+                }
+            })
+            .map_err(|e| format!("the heartbeat thread: {e}"))?;
         tracing::info!(listen = %opts.listen, run = %run, "serving remote hosts: hdca-farm host-agent --connect {}", opts.listen);
         Ok(Head {
             session,
+            _beat: beat,
             shared,
             events,
             _token: token,

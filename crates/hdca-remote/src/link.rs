@@ -8,6 +8,9 @@ use std::time::Duration;
 /// The links' lease: a peer silent for this long is gone (its liveliness tokens go with it).
 pub const LEASE: Duration = Duration::from_secs(2);
 
+/// The head's heartbeat period: an agent that hears none for [`LEASE`] has lost its head.
+pub(crate) const BEAT: Duration = Duration::from_millis(250);
+
 /// How a session proves who it is.
 #[derive(Clone, Debug, Default)]
 pub struct Security {

@@ -329,3 +329,78 @@ fn two_runs_on_one_network_do_not_mix() {
         assert!(!stale.contains("refused a remote host"), "{stale}");
     }
 }
+
+/// A host cut off (cable out, every packet dropped) or frozen (SIGSTOP) is given up on after the
+/// lease and its jobs re-queued; once healed it rejoins with a new session, the old session's
+/// late results are dropped, nothing is retired or failed, and the result is the same.
+#[test]
+fn a_cut_off_or_frozen_host_is_given_up_then_rejoins() {
+    let Some(hosts) = Hosts::up(&["head", "b"]) else { return };
+    let tmp = Shared::new("heal");
+    // Long enough that the head, going on with its one local worker, is still running when the
+    // healed host comes back.
+    let iterations = "60";
+    let plain = plain_policy(&tmp.0.join("plain"), iterations);
+    let listen = format!("tcp/{}:7447", hosts.ip("head"));
+    for fault in ["drop", "down", "freeze"] {
+        if fault == "drop"
+            && Command::new("sh").args(["-c", "command -v nft"]).output().map_or(true, |o| !o.status.success())
+        {
+            eprintln!("skipped the drop case: nft is not installed (apt-get install nftables)");
+            continue;
+        }
+        let run = tmp.0.join(format!("run-{fault}"));
+        let (head_log, agent_log) = (tmp.0.join(format!("head-{fault}.log")), tmp.0.join(format!("agent-{fault}.log")));
+        let mut head = hosts.farm(
+            "head",
+            &[
+                "start",
+                "--env",
+                "Swimmer",
+                "--workers",
+                "1",
+                "--listen",
+                &listen,
+                "--wait-workers",
+                "3",
+                "--max-iterations",
+                iterations,
+                "--run-dir",
+                run.to_str().unwrap(),
+            ],
+            &head_log,
+        );
+        let _agent = Reap(vec![hosts.farm("b", &["host-agent", "--connect", &listen, "--workers", "2"], &agent_log)]);
+        wait_for("two iterations", || metrics_lines(&run) >= 2);
+        let cut = std::time::SystemTime::now();
+        hosts.fault(fault, "b");
+        wait_for("the head to give up on host b", || log_of(&head_log).contains("remote host lost"));
+        let lost = log_time(&log_of(&head_log), "remote host lost");
+        hosts.script(&["heal", "b"]).status().unwrap();
+        let healed = std::time::SystemTime::now();
+        wait_for("host b to rejoin", || log_of(&head_log).matches("remote host joined").count() >= 2);
+        let rejoined = log_of(&head_log)
+            .lines()
+            .filter(|l| l.contains("remote host joined"))
+            .nth(1)
+            .and_then(|l| log_time(l, "joined"));
+        let st = wait_exit(&mut head, "the head", &head_log);
+        let log = log_of(&head_log);
+        assert!(st.success(), "head failed:\n{log}");
+        assert_eq!(std::fs::read(run.join("policy.json")).unwrap(), plain, "{fault}: the result changed");
+        let last = last_metrics(&run);
+        assert_eq!(last["failed_evaluations"], 0, "{fault}: {last}");
+        assert_eq!(last["worker_restarts"], 0, "{fault}: nothing is retired: {last}");
+        let agent = log_of(&agent_log);
+        assert!(
+            !agent.contains("bad message") && !agent.contains("replacement"),
+            "{fault}: the agent retired a worker:\n{agent}"
+        );
+        let since = |t: Option<std::time::SystemTime>, from| t.and_then(|t| t.duration_since(from).ok());
+        eprintln!(
+            "{fault}: given up on after {:?}; rejoined {:?} after healing",
+            since(lost, cut).unwrap_or_default(),
+            since(rejoined, healed).unwrap_or_default()
+        );
+    }
+}

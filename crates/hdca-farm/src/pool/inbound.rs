@@ -150,8 +150,10 @@ impl LocalPool {
                         continue;
                     };
                     let checked = decode_result(&h, &words).map_err(|e| e.0).and_then(|r| {
-                        if h.iteration != current_iteration {
-                            Err(format!("a result for iteration {} during iteration {current_iteration}", h.iteration))
+                        if let Some(now) = current_iteration
+                            && h.iteration != now
+                        {
+                            Err(format!("a result for iteration {} during iteration {now}", h.iteration))
                         } else {
                             Ok(r)
                         }

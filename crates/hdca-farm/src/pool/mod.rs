@@ -121,8 +121,9 @@ pub struct LocalPool {
     pub(crate) run_id: String,
     /// [`task_code`] of the run's task, checked against every hello.
     pub(crate) task_code: u32,
-    /// The iteration results must belong to (set by the dispatcher).
-    pub(crate) current_iteration: u64,
+    /// The iteration results must belong to (set by the head's dispatcher; None: not checked
+    /// here, as on a host agent, whose head checks).
+    pub(crate) current_iteration: Option<u64>,
     pub(crate) node: Node<ipc::Service>,
     pub(crate) results: Subscriber<ipc::Service, [u64], OutHeader>,
     pub(crate) listener: Listener<ipc::Service>,
@@ -230,7 +231,7 @@ impl LocalPool {
             task_code: task_code(&opts.task.name()),
             opts,
             run_id,
-            current_iteration: 0,
+            current_iteration: None,
             node,
             results: sub,
             listener,
@@ -268,8 +269,9 @@ impl LocalPool {
         self.slots.iter().map(|s| s.in_flight.len()).sum()
     }
 
-    /// Set the iteration whose results are accepted (a result for another one retires its worker).
-    pub fn set_iteration(&mut self, iteration: u64) {
+    /// Set the iteration whose results are accepted (a result for another one retires its
+    /// worker); None accepts any.
+    pub fn set_iteration(&mut self, iteration: Option<u64>) {
         self.current_iteration = iteration;
     }
 

@@ -107,7 +107,7 @@ impl Farm {
                 m => m as u64,
             },
         };
-        self.pool.set_iteration(proposal.iteration);
+        self.pool.set_iteration(Some(proposal.iteration));
         self.attempts = vec![0; proposal.evals.len()];
         self.host_losses = vec![0; proposal.evals.len()];
         let mut queue: VecDeque<usize> = (0..proposal.evals.len()).collect();
