@@ -404,3 +404,73 @@ fn a_cut_off_or_frozen_host_is_given_up_then_rejoins() {
         );
     }
 }
+
+/// Mutual TLS (scripts/certs): an agent with a certificate of the cluster's CA trains the same
+/// bytes; one whose certificate another CA signed, or with no TLS at all, gets nothing through
+/// and says it cannot reach the head.
+#[test]
+fn tls_admits_the_cluster_and_refuses_other_certificates() {
+    let Some(hosts) = Hosts::up(&["head", "b", "c"]) else { return };
+    if Command::new("sh").args(["-c", "command -v openssl"]).output().map_or(true, |o| !o.status.success()) {
+        eprintln!("skipped: openssl is not installed (apt-get install openssl)");
+        return;
+    }
+    let tmp = Shared::new("tls");
+    let certs = |dir: &str, args: &[&str]| {
+        let st = Command::new(root().join("scripts/certs")).arg(tmp.0.join(dir)).args(args).output().unwrap();
+        assert!(st.status.success(), "scripts/certs {args:?}: {}", String::from_utf8_lossy(&st.stderr));
+    };
+    let ip = hosts.ip("head");
+    certs("cluster", &["ca"]);
+    certs("cluster", &["host", "head", &ip]);
+    certs("cluster", &["host", "b"]);
+    certs("other", &["ca"]);
+    certs("other", &["host", "c"]);
+    let dir = |p: &str| tmp.0.join(p).to_str().unwrap().to_string();
+    let plain = plain_policy(&tmp.0.join("plain"), "4");
+    let listen = format!("tls/{ip}:7447");
+    let run = tmp.0.join("run");
+    let (head_log, agent_log) = (tmp.0.join("head.log"), tmp.0.join("b.log"));
+    let mut head = hosts.farm(
+        "head",
+        &[
+            "start",
+            "--env",
+            "Swimmer",
+            "--workers",
+            "0",
+            "--listen",
+            &listen,
+            "--tls-dir",
+            &dir("cluster/head"),
+            "--wait-workers",
+            "2",
+            "--max-iterations",
+            "4",
+            "--run-dir",
+            run.to_str().unwrap(),
+        ],
+        &head_log,
+    );
+    // Strangers first, while the head waits for its workers: neither gets in.
+    for (name, args) in [("c-other-ca", vec!["--tls-dir".to_string(), dir("other/c")]), ("c-no-tls", vec![])] {
+        let log = tmp.0.join(format!("{name}.log"));
+        let connect = if args.is_empty() { format!("tcp/{ip}:7447") } else { listen.clone() };
+        let mut a: Vec<String> =
+            ["host-agent", "--connect", &connect, "--workers", "1", "--wait", "3"].map(String::from).to_vec();
+        a.extend(args);
+        let mut stranger = hosts.farm("c", &a.iter().map(String::as_str).collect::<Vec<_>>(), &log);
+        let st = wait_exit(&mut stranger, name, &log);
+        assert!(!st.success(), "{name} got in:\n{}", log_of(&log));
+        assert!(log_of(&log).contains("cannot reach the head"), "{name}:\n{}", log_of(&log));
+    }
+    assert_eq!(metrics_lines(&run), 0, "no iteration ran on the strangers");
+    let mut agent = hosts.farm(
+        "b",
+        &["host-agent", "--connect", &listen, "--tls-dir", &dir("cluster/b"), "--workers", "2"],
+        &agent_log,
+    );
+    assert!(wait_exit(&mut head, "the head", &head_log).success(), "{}\n{}", log_of(&head_log), log_of(&agent_log));
+    assert!(wait_exit(&mut agent, "the agent", &agent_log).success(), "{}", log_of(&agent_log));
+    assert_eq!(std::fs::read(run.join("policy.json")).unwrap(), plain);
+}
