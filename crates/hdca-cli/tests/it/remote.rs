@@ -474,3 +474,84 @@ fn tls_admits_the_cluster_and_refuses_other_certificates() {
     assert!(wait_exit(&mut agent, "the agent", &agent_log).success(), "{}", log_of(&agent_log));
     assert_eq!(std::fs::read(run.join("policy.json")).unwrap(), plain);
 }
+
+/// 2% of host b's packets dropped (nft): TCP and Zenoh's reliability redo them; no job is lost,
+/// no host is given up on, and the result is the same.
+#[test]
+fn two_percent_packet_loss_loses_no_job() {
+    let Some(hosts) = Hosts::up(&["head", "b"]) else { return };
+    if Command::new("sh").args(["-c", "command -v nft"]).output().map_or(true, |o| !o.status.success()) {
+        eprintln!("skipped: nft is not installed (apt-get install nftables)");
+        return;
+    }
+    let tmp = Shared::new("loss");
+    let plain = plain_policy(&tmp.0.join("plain"), "20");
+    let listen = format!("tcp/{}:7447", hosts.ip("head"));
+    let run = tmp.0.join("run");
+    let (head_log, agent_log) = (tmp.0.join("head.log"), tmp.0.join("agent.log"));
+    hosts.script(&["fault", "loss", "b", "2"]).status().unwrap();
+    let mut head = hosts.farm(
+        "head",
+        &[
+            "start",
+            "--env",
+            "Swimmer",
+            "--workers",
+            "0",
+            "--listen",
+            &listen,
+            "--wait-workers",
+            "2",
+            "--max-iterations",
+            "20",
+            "--run-dir",
+            run.to_str().unwrap(),
+        ],
+        &head_log,
+    );
+    let _agent = Reap(vec![hosts.farm("b", &["host-agent", "--connect", &listen, "--workers", "2"], &agent_log)]);
+    assert!(wait_exit(&mut head, "the head", &head_log).success(), "{}", log_of(&head_log));
+    assert_eq!(std::fs::read(run.join("policy.json")).unwrap(), plain);
+    let log = log_of(&head_log);
+    assert!(!log.contains("remote host lost"), "{log}");
+    let last = last_metrics(&run);
+    assert_eq!((last["failed_evaluations"].as_u64(), last["jobs_requeued"].as_u64()), (Some(0), Some(0)), "{last}");
+}
+
+/// An agent and its workers waiting for work use almost no CPU (< 0.2 CPU-seconds in 2 s).
+#[test]
+fn an_idle_agent_and_its_workers_use_almost_no_cpu() {
+    let Some(hosts) = Hosts::up(&["head", "b"]) else { return };
+    let tmp = Shared::new("idle");
+    let listen = format!("tcp/{}:7447", hosts.ip("head"));
+    let (head_log, agent_log) = (tmp.0.join("head.log"), tmp.0.join("agent.log"));
+    // The head waits for a third worker that never comes: the agent's two stay idle.
+    let _head = Reap(vec![hosts.farm(
+        "head",
+        &[
+            "start",
+            "--env",
+            "Swimmer",
+            "--workers",
+            "0",
+            "--listen",
+            &listen,
+            "--wait-workers",
+            "3",
+            "--run-dir",
+            tmp.0.join("run").to_str().unwrap(),
+        ],
+        &head_log,
+    )]);
+    let _agent = Reap(vec![hosts.farm("b", &["host-agent", "--connect", &listen, "--workers", "2"], &agent_log)]);
+    wait_for("the agent to join", || log_of(&head_log).contains("remote host joined"));
+    std::thread::sleep(Duration::from_millis(500)); // past the start-up work
+    let pids: Vec<u32> = hosts.procs("b").iter().filter_map(|p| p.parse().ok()).collect();
+    assert!(pids.len() >= 3, "the agent and its 2 workers: {pids:?}");
+    let used = |pids: &[u32]| pids.iter().map(|&p| cpu_seconds(p)).sum::<f64>();
+    let before = used(&pids);
+    std::thread::sleep(Duration::from_secs(2));
+    let cpu = used(&pids) - before;
+    eprintln!("idle agent and workers: {cpu:.3} CPU-seconds in 2 s");
+    assert!(cpu < 0.2, "{cpu:.3} CPU-seconds in 2 s");
+}
