@@ -250,10 +250,14 @@ fn a_host_that_crashes_mid_run_loses_nothing() {
     assert_eq!(last["failed_evaluations"], 0, "a lost host is not a failed evaluation: {last}");
 }
 
+/// The head's host dies whole (the supervisor SIGKILLed with it): its agent stops its workers
+/// and exits, leaving nothing behind; `resume` on another host continues the run with a new
+/// agent, bit-identically.
 #[test]
-fn agents_leave_with_their_head() {
-    let Some(hosts) = Hosts::up(&["head", "b"]) else { return };
+fn agents_leave_with_their_head_and_a_resume_continues() {
+    let Some(hosts) = Hosts::up(&["head", "b", "h2"]) else { return };
     let tmp = Shared::new("leave");
+    let plain = plain_policy(&tmp.0.join("plain"), "12");
     let listen = format!("tcp/{}:7447", hosts.ip("head"));
     let run = tmp.0.join("run");
     let (head_log, agent_log) = (tmp.0.join("head.log"), tmp.0.join("agent.log"));
@@ -268,7 +272,7 @@ fn agents_leave_with_their_head() {
             "--listen",
             &listen,
             "--max-iterations",
-            "100000",
+            "12",
             "--run-dir",
             run.to_str().unwrap(),
         ],
@@ -277,12 +281,26 @@ fn agents_leave_with_their_head() {
     let _agent = Reap(vec![hosts.farm("b", &["host-agent", "--connect", &listen, "--workers", "2"], &agent_log)]);
     wait_for("an iteration on the remote workers", || metrics_lines(&run) >= 1);
     assert!(hosts.procs("b").len() >= 3, "the agent and its 2 workers run on b: {:?}", hosts.procs("b"));
-    // The head's host dies whole: nobody tells the agent; it sees the head's token go.
+    // Nobody tells the agent: it sees the link close (or the heartbeat stop) and the head not
+    // come back within --rejoin (3 s).
     let crashed = Instant::now();
     hosts.fault("crash", "head");
     wait_for("host b to have no process left", || hosts.procs("b").is_empty());
     eprintln!("host b had no process left {:?} after its head's host died", crashed.elapsed());
     assert!(log_of(&agent_log).contains("the head is gone"), "{}", log_of(&agent_log));
+    let done = metrics_lines(&run);
+    assert!(done < 12, "the run ended before the crash ({done} iterations)");
+    // The run goes on from its checkpoint on another host, with a new agent.
+    let listen2 = format!("tcp/{}:7447", hosts.ip("h2"));
+    let log2 = tmp.0.join("resume.log");
+    let mut head2 = hosts.farm("h2", &["resume", run.to_str().unwrap(), "--workers", "0", "--listen", &listen2], &log2);
+    let _agent2 = Reap(vec![hosts.farm(
+        "b",
+        &["host-agent", "--connect", &listen2, "--workers", "2"],
+        &tmp.0.join("agent2.log"),
+    )]);
+    assert!(wait_exit(&mut head2, "the resumed head", &log2).success(), "{}", log_of(&log2));
+    assert_eq!(std::fs::read(run.join("policy.json")).unwrap(), plain, "resumed after {done} iterations");
 }
 
 #[test]
