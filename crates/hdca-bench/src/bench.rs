@@ -30,7 +30,7 @@ const ROLLOUTS_PER_JOB: usize = 4;
 /// tail rather than the IPC. 64 per worker is still far below a paper iteration (5000 candidates).
 const PY_JOBS_PER_WORKER: usize = 64;
 
-fn fixed_linear_params(spec: &PolicySpec) -> Vec<f64> {
+pub(crate) fn fixed_linear_params(spec: &PolicySpec) -> Vec<f64> {
     // A fixed, mildly active policy: Hopper episodes of varied length, not all instant falls.
     let mut rng = Stream::new(12345, &[kind::INIT]);
     (0..spec.num_params()).map(|_| rng.uniform(-0.1, 0.1)).collect()
@@ -113,7 +113,7 @@ fn farm_steps_per_s(farm: &mut Farm, params: &[f64], seconds: f64, jobs_per_batc
     Ok(steps as f64 / start.elapsed().as_secs_f64())
 }
 
-fn median(v: &mut [f64]) -> f64 {
+pub(crate) fn median(v: &mut [f64]) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
     let n = v.len();
     if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }

@@ -3,6 +3,8 @@
 //! `worker` subcommand); the no-IPC loops are this binary's hidden `loop` subcommand.
 
 mod bench;
+#[cfg(feature = "remote")]
+mod remote;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -40,6 +42,21 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         offset: u64,
     },
+    /// Across hosts: latency, jobs/s and scaling of a head and an agent in two namespace hosts
+    /// (the `remote` build; needs root).
+    #[cfg(feature = "remote")]
+    Remote,
+    /// The head's side of `remote` (started inside the head's host).
+    #[cfg(feature = "remote")]
+    #[command(hide = true)]
+    RemoteHead {
+        #[arg(long)]
+        listen: String,
+        #[arg(long)]
+        seconds: f64,
+        #[arg(long)]
+        reps: usize,
+    },
 }
 
 /// The hdca-farm binary the farm's workers are started from: beside this one.
@@ -52,6 +69,10 @@ fn farm_exe() -> anyhow::Result<PathBuf> {
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Some(Command::Loop { env, seconds, offset }) => bench::run_loop(env.parse()?, seconds, offset),
+        #[cfg(feature = "remote")]
+        Some(Command::Remote) => remote::run(&farm_exe()?, cli.seconds, cli.reps),
+        #[cfg(feature = "remote")]
+        Some(Command::RemoteHead { listen, seconds, reps }) => remote::head(&farm_exe()?, &listen, seconds, reps),
         None if cli.env.starts_with("gym:") => {
             let task = hdca_tasks::TaskRef::resolve(&cli.env)?;
             bench::run_python(&task, &cli.workers, cli.seconds, cli.reps)
