@@ -91,7 +91,12 @@ fn farm_options(exe: &Path, task: TaskId, spec: PolicySpec, workers: usize) -> F
     }
 }
 
-fn farm_steps_per_s(farm: &mut Farm, params: &[f64], seconds: f64, jobs_per_batch: usize) -> anyhow::Result<f64> {
+pub(crate) fn farm_steps_per_s(
+    farm: &mut Farm,
+    params: &[f64],
+    seconds: f64,
+    jobs_per_batch: usize,
+) -> anyhow::Result<f64> {
     let (mut steps, mut iteration) = (0u64, 0u64);
     let start = Instant::now();
     while start.elapsed().as_secs_f64() < seconds {

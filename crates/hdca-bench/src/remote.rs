@@ -15,14 +15,13 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Instant;
 
-use hdca_core::draws::{derive, kind};
 use hdca_core::{EvalRequest, Proposal};
 use hdca_farm::{Farm, FarmOptions};
 use hdca_policy::Architecture;
 use hdca_tasks::{TaskId, TaskRef, models_dir};
 use serde_json::json;
 
-use crate::bench::{fixed_linear_params, median};
+use crate::bench::{farm_steps_per_s, fixed_linear_params, median};
 
 fn script() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/netns-hosts.sh")
@@ -82,7 +81,14 @@ pub fn run(farm_exe: &Path, seconds: f64, reps: usize) -> anyhow::Result<()> {
 
 /// A farm of `local` workers here that also serves `remote` workers of an agent (asked for on
 /// stdout); returns once all are ready.
-fn farm(exe: &Path, task: TaskId, arch: Architecture, local: usize, remote: usize, listen: &str) -> anyhow::Result<Farm> {
+fn farm(
+    exe: &Path,
+    task: TaskId,
+    arch: Architecture,
+    local: usize,
+    remote: usize,
+    listen: &str,
+) -> anyhow::Result<Farm> {
     let spec = task.load(&models_dir())?.policy_spec(arch);
     let mut farm = Farm::start(FarmOptions {
         worker_command: vec!["--log-level".into(), "warn".into(), "worker".into()],
@@ -130,27 +136,6 @@ fn latency(farm: &mut Farm, params: &[f64], jobs: usize) -> anyhow::Result<(f64,
     Ok((p(0.5), p(0.99)))
 }
 
-fn steps_per_s(farm: &mut Farm, params: &[f64], seconds: f64, jobs: usize) -> anyhow::Result<f64> {
-    let (mut steps, mut iteration) = (0u64, 0u64);
-    let start = Instant::now();
-    while start.elapsed().as_secs_f64() < seconds {
-        let evals = (0..jobs as u64)
-            .map(|j| EvalRequest {
-                index: j as u32,
-                deltas: vec![],
-                seeds: (0..4).map(|m| derive(99, &[kind::ROLLOUT, iteration, j, m])).collect(),
-                noise: None,
-                block: vec![],
-            })
-            .collect();
-        for r in farm.evaluate(&Proposal { iteration, block: vec![], evals, confirmation: false }, params, None)? {
-            steps += r.steps.iter().sum::<u64>();
-        }
-        iteration += 1;
-    }
-    Ok(steps as f64 / start.elapsed().as_secs_f64())
-}
-
 /// The head's side (inside the head's host): every measurement, then the JSON report.
 pub fn head(farm_exe: &Path, listen: &str, seconds: f64, reps: usize) -> anyhow::Result<()> {
     let arch = Architecture::Mlp { hidden: 66 };
@@ -181,12 +166,14 @@ pub fn head(farm_exe: &Path, listen: &str, seconds: f64, reps: usize) -> anyhow:
     let mut mixed = farm(farm_exe, TaskId::Hopper, linear, 1, 1, listen)?;
     let (mut a, mut b) = (Vec::new(), Vec::new());
     for _ in 0..reps {
-        a.push(steps_per_s(&mut two_local, &lp, seconds, 64)?);
-        b.push(steps_per_s(&mut mixed, &lp, seconds, 64)?);
+        a.push(farm_steps_per_s(&mut two_local, &lp, seconds, 64)?);
+        b.push(farm_steps_per_s(&mut mixed, &lp, seconds, 64)?);
     }
     let ratios: Vec<f64> = a.iter().zip(&b).map(|(x, y)| y / x).collect();
     let (ma, mb, mr) = (median(&mut a.clone()), median(&mut b.clone()), median(&mut ratios.clone()));
-    eprintln!("env steps/s, Hopper: 2 local {ma:.0}, 1 local + 1 remote {mb:.0}: ratio {mr:.3} (median of {reps}; target >= 0.95)");
+    eprintln!(
+        "env steps/s, Hopper: 2 local {ma:.0}, 1 local + 1 remote {mb:.0}: ratio {mr:.3} (median of {reps}; target >= 0.95)"
+    );
     println!(
         "{:#}",
         json!({"latency_zero_rollout": {"params": n_params, "jobs": jobs, "local_p50_us": local_p50, "local_p99_us": local_p99,

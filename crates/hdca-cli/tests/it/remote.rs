@@ -27,11 +27,7 @@ impl Hosts {
             return None;
         }
         for tool in ["ip", "unshare", "nsenter", "pgrep"] {
-            if Command::new("sh")
-                .args(["-c", &format!("command -v {tool}")])
-                .output()
-                .map_or(true, |o| !o.status.success())
-            {
+            if !has(tool) {
                 eprintln!("skipped: {tool} is not installed (apt-get install iproute2 util-linux procps)");
                 return None;
             }
@@ -64,6 +60,22 @@ impl Hosts {
             .stderr(Stdio::from(f))
             .spawn()
             .unwrap()
+    }
+
+    /// `start` of a Swimmer run in `host` with `local` workers, serving agents on `listen`, run
+    /// folder `run`, then `more` flags.
+    fn head(&self, host: &str, run: &Path, local: &str, listen: &str, more: &[&str], log: &Path) -> Child {
+        let run = run.to_str().unwrap();
+        let mut args = vec!["start", "--env", "Swimmer", "--workers", local, "--listen", listen, "--run-dir", run];
+        args.extend(more);
+        self.farm(host, &args, log)
+    }
+
+    /// A host agent in `host` with `workers` workers, connecting to `connect`, then `more` flags.
+    fn agent(&self, host: &str, connect: &str, workers: &str, more: &[&str], log: &Path) -> Child {
+        let mut args = vec!["host-agent", "--connect", connect, "--workers", workers];
+        args.extend(more);
+        self.farm(host, &args, log)
     }
 
     fn fault(&self, kind: &str, host: &str) {
@@ -160,6 +172,11 @@ fn log_time(log: &str, what: &str) -> Option<std::time::SystemTime> {
     Some(std::time::UNIX_EPOCH + Duration::new(secs as u64, nanos))
 }
 
+/// Whether `tool` is installed.
+fn has(tool: &str) -> bool {
+    Command::new("sh").args(["-c", &format!("command -v {tool}")]).output().is_ok_and(|o| o.status.success())
+}
+
 fn log_of(p: &Path) -> String {
     std::fs::read_to_string(p).unwrap_or_default()
 }
@@ -174,27 +191,9 @@ fn remote_workers_give_the_bytes_of_a_single_host_run() {
     for (local, remote) in [("0", "2"), ("1", "1")] {
         let run = tmp.0.join(format!("run-{local}-{remote}"));
         let (head_log, agent_log) = (tmp.0.join(format!("head-{local}.log")), tmp.0.join(format!("agent-{local}.log")));
-        let mut head = hosts.farm(
-            "head",
-            &[
-                "start",
-                "--env",
-                "Swimmer",
-                "--workers",
-                local,
-                "--listen",
-                &listen,
-                "--wait-workers",
-                "2",
-                "--max-iterations",
-                "4",
-                "--run-dir",
-                run.to_str().unwrap(),
-            ],
-            &head_log,
-        );
-        let mut agent =
-            hosts.farm("b", &["host-agent", "--connect", &listen, "--workers", remote, "--name", "b"], &agent_log);
+        let mut head =
+            hosts.head("head", &run, local, &listen, &["--wait-workers", "2", "--max-iterations", "4"], &head_log);
+        let mut agent = hosts.agent("b", &listen, remote, &["--name", "b"], &agent_log);
         let st = wait_exit(&mut head, "the head", &head_log);
         assert!(st.success(), "head failed:\n{}\nagent:\n{}", log_of(&head_log), log_of(&agent_log));
         let st = wait_exit(&mut agent, "the agent", &agent_log);
@@ -213,26 +212,8 @@ fn a_host_that_crashes_mid_run_loses_nothing() {
     let listen = format!("tcp/{}:7447", hosts.ip("head"));
     let run = tmp.0.join("run");
     let (head_log, agent_log) = (tmp.0.join("head.log"), tmp.0.join("agent.log"));
-    let mut head = hosts.farm(
-        "head",
-        &[
-            "start",
-            "--env",
-            "Swimmer",
-            "--workers",
-            "1",
-            "--listen",
-            &listen,
-            "--wait-workers",
-            "3",
-            "--max-iterations",
-            "8",
-            "--run-dir",
-            run.to_str().unwrap(),
-        ],
-        &head_log,
-    );
-    let _agent = Reap(vec![hosts.farm("b", &["host-agent", "--connect", &listen, "--workers", "2"], &agent_log)]);
+    let mut head = hosts.head("head", &run, "1", &listen, &["--wait-workers", "3", "--max-iterations", "8"], &head_log);
+    let _agent = Reap(vec![hosts.agent("b", &listen, "2", &[], &agent_log)]);
     wait_for("two iterations", || metrics_lines(&run) >= 2);
     // Every process of host b dies at once (SIGKILL of its PID namespace's init).
     let crashed = std::time::SystemTime::now();
@@ -261,24 +242,8 @@ fn agents_leave_with_their_head_and_a_resume_continues() {
     let listen = format!("tcp/{}:7447", hosts.ip("head"));
     let run = tmp.0.join("run");
     let (head_log, agent_log) = (tmp.0.join("head.log"), tmp.0.join("agent.log"));
-    let _head = Reap(vec![hosts.farm(
-        "head",
-        &[
-            "start",
-            "--env",
-            "Swimmer",
-            "--workers",
-            "0",
-            "--listen",
-            &listen,
-            "--max-iterations",
-            "12",
-            "--run-dir",
-            run.to_str().unwrap(),
-        ],
-        &head_log,
-    )]);
-    let _agent = Reap(vec![hosts.farm("b", &["host-agent", "--connect", &listen, "--workers", "2"], &agent_log)]);
+    let _head = Reap(vec![hosts.head("head", &run, "0", &listen, &["--max-iterations", "12"], &head_log)]);
+    let _agent = Reap(vec![hosts.agent("b", &listen, "2", &[], &agent_log)]);
     wait_for("an iteration on the remote workers", || metrics_lines(&run) >= 1);
     assert!(hosts.procs("b").len() >= 3, "the agent and its 2 workers run on b: {:?}", hosts.procs("b"));
     // Nobody tells the agent: it sees the link close (or the heartbeat stop) and the head not
@@ -294,11 +259,7 @@ fn agents_leave_with_their_head_and_a_resume_continues() {
     let listen2 = format!("tcp/{}:7447", hosts.ip("h2"));
     let log2 = tmp.0.join("resume.log");
     let mut head2 = hosts.farm("h2", &["resume", run.to_str().unwrap(), "--workers", "0", "--listen", &listen2], &log2);
-    let _agent2 = Reap(vec![hosts.farm(
-        "b",
-        &["host-agent", "--connect", &listen2, "--workers", "2"],
-        &tmp.0.join("agent2.log"),
-    )]);
+    let _agent2 = Reap(vec![hosts.agent("b", &listen2, "2", &[], &tmp.0.join("agent2.log"))]);
     assert!(wait_exit(&mut head2, "the resumed head", &log2).success(), "{}", log_of(&log2));
     assert_eq!(std::fs::read(run.join("policy.json")).unwrap(), plain, "resumed after {done} iterations");
 }
@@ -314,31 +275,9 @@ fn two_runs_on_one_network_do_not_mix() {
         let listen = format!("tcp/{}:7447", hosts.ip(h));
         let run = tmp.0.join(format!("run-{h}"));
         let log = tmp.0.join(format!("{h}.log"));
-        let child = hosts.farm(
-            h,
-            &[
-                "start",
-                "--env",
-                "Swimmer",
-                "--workers",
-                "0",
-                "--listen",
-                &listen,
-                "--wait-workers",
-                "2",
-                "--max-iterations",
-                "4",
-                "--run-dir",
-                run.to_str().unwrap(),
-            ],
-            &log,
-        );
+        let child = hosts.head(h, &run, "0", &listen, &["--wait-workers", "2", "--max-iterations", "4"], &log);
         heads.push((child, run, log));
-        agents.0.push(hosts.farm(
-            a,
-            &["host-agent", "--connect", &listen, "--workers", "2"],
-            &tmp.0.join(format!("{a}.log")),
-        ));
+        agents.0.push(hosts.agent(a, &listen, "2", &[], &tmp.0.join(format!("{a}.log"))));
     }
     for (mut child, run, log) in heads {
         assert!(wait_exit(&mut child, "a head", &log).success(), "{}", log_of(&log));
@@ -361,34 +300,15 @@ fn a_cut_off_or_frozen_host_is_given_up_then_rejoins() {
     let plain = plain_policy(&tmp.0.join("plain"), iterations);
     let listen = format!("tcp/{}:7447", hosts.ip("head"));
     for fault in ["drop", "down", "freeze"] {
-        if fault == "drop"
-            && Command::new("sh").args(["-c", "command -v nft"]).output().map_or(true, |o| !o.status.success())
-        {
+        if fault == "drop" && !has("nft") {
             eprintln!("skipped the drop case: nft is not installed (apt-get install nftables)");
             continue;
         }
         let run = tmp.0.join(format!("run-{fault}"));
         let (head_log, agent_log) = (tmp.0.join(format!("head-{fault}.log")), tmp.0.join(format!("agent-{fault}.log")));
-        let mut head = hosts.farm(
-            "head",
-            &[
-                "start",
-                "--env",
-                "Swimmer",
-                "--workers",
-                "1",
-                "--listen",
-                &listen,
-                "--wait-workers",
-                "3",
-                "--max-iterations",
-                iterations,
-                "--run-dir",
-                run.to_str().unwrap(),
-            ],
-            &head_log,
-        );
-        let _agent = Reap(vec![hosts.farm("b", &["host-agent", "--connect", &listen, "--workers", "2"], &agent_log)]);
+        let mut head =
+            hosts.head("head", &run, "1", &listen, &["--wait-workers", "3", "--max-iterations", iterations], &head_log);
+        let _agent = Reap(vec![hosts.agent("b", &listen, "2", &[], &agent_log)]);
         wait_for("two iterations", || metrics_lines(&run) >= 2);
         let cut = std::time::SystemTime::now();
         hosts.fault(fault, "b");
@@ -429,7 +349,7 @@ fn a_cut_off_or_frozen_host_is_given_up_then_rejoins() {
 #[test]
 fn tls_admits_the_cluster_and_refuses_other_certificates() {
     let Some(hosts) = Hosts::up(&["head", "b", "c"]) else { return };
-    if Command::new("sh").args(["-c", "command -v openssl"]).output().map_or(true, |o| !o.status.success()) {
+    if !has("openssl") {
         eprintln!("skipped: openssl is not installed (apt-get install openssl)");
         return;
     }
@@ -449,25 +369,12 @@ fn tls_admits_the_cluster_and_refuses_other_certificates() {
     let listen = format!("tls/{ip}:7447");
     let run = tmp.0.join("run");
     let (head_log, agent_log) = (tmp.0.join("head.log"), tmp.0.join("b.log"));
-    let mut head = hosts.farm(
+    let mut head = hosts.head(
         "head",
-        &[
-            "start",
-            "--env",
-            "Swimmer",
-            "--workers",
-            "0",
-            "--listen",
-            &listen,
-            "--tls-dir",
-            &dir("cluster/head"),
-            "--wait-workers",
-            "2",
-            "--max-iterations",
-            "4",
-            "--run-dir",
-            run.to_str().unwrap(),
-        ],
+        &run,
+        "0",
+        &listen,
+        &["--tls-dir", &dir("cluster/head"), "--wait-workers", "2", "--max-iterations", "4"],
         &head_log,
     );
     // Strangers first, while the head waits for its workers: neither gets in.
@@ -483,11 +390,7 @@ fn tls_admits_the_cluster_and_refuses_other_certificates() {
         assert!(log_of(&log).contains("cannot reach the head"), "{name}:\n{}", log_of(&log));
     }
     assert_eq!(metrics_lines(&run), 0, "no iteration ran on the strangers");
-    let mut agent = hosts.farm(
-        "b",
-        &["host-agent", "--connect", &listen, "--tls-dir", &dir("cluster/b"), "--workers", "2"],
-        &agent_log,
-    );
+    let mut agent = hosts.agent("b", &listen, "2", &["--tls-dir", &dir("cluster/b")], &agent_log);
     assert!(wait_exit(&mut head, "the head", &head_log).success(), "{}\n{}", log_of(&head_log), log_of(&agent_log));
     assert!(wait_exit(&mut agent, "the agent", &agent_log).success(), "{}", log_of(&agent_log));
     assert_eq!(std::fs::read(run.join("policy.json")).unwrap(), plain);
@@ -498,7 +401,7 @@ fn tls_admits_the_cluster_and_refuses_other_certificates() {
 #[test]
 fn two_percent_packet_loss_loses_no_job() {
     let Some(hosts) = Hosts::up(&["head", "b"]) else { return };
-    if Command::new("sh").args(["-c", "command -v nft"]).output().map_or(true, |o| !o.status.success()) {
+    if !has("nft") {
         eprintln!("skipped: nft is not installed (apt-get install nftables)");
         return;
     }
@@ -508,26 +411,9 @@ fn two_percent_packet_loss_loses_no_job() {
     let run = tmp.0.join("run");
     let (head_log, agent_log) = (tmp.0.join("head.log"), tmp.0.join("agent.log"));
     hosts.script(&["fault", "loss", "b", "2"]).status().unwrap();
-    let mut head = hosts.farm(
-        "head",
-        &[
-            "start",
-            "--env",
-            "Swimmer",
-            "--workers",
-            "0",
-            "--listen",
-            &listen,
-            "--wait-workers",
-            "2",
-            "--max-iterations",
-            "20",
-            "--run-dir",
-            run.to_str().unwrap(),
-        ],
-        &head_log,
-    );
-    let _agent = Reap(vec![hosts.farm("b", &["host-agent", "--connect", &listen, "--workers", "2"], &agent_log)]);
+    let mut head =
+        hosts.head("head", &run, "0", &listen, &["--wait-workers", "2", "--max-iterations", "20"], &head_log);
+    let _agent = Reap(vec![hosts.agent("b", &listen, "2", &[], &agent_log)]);
     assert!(wait_exit(&mut head, "the head", &head_log).success(), "{}", log_of(&head_log));
     assert_eq!(std::fs::read(run.join("policy.json")).unwrap(), plain);
     let log = log_of(&head_log);
@@ -544,24 +430,8 @@ fn an_idle_agent_and_its_workers_use_almost_no_cpu() {
     let listen = format!("tcp/{}:7447", hosts.ip("head"));
     let (head_log, agent_log) = (tmp.0.join("head.log"), tmp.0.join("agent.log"));
     // The head waits for a third worker that never comes: the agent's two stay idle.
-    let _head = Reap(vec![hosts.farm(
-        "head",
-        &[
-            "start",
-            "--env",
-            "Swimmer",
-            "--workers",
-            "0",
-            "--listen",
-            &listen,
-            "--wait-workers",
-            "3",
-            "--run-dir",
-            tmp.0.join("run").to_str().unwrap(),
-        ],
-        &head_log,
-    )]);
-    let _agent = Reap(vec![hosts.farm("b", &["host-agent", "--connect", &listen, "--workers", "2"], &agent_log)]);
+    let _head = Reap(vec![hosts.head("head", &tmp.0.join("run"), "0", &listen, &["--wait-workers", "3"], &head_log)]);
+    let _agent = Reap(vec![hosts.agent("b", &listen, "2", &[], &agent_log)]);
     wait_for("the agent to join", || log_of(&head_log).contains("remote host joined"));
     std::thread::sleep(Duration::from_millis(500)); // past the start-up work
     let pids: Vec<u32> = hosts.procs("b").iter().filter_map(|p| p.parse().ok()).collect();
