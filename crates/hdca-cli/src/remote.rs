@@ -55,6 +55,10 @@ pub struct AgentArgs {
     /// Worker processes to fork on this host.
     #[arg(long, default_value_t = 2)]
     workers: usize,
+    /// Slots kept for Python workers that attach on this host (`python -m hdca_farm.worker
+    /// --run ID`, with the id the agent logs).
+    #[arg(long, default_value_t = 0)]
+    external: usize,
     /// This host's name in the head's log [default: hostname-pid].
     #[arg(long)]
     name: Option<String>,
@@ -75,10 +79,9 @@ pub struct AgentArgs {
 
 /// Run a host agent until its head ends the run or goes away.
 pub fn agent(args: AgentArgs) -> anyhow::Result<()> {
-    if args.workers == 0 || args.workers > hdca_run::session::MAX_WORKER_SLOTS {
-        return Err(
-            UserError(format!("--workers must be between 1 and {}", hdca_run::session::MAX_WORKER_SLOTS)).into()
-        );
+    let max = hdca_run::session::MAX_WORKER_SLOTS;
+    if args.workers + args.external == 0 || args.workers + args.external > max {
+        return Err(UserError(format!("--workers + --external must be between 1 and {max}")).into());
     }
     for (flag, v) in [("--wait", args.wait), ("--rejoin", args.rejoin)] {
         if !(v.is_finite() && (0.0..=86_400.0).contains(&v)) {
@@ -92,6 +95,7 @@ pub fn agent(args: AgentArgs) -> anyhow::Result<()> {
         hdca_remote::run_agent(hdca_remote::AgentOptions {
             connect: args.connect,
             workers: args.workers,
+            external: args.external,
             name: args.name,
             security,
             run: args.run,

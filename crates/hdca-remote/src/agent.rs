@@ -25,6 +25,9 @@ pub struct AgentOptions {
     pub connect: String,
     /// Worker processes to fork here.
     pub workers: usize,
+    /// Slots kept for Python workers that attach on this host on their own
+    /// (`python -m hdca_farm.worker --run LOCAL_ID`, the id the agent logs).
+    pub external: usize,
     /// This host's name in the head's log (default: the hostname and the agent's pid).
     pub name: Option<String>,
     /// TLS or not.
@@ -75,19 +78,30 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
     let pool_opts = FarmOptions {
         normalize: desc.normalize,
         depth: desc.depth,
+        external: opts.external,
         ..FarmOptions::new(TaskRef::Native(task), spec, opts.workers, opts.exe.clone())
     };
     let mut pool = LocalPool::start(pool_opts).map_err(|e| format!("local workers: {e}"))?;
+    if opts.external > 0 {
+        tracing::info!(
+            slots = opts.external,
+            "Python workers can attach on this host: python -m hdca_farm.worker --run {}",
+            pool.run_id()
+        );
+    }
     let waker = pool.waker().map_err(|e| e.to_string())?;
     let hello = |session: u64| Hello {
         protocol: PROTOCOL_VERSION,
         session,
         name: name.clone(),
-        workers: opts.workers,
+        // Slots for attaching workers count too: until one attaches, their jobs wait here for
+        // a spawned worker, so the head's credits are never lost, only slower to come back.
+        workers: opts.workers + opts.external,
         task: task.to_string(),
         reference,
     };
     let mut stale: HashSet<u64> = HashSet::new();
+    let mut served = Served::default();
     let mut session = Some(session);
     loop {
         let s = match session.take() {
@@ -100,14 +114,24 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
                 }
             },
         };
-        match serve(&s, &desc.run_id, &hello(session_id()), &mut pool, &waker, &mut stale)? {
-            Ended::Shutdown => return Ok(()),
+        match serve(&s, &desc.run_id, &hello(session_id()), &mut pool, &waker, &mut stale, &mut served)? {
+            Ended::Shutdown => {
+                tracing::info!(results = served.results, from_attached_workers = served.attached, "served the run");
+                return Ok(());
+            }
             Ended::LinkLost(why) => {
                 tracing::warn!("the head is gone ({why}); trying to rejoin for {:?}", opts.rejoin);
                 let _ = s.close().wait();
             }
         }
     }
+}
+
+/// Results this agent sent to its head, and how many of them attached workers made.
+#[derive(Default)]
+struct Served {
+    results: u64,
+    attached: u64,
 }
 
 /// How a session with the head ended (other than by an error).
@@ -141,6 +165,7 @@ fn serve(
     pool: &mut LocalPool,
     waker: &Waker,
     stale: &mut HashSet<u64>,
+    served: &mut Served,
 ) -> Result<Ended, String> {
     let sid = hello.session;
     let z = |what: &str, e: zenoh::Error| format!("Zenoh: {what}: {e}");
@@ -248,7 +273,7 @@ fn serve(
             queue.pop_front();
         }
         let mut failed = pool
-            .pump(Duration::from_millis(100), &mut |job, r, _| {
+            .pump(Duration::from_millis(100), &mut |job, r, attached| {
                 if stale.remove(&job.job) {
                     return Ok(()); // a job of a session the head has given up on
                 }
@@ -268,6 +293,8 @@ fn serve(
                     ..Default::default()
                 };
                 out.push((header, encode_result(&r.returns, &r.steps, stats)));
+                served.results += 1;
+                served.attached += u64::from(attached);
                 Ok(())
             })
             .map_err(|e| e.to_string())?;

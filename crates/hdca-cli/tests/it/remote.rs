@@ -53,9 +53,16 @@ impl Hosts {
 
     /// hdca-farm with `args` inside `host`, its output to `log`.
     fn farm(&self, host: &str, args: &[&str], log: &Path) -> Child {
+        let mut cmd = vec![env!("CARGO_BIN_EXE_hdca-farm")];
+        cmd.extend(args);
+        self.farm_cmd(host, &cmd, log)
+    }
+
+    /// The command `cmd` inside `host`, its output to `log`.
+    fn farm_cmd(&self, host: &str, cmd: &[&str], log: &Path) -> Child {
         let f = std::fs::File::create(log).unwrap();
-        self.script(&["on", host, env!("CARGO_BIN_EXE_hdca-farm")])
-            .args(args)
+        self.script(&["on", host])
+            .args(cmd)
             .stdout(Stdio::from(f.try_clone().unwrap()))
             .stderr(Stdio::from(f))
             .spawn()
@@ -442,4 +449,34 @@ fn an_idle_agent_and_its_workers_use_almost_no_cpu() {
     let cpu = used(&pids) - before;
     eprintln!("idle agent and workers: {cpu:.3} CPU-seconds in 2 s");
     assert!(cpu < 0.2, "{cpu:.3} CPU-seconds in 2 s");
+}
+
+/// A Python worker attaches on an agent's host as it would on a head (`--external` slots, the
+/// local id the agent logs) and takes part, bit for bit.
+#[test]
+fn a_python_worker_attaches_on_an_agents_host() {
+    let Some(hosts) = Hosts::up(&["head", "b"]) else { return };
+    let tmp = Shared::new("attach");
+    let plain = plain_policy(&tmp.0.join("plain"), "6");
+    let listen = format!("tcp/{}:7447", hosts.ip("head"));
+    let run = tmp.0.join("run");
+    let (head_log, agent_log, py_log) = (tmp.0.join("head.log"), tmp.0.join("agent.log"), tmp.0.join("py.log"));
+    let mut head = hosts.head("head", &run, "0", &listen, &["--wait-workers", "2", "--max-iterations", "6"], &head_log);
+    let mut agent = hosts.agent("b", &listen, "1", &["--external", "1"], &agent_log);
+    wait_for("the agent's local run id", || log_of(&agent_log).contains("hdca_farm.worker --run "));
+    let log = log_of(&agent_log);
+    let id = log.split("hdca_farm.worker --run ").nth(1).and_then(|r| r.split_whitespace().next()).unwrap().to_string();
+    let py = std::env::var("HDCA_FARM_PYTHON").expect("HDCA_FARM_PYTHON (scripts/test sets it)");
+    let _py = Reap(vec![hosts.farm_cmd("b", &[&py, "-m", "hdca_farm.worker", "--run", &id], &py_log)]);
+    assert!(wait_exit(&mut head, "the head", &head_log).success(), "{}", log_of(&head_log));
+    assert!(wait_exit(&mut agent, "the agent", &agent_log).success(), "{}", log_of(&agent_log));
+    assert_eq!(std::fs::read(run.join("policy.json")).unwrap(), plain);
+    let log = log_of(&agent_log);
+    let attached: u64 = log
+        .split("from_attached_workers=")
+        .nth(1)
+        .and_then(|r| r.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("the agent reports what it served:\n{log}"));
+    assert!(attached > 0, "the attached Python worker took part:\n{log}\n{}", log_of(&py_log));
 }
