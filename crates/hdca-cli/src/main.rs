@@ -89,12 +89,16 @@ struct WorkerFlags {
     /// Folder with ca.pem, host.pem and host.key for --listen (mutual TLS; see scripts/certs).
     #[arg(long, requires = "listen")]
     tls_dir: Option<PathBuf>,
+    /// With --tls-dir: only these hosts (their certificates' names, comma-separated) may join,
+    /// each using only its own keys (Zenoh access control, default deny).
+    #[arg(long, requires = "tls_dir", value_delimiter = ',')]
+    tls_allow: Vec<String>,
 }
 
 impl WorkerFlags {
     fn shape(self) -> Result<Shape, UserError> {
         let remote = match self.listen {
-            Some(listen) => Some(remote::head_hook(listen, self.tls_dir)?),
+            Some(listen) => Some(remote::head_hook(listen, self.tls_dir, self.tls_allow)?),
             None => None,
         };
         Ok(Shape { workers: self.workers, external: self.external, wait_workers: self.wait_workers, remote })

@@ -17,11 +17,11 @@ const NOT_BUILT: &str = "this hdca-farm was built without remote hosts: run it t
 
 /// `start --listen ENDPOINT [--tls-dir DIR]`: the hook that makes the head's Zenoh side once the
 /// farm exists.
-pub fn head_hook(listen: String, tls_dir: Option<PathBuf>) -> Result<RemoteHook, UserError> {
+pub fn head_hook(listen: String, tls_dir: Option<PathBuf>, allow: Vec<String>) -> Result<RemoteHook, UserError> {
     #[cfg(feature = "remote")]
     {
         // Bad endpoints and certificate folders are refused before any worker starts.
-        let security = hdca_remote::Security { tls_dir };
+        let security = hdca_remote::Security { tls_dir, allow };
         hdca_remote::check(&listen, &security).map_err(UserError)?;
         Ok(std::sync::Arc::new(move |farm: &hdca_farm::Farm| {
             let o = farm.options();
@@ -41,7 +41,7 @@ pub fn head_hook(listen: String, tls_dir: Option<PathBuf>) -> Result<RemoteHook,
     }
     #[cfg(not(feature = "remote"))]
     {
-        let _ = (listen, tls_dir);
+        let _ = (listen, tls_dir, allow);
         Err(UserError(NOT_BUILT.into()))
     }
 }
@@ -90,7 +90,7 @@ pub fn agent(args: AgentArgs) -> anyhow::Result<()> {
     }
     #[cfg(feature = "remote")]
     {
-        let security = hdca_remote::Security { tls_dir: args.tls_dir };
+        let security = hdca_remote::Security { tls_dir: args.tls_dir, allow: vec![] };
         hdca_remote::check(&args.connect, &security).map_err(UserError)?;
         hdca_remote::run_agent(hdca_remote::AgentOptions {
             connect: args.connect,

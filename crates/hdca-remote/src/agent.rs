@@ -74,7 +74,15 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
             desc.reference
         ));
     }
-    let name = opts.name.clone().unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()));
+    // With TLS the default name is the certificate folder's (scripts/certs names it after the
+    // host): a head that allows hosts by name lets each use only keys with its own name in them.
+    let name = opts.name.clone().unwrap_or_else(|| match opts.security.tls_dir.as_ref().and_then(|d| d.file_name()) {
+        Some(dir) => dir.to_string_lossy().into_owned(),
+        None => format!("{}-{}", hostname(), std::process::id()),
+    });
+    if !crate::link::valid_name(&name) {
+        return Err(format!("host name {name:?}: letters, digits, '.', '_' and '-' only (--name)"));
+    }
     let pool_opts = FarmOptions {
         normalize: desc.normalize,
         depth: desc.depth,
@@ -168,16 +176,14 @@ fn serve(
     served: &mut Served,
 ) -> Result<Ended, String> {
     let sid = hello.session;
+    let me = format!("hosts/{}/{sid}", hello.name);
     let z = |what: &str, e: zenoh::Error| format!("Zenoh: {what}: {e}");
-    let _token = session
-        .liveliness()
-        .declare_token(key(run, &format!("hosts/{sid}")))
-        .wait()
-        .map_err(|e| z("declare this host's token", e))?;
+    let _token =
+        session.liveliness().declare_token(key(run, &me)).wait().map_err(|e| z("declare this host's token", e))?;
     let (tx, rx) = channel();
     let (tx2, w2) = (tx.clone(), waker.clone());
     let _inbox = session
-        .declare_subscriber(key(run, &format!("hosts/{sid}/in")))
+        .declare_subscriber(key(run, &format!("{me}/in")))
         .callback(move |s| {
             let _ = tx2.send(Inbound::Batch(s.payload().to_bytes().into_owned()));
             w2.wake();
@@ -204,7 +210,7 @@ fn serve(
         .wait()
         .map_err(|e| z("listen to the head's heartbeat", e))?;
     let outbox = session
-        .declare_publisher(key(run, &format!("hosts/{sid}/out")))
+        .declare_publisher(key(run, &format!("{me}/out")))
         .congestion_control(CongestionControl::Block)
         .express(true)
         .wait()

@@ -156,7 +156,7 @@ impl Head {
             .map_err(|e| z("declare the join queryable", e))?;
         let s = shared.clone();
         let results = session
-            .declare_subscriber(key(&run, "hosts/*/out"))
+            .declare_subscriber(key(&run, "hosts/*/*/out"))
             .callback(move |sample| {
                 let Some(host) = session_of(sample.key_expr().as_str()) else { return };
                 let bytes = sample.payload().to_bytes();
@@ -173,7 +173,7 @@ impl Head {
         let s = shared.clone();
         let alive = session
             .liveliness()
-            .declare_subscriber(key(&run, "hosts/*"))
+            .declare_subscriber(key(&run, "hosts/*/*"))
             .callback(move |sample| {
                 if sample.kind() != SampleKind::Delete {
                     return;
@@ -222,10 +222,9 @@ impl Head {
     }
 }
 
-/// The session id in a `hdca/<run>/hosts/<session>[/...]` key.
+/// The session id in a `hdca/<run>/hosts/<name>/<session>[/...]` key.
 fn session_of(k: &str) -> Option<HostId> {
-    let mut parts = k.split('/').skip(3);
-    parts.next()?.parse().ok()
+    k.split('/').nth(4)?.parse().ok()
 }
 
 /// Check a hello and, if it fits the run, admit its host.
@@ -261,8 +260,11 @@ fn admit(
     if hello.workers == 0 {
         return refuse(format!("{}: a host with no workers", hello.name));
     }
+    if !crate::link::valid_name(&hello.name) {
+        return refuse(format!("{:?}: a host name is letters, digits, '.', '_' and '-'", hello.name));
+    }
     let inbox = match session
-        .declare_publisher(key(run, &format!("hosts/{}/in", hello.session)))
+        .declare_publisher(key(run, &format!("hosts/{}/{}/in", hello.name, hello.session)))
         .congestion_control(CongestionControl::Block)
         .express(true)
         .wait()

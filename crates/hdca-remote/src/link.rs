@@ -18,6 +18,15 @@ pub struct Security {
     /// certificate and key, signed by that CA): TLS links with both sides authenticated. Use
     /// `tls/` endpoints with it. None: plain TCP (a trusted network only).
     pub tls_dir: Option<PathBuf>,
+    /// The head only, with TLS: the hosts (certificate common names) that may join. Zenoh's
+    /// access control then denies everything by default, and lets each of these hosts use only
+    /// the run's shared keys and its own (`hosts/<name>/...`). Empty: any certificate of the CA.
+    pub allow: Vec<String>,
+}
+
+/// Whether `name` can be a host's name: one key chunk, as certificate names usually are.
+pub fn valid_name(name: &str) -> bool {
+    !name.is_empty() && name.len() <= 64 && name.bytes().all(|b| b.is_ascii_alphanumeric() || b"._-".contains(&b))
 }
 
 /// The key of `rest` in run `run`'s key space.
@@ -62,6 +71,15 @@ pub(crate) fn config(
         set("transport/link/tls/connect_private_key", p("host.key"))?;
         set("transport/link/tls/enable_mtls", true.into())?;
     }
+    if !security.allow.is_empty() {
+        if security.tls_dir.is_none() {
+            return Err("--tls-allow names hosts by their certificates: it needs --tls-dir".into());
+        }
+        if let Some(bad) = security.allow.iter().find(|n| !valid_name(n)) {
+            return Err(format!("--tls-allow {bad:?}: a host name is letters, digits, '.', '_' and '-'"));
+        }
+        set("access_control", access_rules(&security.allow))?;
+    }
     Ok(c)
 }
 
@@ -69,6 +87,48 @@ pub(crate) fn config(
 /// starts): an error names what is wrong.
 pub fn check(endpoint: &str, security: &Security) -> Result<(), String> {
     config("peer", Some(endpoint), None, security).map(|_| ())
+}
+
+/// Zenoh access control for the head: default deny; each allowed host may use the keys every
+/// agent needs (the head's token and heartbeat, describe and join) and its own `hosts/<name>/**`,
+/// nothing of another host's. Keys are written for any run (`hdca/*`): the rules are made before
+/// the run's id is known to this module, and a host sees only the runs whose head it reaches.
+fn access_rules(allow: &[String]) -> serde_json::Value {
+    let all = [
+        "put",
+        "delete",
+        "declare_subscriber",
+        "query",
+        "declare_queryable",
+        "reply",
+        "liveliness_token",
+        "declare_liveliness_subscriber",
+        "liveliness_query",
+    ];
+    let shared = ["hdca/*/head", "hdca/*/beat", "hdca/*/describe", "hdca/*/join"];
+    let mut rules = vec![
+        // What an agent sends about the shared keys: asks (describe, join) and subscribes
+        // (heartbeat, the head's token); never puts there.
+        serde_json::json!({"id": "shared-in", "flows": ["ingress"], "permission": "allow", "key_exprs": shared,
+            "messages": ["query", "declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]}),
+        // What the head sends an agent about them: answers, beats, its token and declarations.
+        serde_json::json!({"id": "shared-out", "flows": ["egress"], "permission": "allow", "key_exprs": shared,
+            "messages": ["reply", "put", "liveliness_token", "declare_subscriber", "declare_queryable",
+                "declare_liveliness_subscriber"]}),
+        // The head's own interest in every host's results and token, so that an agent's puts
+        // and token are routed to it (declarations only: no host's data goes to another).
+        serde_json::json!({"id": "head-interest", "flows": ["egress"], "permission": "allow",
+            "key_exprs": ["hdca/*/hosts/*/*/out", "hdca/*/hosts/*/*"],
+            "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_token"]}),
+    ];
+    let (mut subjects, mut policies) = (Vec::new(), Vec::new());
+    for (i, name) in allow.iter().enumerate() {
+        rules.push(serde_json::json!({"id": format!("own-{i}"), "flows": ["ingress", "egress"], "permission": "allow",
+            "messages": all, "key_exprs": [format!("hdca/*/hosts/{name}/**")]}));
+        subjects.push(serde_json::json!({"id": format!("host-{i}"), "cert_common_names": [name]}));
+        policies.push(serde_json::json!({"rules": ["shared-in", "shared-out", "head-interest", format!("own-{i}")], "subjects": [format!("host-{i}")]}));
+    }
+    serde_json::json!({"enabled": true, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies})
 }
 
 /// An endpoint the farm can use: `tcp/HOST:PORT`, or `tls/HOST:PORT` with a certificate folder.
@@ -103,8 +163,11 @@ mod tests {
             let err = config("peer", Some(e), None, &plain).unwrap_err();
             assert!(err.contains(says), "{e}: {err}");
         }
-        let tls = Security { tls_dir: Some("/nonexistent".into()) };
+        let tls = Security { tls_dir: Some("/nonexistent".into()), allow: vec![] };
         assert!(config("peer", Some("tcp/10.0.0.1:7447"), None, &tls).unwrap_err().contains("use tls/"));
         assert!(config("peer", Some("tls/10.0.0.1:7447"), None, &tls).unwrap_err().contains("no ca.pem"));
+        let allow = Security { tls_dir: None, allow: vec!["b".into()] };
+        assert!(config("peer", Some("tcp/10.0.0.1:7447"), None, &allow).unwrap_err().contains("needs --tls-dir"));
+        assert!(valid_name("node-2.rack_1") && !valid_name("a/b") && !valid_name("*") && !valid_name(""));
     }
 }

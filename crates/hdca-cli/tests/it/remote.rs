@@ -350,9 +350,10 @@ fn a_cut_off_or_frozen_host_is_given_up_then_rejoins() {
     }
 }
 
-/// Mutual TLS (scripts/certs): an agent with a certificate of the cluster's CA trains the same
-/// bytes; one whose certificate another CA signed, or with no TLS at all, gets nothing through
-/// and says it cannot reach the head.
+/// Mutual TLS (scripts/certs) and access control: an allowed agent with a certificate of the
+/// cluster's CA trains the same bytes; one whose certificate another CA signed, or with no TLS
+/// at all, cannot connect; one with a cluster certificate outside `--tls-allow` (under its own
+/// name or another's) connects but gets no data through.
 #[test]
 fn tls_admits_the_cluster_and_refuses_other_certificates() {
     let Some(hosts) = Hosts::up(&["head", "b", "c"]) else { return };
@@ -369,6 +370,7 @@ fn tls_admits_the_cluster_and_refuses_other_certificates() {
     certs("cluster", &["ca"]);
     certs("cluster", &["host", "head", &ip]);
     certs("cluster", &["host", "b"]);
+    certs("cluster", &["host", "c"]);
     certs("other", &["ca"]);
     certs("other", &["host", "c"]);
     let dir = |p: &str| tmp.0.join(p).to_str().unwrap().to_string();
@@ -381,11 +383,16 @@ fn tls_admits_the_cluster_and_refuses_other_certificates() {
         &run,
         "0",
         &listen,
-        &["--tls-dir", &dir("cluster/head"), "--wait-workers", "2", "--max-iterations", "4"],
+        &["--tls-dir", &dir("cluster/head"), "--tls-allow", "b", "--wait-workers", "2", "--max-iterations", "4"],
         &head_log,
     );
-    // Strangers first, while the head waits for its workers: neither gets in.
-    for (name, args) in [("c-other-ca", vec!["--tls-dir".to_string(), dir("other/c")]), ("c-no-tls", vec![])] {
+    // Strangers first, while the head waits for its workers: none gets in.
+    for (name, args) in [
+        ("c-other-ca", vec!["--tls-dir".to_string(), dir("other/c")]),
+        ("c-not-allowed", vec!["--tls-dir".to_string(), dir("cluster/c")]),
+        ("c-posing-as-b", vec!["--tls-dir".to_string(), dir("cluster/c"), "--name".into(), "b".into()]),
+        ("c-no-tls", vec![]),
+    ] {
         let log = tmp.0.join(format!("{name}.log"));
         let connect = if args.is_empty() { format!("tcp/{ip}:7447") } else { listen.clone() };
         let mut a: Vec<String> =
@@ -394,7 +401,13 @@ fn tls_admits_the_cluster_and_refuses_other_certificates() {
         let mut stranger = hosts.farm("c", &a.iter().map(String::as_str).collect::<Vec<_>>(), &log);
         let st = wait_exit(&mut stranger, name, &log);
         assert!(!st.success(), "{name} got in:\n{}", log_of(&log));
-        assert!(log_of(&log).contains("cannot reach the head"), "{name}:\n{}", log_of(&log));
+        // Outside the access rules: connected, but not even the run's description comes back.
+        let says = if name.starts_with("c-not") || name.starts_with("c-posing") {
+            "no run answers"
+        } else {
+            "cannot reach the head"
+        };
+        assert!(log_of(&log).contains(says), "{name}:\n{}", log_of(&log));
     }
     assert_eq!(metrics_lines(&run), 0, "no iteration ran on the strangers");
     let mut agent = hosts.agent("b", &listen, "2", &["--tls-dir", &dir("cluster/b")], &agent_log);
