@@ -23,7 +23,7 @@ pub fn head_hook(listen: String, tls_dir: Option<PathBuf>, allow: Vec<String>) -
         // Bad endpoints and certificate folders are refused before any worker starts.
         let security = hdca_remote::Security { tls_dir, allow };
         hdca_remote::check(&listen, &security).map_err(UserError)?;
-        Ok(std::sync::Arc::new(move |farm: &hdca_farm::Farm| {
+        Ok(std::sync::Arc::new(move |farm: &mut hdca_farm::Farm| {
             let o = farm.options();
             let head = hdca_remote::Head::listen(hdca_remote::HeadOptions {
                 run_id: farm.run_id().to_string(),

@@ -32,7 +32,7 @@ pub struct Shape {
 
 /// Builds the link to remote hosts for a farm (hdca-cli's `--listen`, in builds with remote
 /// hosts: hdca-remote's Zenoh head). This crate knows only the farm's [`hdca_farm::Remote`].
-pub type RemoteHook = std::sync::Arc<dyn Fn(&hdca_farm::Farm) -> anyhow::Result<Box<dyn hdca_farm::Remote>>>;
+pub type RemoteHook = std::sync::Arc<dyn Fn(&mut hdca_farm::Farm) -> anyhow::Result<Box<dyn hdca_farm::Remote>>>;
 
 impl Shape {
     /// The documented limits, and a wait that the slots can satisfy.
@@ -221,7 +221,7 @@ fn farm_or_in_process(
         })?;
         let mut farm = farm;
         if let Some(make) = remote {
-            let link = make(&farm)?;
+            let link = make(&mut farm)?;
             farm.attach_remote(link);
         }
         let mut evaluator = train::OnFarm(farm);

@@ -128,6 +128,8 @@ pub struct LocalPool {
     pub(crate) results: Subscriber<ipc::Service, [u64], OutHeader>,
     pub(crate) listener: Listener<ipc::Service>,
     pub(crate) slots: Vec<Slot>,
+    /// The thread that lets other threads wake the pool's wait, once asked for.
+    waker: Option<WakerThread>,
     /// What happened to the workers so far.
     pub stats: PoolStats,
     /// Dropped messages since the last warning about them, and when that warning was written:
@@ -236,6 +238,7 @@ impl LocalPool {
             results: sub,
             listener,
             slots,
+            waker: None,
             stats: PoolStats::default(),
             unattributed_note: (0, None),
             _namespace: namespace,
@@ -587,8 +590,8 @@ impl Drop for LocalPool {
 
 /// Wakes a pool's wait ([`LocalPool::pump`]) from any thread, for arrivals the pool does not see
 /// itself (remote hosts' messages): a thread of its own notifies the run's results event
-/// service, which the pool's wait listens to. Wakes coalesce; the thread ends with the last
-/// clone.
+/// service, which the pool's wait listens to. Wakes coalesce. The pool stops and joins that
+/// thread before its namespace folder goes, so the thread's iceoryx2 node never outlives it.
 #[derive(Clone)]
 pub struct Waker {
     tx: std::sync::mpsc::SyncSender<()>,
@@ -601,14 +604,37 @@ impl Waker {
     }
 }
 
+/// The pool's end of its waker thread.
+pub(crate) struct WakerThread {
+    waker: Waker,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Drop for WakerThread {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        // A blocking send: the thread may hold a pending wake already, and must see this one.
+        let _ = self.waker.tx.send(());
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
 impl LocalPool {
-    /// A [`Waker`] for this pool.
-    pub fn waker(&self) -> Result<Waker, FarmError> {
+    /// A [`Waker`] for this pool (its thread starts on the first call).
+    pub fn waker(&mut self) -> Result<Waker, FarmError> {
+        if let Some(w) = &self.waker {
+            return Ok(w.waker.clone());
+        }
         let run_id = self.run_id.clone();
         // One pending wake is enough: the pool drains everything each time it wakes.
         let (tx, rx) = std::sync::mpsc::sync_channel::<()>(1);
         let (made_tx, made_rx) = std::sync::mpsc::channel();
-        std::thread::Builder::new()
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let stopped = stop.clone();
+        let thread = std::thread::Builder::new()
             .name("hdca-waker".into())
             .spawn(move || {
                 // iceoryx2 ports stay on the thread that made them.
@@ -618,8 +644,7 @@ impl LocalPool {
                         .create::<ipc::Service>()
                         .map_err(ipc("create the waker's node"))?;
                     let name = ServiceName::new(RESULTS_SERVICE).map_err(ipc("name the results service"))?;
-                    let events =
-                        node.service_builder(&name).event().open().map_err(ipc("open the results event service"))?;
+                    let events = node.service_builder(&name).event().open().map_err(ipc("open the results event service"))?;
                     let notifier = events
                         .notifier_builder()
                         .default_event_id(EVENT_RESULT)
@@ -630,7 +655,7 @@ impl LocalPool {
                 match made {
                     Ok((_node, _events, notifier)) => {
                         let _ = made_tx.send(Ok(()));
-                        while rx.recv().is_ok() {
+                        while rx.recv().is_ok() && !stopped.load(std::sync::atomic::Ordering::SeqCst) {
                             let _ = notifier.notify();
                         }
                     }
@@ -641,6 +666,8 @@ impl LocalPool {
             })
             .map_err(|e| FarmError::Spawn(format!("the waker thread: {e}")))?;
         made_rx.recv().map_err(|_| FarmError::Spawn("the waker thread ended at its start".into()))??;
-        Ok(Waker { tx })
+        let waker = Waker { tx };
+        self.waker = Some(WakerThread { waker: waker.clone(), stop, thread: Some(thread) });
+        Ok(waker)
     }
 }

@@ -1,5 +1,5 @@
 //! One proposal's evaluation on the farm: the queue of requests, handed out in request order
-//! with `depth` jobs per local worker and `workers × depth` credits per remote host, attempts
+//! with `depth` jobs per local worker and `workers × REMOTE_DEPTH` credits per remote host, attempts
 //! per request, and results placed by request index (so no result depends on who ran it).
 
 use std::collections::VecDeque;
@@ -9,7 +9,7 @@ use hdca_core::{EvalResult, Proposal, RunningStats};
 use hdca_policy::Normalizer;
 use hdca_proto::*;
 
-use super::remote::{HostId, MAX_HOST_LOSSES, RemoteEvent, RemoteHost};
+use super::remote::{HostId, MAX_HOST_LOSSES, REMOTE_DEPTH, RemoteEvent, RemoteHost};
 use super::{Farm, MAX_ATTEMPTS};
 use crate::pool::{Fault, Held, InFlight};
 use crate::{FarmError, ipc, send_words};
@@ -164,7 +164,7 @@ impl Farm {
             let mut lost_hosts: Vec<(HostId, String)> = Vec::new();
             if let Some(remote) = self.remote.as_mut() {
                 for host in &mut self.hosts {
-                    let credits = if queue.len() > ready { host.workers * depth } else { host.workers };
+                    let credits = if queue.len() > ready { host.workers * REMOTE_DEPTH } else { host.workers };
                     let mut batch: Vec<(InHeader, Vec<u64>)> = Vec::new();
                     let mut placed = Vec::new();
                     while host.in_flight.len() + placed.len() < credits

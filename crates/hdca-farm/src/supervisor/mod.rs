@@ -215,7 +215,7 @@ impl Farm {
     }
 
     /// A [`crate::pool::Waker`] for the farm's wait: a [`Remote`] link wakes the dispatcher with it.
-    pub fn waker(&self) -> Result<crate::pool::Waker, FarmError> {
+    pub fn waker(&mut self) -> Result<crate::pool::Waker, FarmError> {
         self.pool.waker()
     }
 
