@@ -107,7 +107,8 @@ fn python_workers_train_lunar_lander_identically_for_one_and_two_workers() {
     assert!(m.iter().all(|r| r["env_steps"].as_u64().unwrap() > 0 && r["mean"].is_number()));
     let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(one.join("policy.json")).unwrap()).unwrap();
     assert_eq!(doc["task"], LUNAR);
-    assert_eq!(doc["architecture"]["hidden"], 100, "the paper's policy: one tanh layer of 100 units");
+    // The default (configs/lunarlander.toml): linear in the normalised observation, with a bias.
+    assert_eq!(doc["architecture"], serde_json::json!({"kind": "linear", "bias": true}), "{doc}");
     assert!(policy(&one) == reference(), "policy bytes differ between 1 and 2 Python workers");
 }
 
