@@ -644,7 +644,8 @@ impl LocalPool {
                         .create::<ipc::Service>()
                         .map_err(ipc("create the waker's node"))?;
                     let name = ServiceName::new(RESULTS_SERVICE).map_err(ipc("name the results service"))?;
-                    let events = node.service_builder(&name).event().open().map_err(ipc("open the results event service"))?;
+                    let events =
+                        node.service_builder(&name).event().open().map_err(ipc("open the results event service"))?;
                     let notifier = events
                         .notifier_builder()
                         .default_event_id(EVENT_RESULT)
