@@ -17,12 +17,13 @@
 //! - `describe`: the head's queryable; the run an agent serves (task, policy shape, depth, the
 //!   reference rollout's hash);
 //! - `join`: the head's queryable; an agent's hello, answered with acceptance or the reason not;
-//! - `hosts/<session>`: the agent's liveliness token, declared with a lease (2 s): when it goes,
-//!   the head re-queues what the host held, and ignores that session from then on;
-//! - `hosts/<session>/in` and `.../out`: batches to and from the agent.
+//! - `beat`: the head's heartbeat, every 250 ms;
+//! - `hosts/<name>/<session>`: the agent's liveliness token, declared with a lease (2 s): when it
+//!   goes, the head re-queues what the host held, and ignores that session from then on;
+//! - `hosts/<name>/<session>/in` and `.../out`: batches to and from the agent.
 //!
-//! Every message is sent reliably with blocking congestion control: Zenoh's default for puts
-//! drops under congestion, which a farm must never do.
+//! Jobs and results are sent reliably with blocking congestion control: Zenoh's default for puts
+//! drops under congestion, which a farm must never do (only the heartbeat may be dropped).
 
 pub mod agent;
 pub mod head;
