@@ -15,6 +15,10 @@
 #   tests/netns-hosts.sh down
 set -euo pipefail
 P=${HF_NS:-hft}                 # name prefix: short (veth names have at most 15 characters)
+# The repository, when it lies under /tmp (a clone there, as CI may make): each host's private
+# /tmp would hide it, so it is bound back in at the same path, and nothing else of /tmp is.
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+KEEP=""; case $ROOT in /tmp/*) KEEP=$ROOT ;; esac
 HOSTS=(${HF_HOSTS:-a b})
 NET=${HF_NET:-10.200.0}
 RUN=/run/hdca-netns-$P
@@ -33,8 +37,13 @@ up)
     ip -n "$P$h" addr add "$(ip_of "$h")/24" dev "$P$h"
     ip -n "$P$h" link set lo up
     ip -n "$P$h" link set "$P$h" up
+    mkdir -p "$RUN/$h.keep"
     ip netns exec "$P$h" unshare --pid --mount --ipc --uts --fork --mount-proc --propagation private \
-      sh -c "hostname $h; mount -t tmpfs -o size=2g tmpfs /dev/shm; mount -t tmpfs tmpfs /tmp; exec sleep infinity" \
+      sh -c 'set -e; hostname "$1"; mount -t tmpfs -o size=2g tmpfs /dev/shm
+             if [ -n "$2" ]; then mount --bind "$2" "$3"; fi
+             mount -t tmpfs tmpfs /tmp
+             if [ -n "$2" ]; then mkdir -p "$2"; mount --bind "$3" "$2"; fi
+             exec sleep infinity' sh "$h" "$KEEP" "$RUN/$h.keep" \
       </dev/null >/dev/null 2>&1 &
     echo $! > "$RUN/$h.unshare"
   done
