@@ -245,7 +245,9 @@ class Overlay(unittest.TestCase):
             self.assertEqual(doc["verify"]["interval"], paper["verify"]["interval"])
             self.assertEqual(doc["policy"]["kind"], "linear")
             self.assertEqual(doc["ars"], paper["ars"])
-            self.assertEqual(doc["hdca"], paper["hdca"])
+            # The linear preset's one [hdca] key (its block size: every coordinate of its
+            # 16-parameter policy) is the only change to the paper's [hdca].
+            self.assertEqual(doc["hdca"], paper["hdca"] | {"block-size": 16})
 
     def test_bad_set(self):
         with self.assertRaises(SystemExit):
