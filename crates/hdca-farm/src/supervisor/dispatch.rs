@@ -160,11 +160,20 @@ impl Farm {
                     unreachable.push((si, ipc("notify an inbox")(e).to_string()));
                 }
             }
-            // Remote hosts: the same order, one batch per host, at most workers × depth in flight.
+            // Remote hosts: the same order, one batch per host, at most workers × REMOTE_DEPTH in
+            // flight, and never more than the host's share (by workers) of what is left, queued
+            // or in flight anywhere. The deep credits hide the network's round trip while the
+            // queue is long; near its end they would leave a backlog waiting on one host while
+            // the other workers, done, stand idle (1 local + 1 remote worker lost about a tenth
+            // of their env steps/s to that tail at 64 jobs an iteration).
             let mut lost_hosts: Vec<(HostId, String)> = Vec::new();
+            let left = queue.len()
+                + self.pool.slots.iter().map(|s| s.in_flight.len()).sum::<usize>()
+                + self.hosts.iter().map(|h| h.in_flight.len()).sum::<usize>();
             if let Some(remote) = self.remote.as_mut() {
                 for host in &mut self.hosts {
-                    let credits = if queue.len() > ready { host.workers * REMOTE_DEPTH } else { host.workers };
+                    let share = (left * host.workers).div_ceil(ready.max(1));
+                    let credits = (host.workers * REMOTE_DEPTH).min(share).max(host.workers);
                     let mut batch: Vec<(InHeader, Vec<u64>)> = Vec::new();
                     let mut placed = Vec::new();
                     while host.in_flight.len() + placed.len() < credits

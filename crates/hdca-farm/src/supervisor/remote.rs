@@ -64,8 +64,9 @@ pub(super) struct RemoteHost {
 
 /// Jobs in flight per remote worker (a host's credits are its workers times this). A network
 /// round trip is several times a local one, so more work waits on the agent, which gives it to
-/// its workers as they finish (each still holds at most the pool's depth). More credits mean
-/// more jobs to re-queue when a host is lost, never a different result.
+/// its workers as they finish (each still holds at most the pool's depth). Near the end of an
+/// iteration's queue the dispatcher gives a host no more than its share of what is left. More
+/// credits mean more jobs to re-queue when a host is lost, never a different result.
 pub const REMOTE_DEPTH: usize = 8;
 
 /// Host losses after which a request is a failed evaluation: far more than a poisoned job gets
