@@ -106,8 +106,7 @@ fn farm(
             normalize: false,
             depth: farm.options().depth,
             waker: farm.waker()?,
-        })
-        .map_err(anyhow::Error::msg)?;
+        })?;
         farm.attach_remote(Box::new(head));
         println!("agent {remote}");
     }

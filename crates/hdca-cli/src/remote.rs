@@ -22,7 +22,7 @@ pub fn head_hook(listen: String, tls_dir: Option<PathBuf>, allow: Vec<String>) -
     {
         // Bad endpoints and certificate folders are refused before any worker starts.
         let security = hdca_remote::Security { tls_dir, allow };
-        hdca_remote::check(&listen, &security).map_err(UserError)?;
+        hdca_remote::check(&listen, &security).map_err(|e| UserError(e.to_string()))?;
         Ok(std::sync::Arc::new(move |farm: &mut hdca_farm::Farm| {
             let o = farm.options();
             let head = hdca_remote::Head::listen(hdca_remote::HeadOptions {
@@ -35,7 +35,7 @@ pub fn head_hook(listen: String, tls_dir: Option<PathBuf>, allow: Vec<String>) -
                 depth: o.depth,
                 waker: farm.waker()?,
             })
-            .map_err(UserError)?;
+            .map_err(cli_error)?;
             Ok(Box::new(head) as Box<dyn hdca_farm::Remote>)
         }))
     }
@@ -43,6 +43,17 @@ pub fn head_hook(listen: String, tls_dir: Option<PathBuf>, allow: Vec<String>) -
     {
         let _ = (listen, tls_dir, allow);
         Err(UserError(NOT_BUILT.into()))
+    }
+}
+
+/// A remote error as the command line reports it: a bad setting, or a host the head refused or
+/// that finds no run, is the user's to fix (exit 2); the rest keeps its typed source chain.
+#[cfg(feature = "remote")]
+fn cli_error(e: hdca_remote::RemoteError) -> anyhow::Error {
+    use hdca_remote::RemoteError as E;
+    match e {
+        E::Setting(_) | E::Refused(_) | E::NoRun(_) => UserError(e.to_string()).into(),
+        e => e.into(),
     }
 }
 
@@ -71,10 +82,15 @@ pub struct AgentArgs {
     /// Seconds to keep trying to reach the head at the start.
     #[arg(long, default_value_t = 30.0)]
     wait: f64,
-    /// Seconds to keep trying to rejoin the run after the link to the head is lost (then the
-    /// agent stops its workers and exits).
+    /// Seconds to keep trying to rejoin the run after the link to the head is lost, while the
+    /// head's port refuses or no longer serves the run (its process is gone); then the agent
+    /// stops its workers and exits.
     #[arg(long, default_value_t = 3.0)]
     rejoin: f64,
+    /// Seconds to keep trying while the head's address does not answer at all (a cut cable, a
+    /// partition, a frozen head host): a network that heals within this is rejoined.
+    #[arg(long, default_value_t = 60.0)]
+    unreachable: f64,
 }
 
 /// Run a host agent until its head ends the run or goes away.
@@ -83,7 +99,7 @@ pub fn agent(args: AgentArgs) -> anyhow::Result<()> {
     if args.workers + args.external == 0 || args.workers + args.external > max {
         return Err(UserError(format!("--workers + --external must be between 1 and {max}")).into());
     }
-    for (flag, v) in [("--wait", args.wait), ("--rejoin", args.rejoin)] {
+    for (flag, v) in [("--wait", args.wait), ("--rejoin", args.rejoin), ("--unreachable", args.unreachable)] {
         if !(v.is_finite() && (0.0..=86_400.0).contains(&v)) {
             return Err(UserError(format!("{flag} {v}: a number of seconds from 0 to 86400")).into());
         }
@@ -91,7 +107,7 @@ pub fn agent(args: AgentArgs) -> anyhow::Result<()> {
     #[cfg(feature = "remote")]
     {
         let security = hdca_remote::Security { tls_dir: args.tls_dir, allow: vec![] };
-        hdca_remote::check(&args.connect, &security).map_err(UserError)?;
+        hdca_remote::check(&args.connect, &security).map_err(|e| UserError(e.to_string()))?;
         hdca_remote::run_agent(hdca_remote::AgentOptions {
             connect: args.connect,
             workers: args.workers,
@@ -101,9 +117,10 @@ pub fn agent(args: AgentArgs) -> anyhow::Result<()> {
             run: args.run,
             wait: Duration::from_secs_f64(args.wait),
             rejoin: Duration::from_secs_f64(args.rejoin),
+            unreachable: Duration::from_secs_f64(args.unreachable),
             exe: hdca_run::session::worker_exe(),
         })
-        .map_err(|e| anyhow::anyhow!(e))
+        .map_err(cli_error)
     }
     #[cfg(not(feature = "remote"))]
     {

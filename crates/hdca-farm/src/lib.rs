@@ -19,7 +19,8 @@ pub mod worker;
 
 pub use pool::{Held, InFlight, LocalPool, PoolStats, sweep_stale_namespaces};
 pub use supervisor::{
-    Farm, FarmOptions, HostId, MAX_ATTEMPTS, MAX_EARLY_DEATHS, MAX_HOST_LOSSES, Remote, RemoteEvent, WorkerEvents,
+    Farm, FarmOptions, HostId, MAX_ATTEMPTS, MAX_EARLY_DEATHS, MAX_HOST_LOSSES, Remote, RemoteEvent, SendError,
+    WorkerEvents,
 };
 pub use worker::WorkerArgs;
 

@@ -16,6 +16,7 @@ use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 
+use crate::RemoteError;
 use crate::head::{Answer, Description, Hello};
 use crate::link::{LEASE, Security, config, key};
 
@@ -36,8 +37,14 @@ pub struct AgentOptions {
     pub run: Option<String>,
     /// How long to keep trying to reach the head at the start.
     pub wait: Duration,
-    /// How long to keep trying to rejoin after the link to the head is lost.
+    /// How long to keep trying to rejoin after the link to the head is lost, while the head's
+    /// address answers without the run (its process is gone: the port refuses, or another run
+    /// answers there).
     pub rejoin: Duration,
+    /// How long to keep trying while the head's address does not answer at all (a cut cable, a
+    /// partition, a frozen or powered-off head host): a network that heals within this is
+    /// rejoined.
+    pub unreachable: Duration,
     /// The executable workers are started from (normally this binary).
     pub exe: PathBuf,
 }
@@ -54,25 +61,26 @@ enum Inbound {
 /// the end at once: for `opts.rejoin` the agent tries to join the same run again, with a new
 /// session, its workers and their models kept. Results of the old session's jobs are dropped
 /// when they come (the head re-queued those jobs when it lost the host).
-pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
+pub fn run_agent(opts: AgentOptions) -> Result<(), RemoteError> {
     let session = open_session(&opts.connect, &opts.security, opts.wait)?;
     let desc = describe(&session, &opts.connect, opts.run.as_deref(), opts.wait)?;
     if desc.protocol != PROTOCOL_VERSION {
-        return Err(format!(
+        return Err(RemoteError::Refused(format!(
             "the head speaks protocol {}, this agent {PROTOCOL_VERSION}: use the same build on every host",
             desc.protocol
-        ));
+        )));
     }
-    let task: TaskId = desc.task.parse().map_err(|e: hdca_tasks::TaskError| format!("the head's task: {e}"))?;
-    let arch = hdca_farm::worker::parse_arch(&desc.arch)?;
-    let spec = task.load(&hdca_tasks::models_dir()).map_err(|e| format!("cannot load {task}: {e}"))?.policy_spec(arch);
+    let task: TaskId = desc.task.parse()?;
+    let arch = hdca_farm::worker::parse_arch(&desc.arch)
+        .map_err(|e| RemoteError::Protocol(format!("the head's policy shape: {e}")))?;
+    let spec = task.load(&hdca_tasks::models_dir())?.policy_spec(arch);
     let reference = crate::reference::reference_hash(task, &spec)?;
     if reference != desc.reference {
-        return Err(format!(
+        return Err(RemoteError::Refused(format!(
             "this host's simulator gives different bits for the reference rollout (hash {reference:#018x}, the head's {:#018x}): \
              another CPU, libc or MuJoCo build would change the results; the head would refuse this host",
             desc.reference
-        ));
+        )));
     }
     // With TLS the default name is the certificate folder's (scripts/certs names it after the
     // host): a head that allows hosts by name lets each use only keys with its own name in them.
@@ -81,7 +89,9 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
         None => format!("{}-{}", hostname(), std::process::id()),
     });
     if !crate::link::valid_name(&name) {
-        return Err(format!("host name {name:?}: letters, digits, '.', '_' and '-' only (--name)"));
+        return Err(RemoteError::Setting(format!(
+            "host name {name:?}: letters, digits, '.', '_' and '-' only (--name)"
+        )));
     }
     let pool_opts = FarmOptions {
         normalize: desc.normalize,
@@ -89,7 +99,7 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
         external: opts.external,
         ..FarmOptions::new(TaskRef::Native(task), spec, opts.workers, opts.exe.clone())
     };
-    let mut pool = LocalPool::start(pool_opts).map_err(|e| format!("local workers: {e}"))?;
+    let mut pool = LocalPool::start(pool_opts)?;
     if opts.external > 0 {
         tracing::info!(
             slots = opts.external,
@@ -97,7 +107,7 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
             pool.run_id()
         );
     }
-    let waker = pool.waker().map_err(|e| e.to_string())?;
+    let waker = pool.waker()?;
     let hello = |session: u64| Hello {
         protocol: PROTOCOL_VERSION,
         session,
@@ -115,9 +125,9 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
         let s = match session.take() {
             Some(s) => s,
             None => match rejoin(&opts, &desc.run_id) {
-                Some(s) => s,
-                None => {
-                    tracing::warn!("the head did not come back within {:?}; stopping this host's workers", opts.rejoin);
+                Ok(s) => s,
+                Err(why) => {
+                    tracing::warn!("{why}; stopping this host's workers");
                     return Ok(());
                 }
             },
@@ -128,7 +138,11 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), String> {
                 return Ok(());
             }
             Ended::LinkLost(why) => {
-                tracing::warn!("the head is gone ({why}); trying to rejoin for {:?}", opts.rejoin);
+                tracing::warn!(
+                    "the head is gone ({why}); trying to rejoin for {:?} ({:?} while its address does not answer)",
+                    opts.rejoin,
+                    opts.unreachable
+                );
                 let _ = s.close().wait();
             }
         }
@@ -150,19 +164,75 @@ enum Ended {
     LinkLost(&'static str),
 }
 
-/// A new session to the head of run `run`, if it answers within `opts.rejoin`.
-fn rejoin(opts: &AgentOptions, run: &str) -> Option<zenoh::Session> {
-    let deadline = Instant::now() + opts.rejoin;
-    while Instant::now() < deadline {
-        let left = deadline.saturating_duration_since(Instant::now());
-        if let Ok(s) = open_session(&opts.connect, &opts.security, left)
-            && describe(&s, &opts.connect, Some(run), left.min(Duration::from_secs(1))).is_ok()
-        {
-            return Some(s);
+/// A new session to the head of run `run`, or why there is none. The head's address is probed
+/// first: a port that refuses (or a session on which the run does not answer) means the head's
+/// process is gone, and the agent gives up after `opts.rejoin`; an address that does not answer
+/// at all may be a network that heals, which is waited for up to `opts.unreachable`.
+fn rejoin(opts: &AgentOptions, run: &str) -> Result<zenoh::Session, String> {
+    let lost = Instant::now();
+    let mut said = false;
+    loop {
+        let gone = match probe(&opts.connect) {
+            Reach::Listening => {
+                match open_session(&opts.connect, &opts.security, Duration::ZERO)
+                    .and_then(|s| describe(&s, &opts.connect, Some(run), Duration::from_secs(1)).map(|_| s))
+                {
+                    Ok(s) => return Ok(s),
+                    Err(e) => {
+                        tracing::debug!("not rejoined yet: {e}");
+                        true
+                    }
+                }
+            }
+            Reach::Refused => true,
+            Reach::Unreachable(why) => {
+                if !said {
+                    tracing::warn!("the head's address does not answer ({why}); waiting for the network");
+                    said = true;
+                }
+                false
+            }
+        };
+        let (limit, what) = if gone {
+            (opts.rejoin, "the head did not come back within")
+        } else {
+            (opts.unreachable, "the head's address did not answer within")
+        };
+        if lost.elapsed() >= limit {
+            return Err(format!("{what} {limit:?}"));
         }
         std::thread::sleep(Duration::from_millis(200));
     }
-    None
+}
+
+/// What a TCP connect to the head's endpoint says.
+enum Reach {
+    /// Something listens there.
+    Listening,
+    /// The host answers, and nothing listens on the port: the head's process is gone.
+    Refused,
+    /// No answer (a timeout, no route, a name that does not resolve).
+    Unreachable(String),
+}
+
+/// Probe the endpoint's `HOST:PORT` with a plain TCP connect (TLS endpoints listen on TCP too).
+fn probe(connect: &str) -> Reach {
+    use std::net::ToSocketAddrs;
+    let addr = connect.split_once('/').map_or(connect, |(_, a)| a);
+    let addr = addr.split(['#', '?']).next().unwrap_or(addr);
+    let addrs = match addr.to_socket_addrs() {
+        Ok(a) => a.collect::<Vec<_>>(),
+        Err(e) => return Reach::Unreachable(format!("{addr}: {e}")),
+    };
+    let mut why = format!("{addr}: no address");
+    for a in addrs {
+        match std::net::TcpStream::connect_timeout(&a, Duration::from_millis(500)) {
+            Ok(_) => return Reach::Listening,
+            Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => return Reach::Refused,
+            Err(e) => why = format!("{a}: {e}"),
+        }
+    }
+    Reach::Unreachable(why)
 }
 
 /// One session with the head: declare this host, join, then relay until the session ends.
@@ -174,12 +244,14 @@ fn serve(
     waker: &Waker,
     stale: &mut HashSet<u64>,
     served: &mut Served,
-) -> Result<Ended, String> {
+) -> Result<Ended, RemoteError> {
     let sid = hello.session;
     let me = format!("hosts/{}/{sid}", hello.name);
-    let z = |what: &str, e: zenoh::Error| format!("Zenoh: {what}: {e}");
-    let _token =
-        session.liveliness().declare_token(key(run, &me)).wait().map_err(|e| z("declare this host's token", e))?;
+    let _token = session
+        .liveliness()
+        .declare_token(key(run, &me))
+        .wait()
+        .map_err(RemoteError::zenoh("declare this host's token"))?;
     let (tx, rx) = channel();
     let (tx2, w2) = (tx.clone(), waker.clone());
     let _inbox = session
@@ -189,7 +261,7 @@ fn serve(
             w2.wake();
         })
         .wait()
-        .map_err(|e| z("subscribe to this host's inbox", e))?;
+        .map_err(RemoteError::zenoh("subscribe to this host's inbox"))?;
     let (tx3, w3) = (tx, waker.clone());
     let _head = session
         .liveliness()
@@ -201,26 +273,34 @@ fn serve(
             }
         })
         .wait()
-        .map_err(|e| z("watch the head", e))?;
-    let beat = std::sync::Arc::new(std::sync::Mutex::new(Instant::now()));
+        .map_err(RemoteError::zenoh("watch the head"))?;
+    // When a beat last came, and when one last listed this session (the head's roster).
+    let beat = std::sync::Arc::new(std::sync::Mutex::new((Instant::now(), Instant::now())));
     let heard = beat.clone();
     let _beat = session
         .declare_subscriber(key(run, "beat"))
-        .callback(move |_| *heard.lock().expect("not poisoned") = Instant::now())
+        .callback(move |s| {
+            let listed = crate::link::roster_has(&s.payload().to_bytes(), sid);
+            let mut b = heard.lock().expect("not poisoned");
+            b.0 = Instant::now();
+            if listed {
+                b.1 = b.0;
+            }
+        })
         .wait()
-        .map_err(|e| z("listen to the head's heartbeat", e))?;
+        .map_err(RemoteError::zenoh("listen to the head's heartbeat"))?;
     let outbox = session
         .declare_publisher(key(run, &format!("{me}/out")))
         .congestion_control(CongestionControl::Block)
         .express(true)
         .wait()
-        .map_err(|e| z("open this host's outbox", e))?;
+        .map_err(RemoteError::zenoh("open this host's outbox"))?;
     let replies = session
         .get(key(run, "join"))
         .payload(serde_json::to_string(hello).expect("plain data"))
         .timeout(Duration::from_secs(10))
         .wait()
-        .map_err(|e| z("join", e))?;
+        .map_err(RemoteError::zenoh("join"))?;
     let Some(answer) = replies
         .recv()
         .ok()
@@ -230,9 +310,11 @@ fn serve(
         return Ok(Ended::LinkLost("it did not answer the join"));
     };
     if !answer.accepted {
-        return Err(format!("refused by the head: {}", answer.why));
+        return Err(RemoteError::Refused(format!("refused by the head: {}", answer.why)));
     }
     tracing::info!(host = %hello.name, session = sid, run = %run, workers = hello.workers, task = %hello.task, "joined the head");
+    // Admitted now: beats from before the answer did not list this session yet.
+    beat.lock().expect("not poisoned").1 = Instant::now();
 
     let mut policy: Option<(InHeader, Vec<u64>)> = None;
     let mut queue: VecDeque<(InHeader, Vec<u64>)> = VecDeque::new();
@@ -245,7 +327,7 @@ fn serve(
                 ended = Some(Ended::LinkLost("its liveliness token went"));
                 break;
             };
-            for (h, words) in decode_batch::<InHeader>(&bytes).map_err(|e| format!("a batch from the head: {}", e.0))? {
+            for (h, words) in decode_batch::<InHeader>(&bytes)? {
                 match h.kind {
                     MSG_POLICY => policy = Some((h, words)),
                     MSG_JOB => {
@@ -256,8 +338,13 @@ fn serve(
                         tracing::info!("the head ended the run");
                         return Ok(Ended::Shutdown);
                     }
-                    MSG_REFUSE => return Err(format!("retired by the head: {}", decode_text(h.n_seeds, &words))),
-                    k => return Err(format!("the head sent message kind {k}")),
+                    MSG_REFUSE => {
+                        return Err(RemoteError::Refused(format!(
+                            "retired by the head: {}",
+                            decode_text(h.n_seeds, &words)
+                        )));
+                    }
+                    k => return Err(RemoteError::Protocol(format!("the head sent message kind {k}"))),
                 }
             }
         }
@@ -268,42 +355,40 @@ fn serve(
         let mut lost: Vec<Held> = Vec::new();
         while let Some((h, words)) = queue.front() {
             let Some((ph, pw)) = policy.as_ref().filter(|(p, _)| p.version == h.version) else {
-                return Err(format!(
+                return Err(RemoteError::Protocol(format!(
                     "the head sent job {} for policy version {} without that policy",
                     h.job_id, h.version
-                ));
+                )));
             };
-            if !pool.submit(h, words, (ph, pw), &mut lost).map_err(|e| e.to_string())? {
+            if !pool.submit(h, words, (ph, pw), &mut lost)? {
                 break;
             }
             queue.pop_front();
         }
-        let mut failed = pool
-            .pump(Duration::from_millis(100), &mut |job, r, attached| {
-                if stale.remove(&job.job) {
-                    return Ok(()); // a job of a session the head has given up on
-                }
-                let h = held
-                    .remove(&job.job)
-                    .ok_or_else(|| format!("a result for job {}, which this host does not hold", job.job))?;
-                let stats = r.stats.as_ref().map(|(c, m, m2)| (*c, m.as_slice(), m2.as_slice()));
-                let header = OutHeader {
-                    protocol: PROTOCOL_VERSION,
-                    kind: MSG_RESULT,
-                    n_rollouts: r.returns.len() as u32,
-                    job_id: job.job,
-                    iteration: h.iteration,
-                    version: h.version,
-                    obs_dim: r.stats.as_ref().map_or(0, |(_, m, _)| m.len() as u32),
-                    sim_warnings: r.sim_warnings.min(u32::MAX as u64) as u32,
-                    ..Default::default()
-                };
-                out.push((header, encode_result(&r.returns, &r.steps, stats)));
-                served.results += 1;
-                served.attached += u64::from(attached);
-                Ok(())
-            })
-            .map_err(|e| e.to_string())?;
+        let mut failed = pool.pump(Duration::from_millis(100), &mut |job, r, attached| {
+            if stale.remove(&job.job) {
+                return Ok(()); // a job of a session the head has given up on
+            }
+            let h = held
+                .remove(&job.job)
+                .ok_or_else(|| format!("a result for job {}, which this host does not hold", job.job))?;
+            let stats = r.stats.as_ref().map(|(c, m, m2)| (*c, m.as_slice(), m2.as_slice()));
+            let header = OutHeader {
+                protocol: PROTOCOL_VERSION,
+                kind: MSG_RESULT,
+                n_rollouts: r.returns.len() as u32,
+                job_id: job.job,
+                iteration: h.iteration,
+                version: h.version,
+                obs_dim: r.stats.as_ref().map_or(0, |(_, m, _)| m.len() as u32),
+                sim_warnings: r.sim_warnings.min(u32::MAX as u64) as u32,
+                ..Default::default()
+            };
+            out.push((header, encode_result(&r.returns, &r.steps, stats)));
+            served.results += 1;
+            served.attached += u64::from(attached);
+            Ok(())
+        })?;
         if last_check.elapsed() > Duration::from_millis(100) {
             // A client whose only link (to the head) closed has lost the head, whether or not
             // the head's token deletion reached it: a link closes when the head's host dies,
@@ -312,11 +397,15 @@ fn serve(
             if info.routers_zid().wait().count() + info.peers_zid().wait().count() == 0 {
                 break Ended::LinkLost("its link closed");
             }
-            if beat.lock().expect("not poisoned").elapsed() > LEASE {
+            let (heard, listed) = *beat.lock().expect("not poisoned");
+            if heard.elapsed() > LEASE {
                 break Ended::LinkLost("no heartbeat within the lease");
             }
+            if listed.elapsed() > LEASE {
+                break Ended::LinkLost("the head no longer serves this session");
+            }
             let m = held.values().next().map_or(0, |h| h.n_seeds as usize);
-            failed.extend(pool.check_children(m).map_err(|e| e.to_string())?);
+            failed.extend(pool.check_children(m)?);
             last_check = Instant::now();
         }
         failed.extend(lost);
@@ -341,7 +430,7 @@ fn serve(
             out.push((header, if kind == MSG_ERROR { words } else { vec![] }));
         }
         if !out.is_empty() {
-            outbox.put(encode_batch(&out)).wait().map_err(|e| z("send results", e))?;
+            outbox.put(encode_batch(&out)).wait().map_err(RemoteError::zenoh("send results"))?;
         }
     };
     // The jobs this session's workers still hold are the head's to re-queue now; their results
@@ -351,13 +440,13 @@ fn serve(
 }
 
 /// A Zenoh client session to the head, retried until `wait` has passed.
-fn open_session(connect: &str, security: &Security, wait: Duration) -> Result<zenoh::Session, String> {
+fn open_session(connect: &str, security: &Security, wait: Duration) -> Result<zenoh::Session, RemoteError> {
     let deadline = Instant::now() + wait;
     loop {
         match zenoh::open(config("client", None, Some(connect), security)?).wait() {
             Ok(s) => return Ok(s),
-            Err(e) if Instant::now() > deadline => {
-                return Err(format!("cannot reach the head at {connect} within {wait:?}: {e}"));
+            Err(source) if Instant::now() > deadline => {
+                return Err(RemoteError::Unreachable { connect: connect.to_string(), wait, source });
             }
             Err(_) => std::thread::sleep(Duration::from_millis(500)),
         }
@@ -365,7 +454,12 @@ fn open_session(connect: &str, security: &Security, wait: Duration) -> Result<ze
 }
 
 /// The run this agent serves: the one run answering at the endpoint, or the one named.
-fn describe(session: &zenoh::Session, connect: &str, run: Option<&str>, wait: Duration) -> Result<Description, String> {
+fn describe(
+    session: &zenoh::Session,
+    connect: &str,
+    run: Option<&str>,
+    wait: Duration,
+) -> Result<Description, RemoteError> {
     let deadline = Instant::now() + wait;
     let run = run.unwrap_or("*");
     loop {
@@ -373,7 +467,7 @@ fn describe(session: &zenoh::Session, connect: &str, run: Option<&str>, wait: Du
             .get(key(run, "describe"))
             .timeout(Duration::from_secs(2))
             .wait()
-            .map_err(|e| format!("Zenoh: ask the head for its run: {e}"))?;
+            .map_err(RemoteError::zenoh("ask the head for its run"))?;
         let mut runs: Vec<Description> = Vec::new();
         while let Ok(reply) = replies.recv() {
             if let Ok(sample) = reply.result() {
@@ -387,11 +481,16 @@ fn describe(session: &zenoh::Session, connect: &str, run: Option<&str>, wait: Du
             1 => return Ok(runs.remove(0)),
             0 if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(300)),
             0 => {
-                return Err(format!("no run answers at {} (is `hdca-farm start --listen` running there?)", connect));
+                return Err(RemoteError::NoRun(format!(
+                    "no run answers at {connect} (is `hdca-farm start --listen` running there?)"
+                )));
             }
             n => {
                 let ids: Vec<&str> = runs.iter().map(|d| d.run_id.as_str()).collect();
-                return Err(format!("{n} runs answer at {}: {}; pick one with --run", connect, ids.join(", ")));
+                return Err(RemoteError::NoRun(format!(
+                    "{n} runs answer at {connect}: {}; pick one with --run",
+                    ids.join(", ")
+                )));
             }
         }
     }

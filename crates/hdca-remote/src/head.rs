@@ -7,7 +7,7 @@ use std::sync::mpsc::{Receiver, Sender, channel};
 use std::sync::{Arc, Mutex};
 
 use hdca_farm::pool::Waker;
-use hdca_farm::{HostId, Remote, RemoteEvent};
+use hdca_farm::{HostId, Remote, RemoteEvent, SendError};
 use hdca_policy::PolicySpec;
 use hdca_proto::frames::{decode_batch, encode_batch};
 use hdca_proto::*;
@@ -17,6 +17,7 @@ use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 
+use crate::RemoteError;
 use crate::link::{BEAT, Security, config, key};
 
 /// What the head serves.
@@ -105,26 +106,25 @@ pub struct Head {
 
 impl Head {
     /// Listen for agents of this run.
-    pub fn listen(opts: HeadOptions) -> Result<Head, String> {
+    pub fn listen(opts: HeadOptions) -> Result<Head, RemoteError> {
         let Some(task) = opts.task.native() else {
-            return Err(format!(
+            return Err(RemoteError::Setting(format!(
                 "{} runs on Python workers: remote hosts serve native tasks only (Hopper, Swimmer, HalfCheetah, Walker2d)",
                 opts.task
-            ));
+            )));
         };
         let reference = crate::reference::reference_hash(task, &opts.spec)?;
         let run = opts.run_id.clone();
         let session = zenoh::open(config("peer", Some(&opts.listen), None, &opts.security)?)
             .wait()
-            .map_err(|e| format!("cannot listen on {}: {e}", opts.listen))?;
+            .map_err(RemoteError::zenoh(format!("listen on {}", opts.listen)))?;
         let (tx, events) = channel();
         let shared = Arc::new(Mutex::new(Shared { hosts: HashMap::new(), events: tx, waker: opts.waker.clone() }));
-        let z = |what: &str, e: zenoh::Error| format!("Zenoh: {what}: {e}");
         let token = session
             .liveliness()
             .declare_token(key(&run, "head"))
             .wait()
-            .map_err(|e| z("declare the head's token", e))?;
+            .map_err(RemoteError::zenoh("declare the head's token"))?;
         let description = Description {
             format: "hdca-farm-remote".into(),
             protocol: PROTOCOL_VERSION,
@@ -143,7 +143,7 @@ impl Head {
                 let _ = q.reply(q.key_expr().clone(), text.clone()).wait();
             })
             .wait()
-            .map_err(|e| z("declare the describe queryable", e))?;
+            .map_err(RemoteError::zenoh("declare the describe queryable"))?;
         let (s, sess, run_j, task_name) = (shared.clone(), session.clone(), run.clone(), task.to_string());
         let join = session
             .declare_queryable(key(&run, "join"))
@@ -153,7 +153,7 @@ impl Head {
                 let _ = q.reply(q.key_expr().clone(), serde_json::to_string(&answer).expect("plain data")).wait();
             })
             .wait()
-            .map_err(|e| z("declare the join queryable", e))?;
+            .map_err(RemoteError::zenoh("declare the join queryable"))?;
         let s = shared.clone();
         let results = session
             .declare_subscriber(key(&run, "hosts/*/*/out"))
@@ -169,7 +169,7 @@ impl Head {
                 }
             })
             .wait()
-            .map_err(|e| z("subscribe to results", e))?;
+            .map_err(RemoteError::zenoh("subscribe to results"))?;
         let s = shared.clone();
         let alive = session
             .liveliness()
@@ -189,24 +189,28 @@ impl Head {
                 }
             })
             .wait()
-            .map_err(|e| z("watch hosts' liveliness", e))?;
+            .map_err(RemoteError::zenoh("watch hosts' liveliness"))?;
         // A heartbeat for the agents: a client does not always notice a cut link within the
         // lease (a blocked send can hold its transport open for longer), but it always notices
-        // that beats stopped coming.
+        // that beats stopped coming. Each beat carries the roster (the sessions the head
+        // serves), so an agent the head has forgotten while its link stayed up learns it and
+        // joins again instead of waiting for jobs.
         let (beat, stop) = channel::<()>();
+        let roster = shared.clone();
         let publisher = session
             .declare_publisher(key(&run, "beat"))
             .congestion_control(CongestionControl::Drop)
             .wait()
-            .map_err(|e| z("declare the heartbeat", e))?;
+            .map_err(RemoteError::zenoh("declare the heartbeat"))?;
         std::thread::Builder::new()
             .name("hdca-beat".into())
             .spawn(move || {
                 while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) = stop.recv_timeout(BEAT) {
-                    let _ = publisher.put(Vec::<u8>::new()).wait();
+                    let sessions: Vec<u64> = roster.lock().expect("not poisoned").hosts.keys().copied().collect();
+                    let _ = publisher.put(crate::link::encode_roster(&sessions)).wait();
                 }
             })
-            .map_err(|e| format!("the heartbeat thread: {e}"))?;
+            .map_err(|source| RemoteError::Thread { what: "heartbeat", source })?;
         tracing::info!(listen = %opts.listen, run = %run, "serving remote hosts: hdca-farm host-agent --connect {}", opts.listen);
         Ok(Head {
             session,
@@ -286,9 +290,14 @@ impl Remote for Head {
         self.events.try_iter().collect()
     }
 
-    fn send(&mut self, host: HostId, messages: &[(InHeader, Vec<u64>)]) -> Result<(), String> {
+    fn send(&mut self, host: HostId, messages: &[(InHeader, Vec<u64>)]) -> Result<(), SendError> {
         let inbox = self.shared.lock().expect("not poisoned").hosts.get(&host).map(|h| h.inbox.clone());
-        inbox.ok_or("the host is gone")?.put(encode_batch(messages)).wait().map_err(|e| e.to_string())
+        inbox.ok_or("the host is gone")?.put(encode_batch(messages)).wait()
+    }
+
+    fn forget(&mut self, host: HostId) {
+        // Gone from the heartbeat's roster: the agent, if it is still there, joins again.
+        self.shared.lock().expect("not poisoned").hosts.remove(&host);
     }
 
     fn retire(&mut self, host: HostId, why: &str) {

@@ -26,10 +26,12 @@
 //! drops under congestion, which a farm must never do (only the heartbeat may be dropped).
 
 pub mod agent;
+mod error;
 pub mod head;
 mod link;
 mod reference;
 
 pub use agent::{AgentOptions, run_agent};
+pub use error::RemoteError;
 pub use head::{Head, HeadOptions};
 pub use link::{LEASE, Security, check};

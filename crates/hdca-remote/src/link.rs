@@ -5,6 +5,8 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+use crate::RemoteError;
+
 /// The links' lease: a peer silent for this long is gone (its liveliness tokens go with it).
 pub const LEASE: Duration = Duration::from_secs(2);
 
@@ -24,6 +26,17 @@ pub struct Security {
     pub allow: Vec<String>,
 }
 
+/// A heartbeat's payload: the sessions the head serves, as little-endian u64s.
+pub(crate) fn encode_roster(sessions: &[u64]) -> Vec<u8> {
+    sessions.iter().flat_map(|s| s.to_le_bytes()).collect()
+}
+
+/// Whether a heartbeat's payload lists `session` (a payload that is not whole words lists none).
+pub(crate) fn roster_has(payload: &[u8], session: u64) -> bool {
+    payload.len().is_multiple_of(8)
+        && payload.chunks_exact(8).any(|w| u64::from_le_bytes(w.try_into().expect("8 bytes")) == session)
+}
+
 /// Whether `name` can be a host's name: one key chunk, as certificate names usually are.
 pub fn valid_name(name: &str) -> bool {
     !name.is_empty() && name.len() <= 64 && name.bytes().all(|b| b.is_ascii_alphanumeric() || b"._-".contains(&b))
@@ -41,15 +54,15 @@ pub(crate) fn config(
     listen: Option<&str>,
     connect: Option<&str>,
     security: &Security,
-) -> Result<zenoh::Config, String> {
+) -> Result<zenoh::Config, RemoteError> {
     let mut c = zenoh::Config::default();
     let mut set = |k: &str, v: serde_json::Value| {
-        c.insert_json5(k, &v.to_string()).map_err(|e| format!("Zenoh setting {k} = {v}: {e}"))
+        c.insert_json5(k, &v.to_string()).map_err(RemoteError::zenoh(format!("setting {k} = {v}")))
     };
     set("mode", mode.into())?;
     for (k, endpoint) in [("listen/endpoints", listen), ("connect/endpoints", connect)] {
         if let Some(e) = endpoint {
-            check_endpoint(e, security)?;
+            check_endpoint(e, security).map_err(RemoteError::Setting)?;
             set(k, serde_json::json!([e]))?;
         }
     }
@@ -60,7 +73,7 @@ pub(crate) fn config(
     if let Some(dir) = &security.tls_dir {
         for f in ["ca.pem", "host.pem", "host.key"] {
             if !dir.join(f).is_file() {
-                return Err(format!("{}: no {f} (make them with scripts/certs)", dir.display()));
+                return Err(RemoteError::Setting(format!("{}: no {f} (make them with scripts/certs)", dir.display())));
             }
         }
         let p = |f: &str| serde_json::Value::from(dir.join(f).to_string_lossy().into_owned());
@@ -73,10 +86,14 @@ pub(crate) fn config(
     }
     if !security.allow.is_empty() {
         if security.tls_dir.is_none() {
-            return Err("--tls-allow names hosts by their certificates: it needs --tls-dir".into());
+            return Err(RemoteError::Setting(
+                "--tls-allow names hosts by their certificates: it needs --tls-dir".into(),
+            ));
         }
         if let Some(bad) = security.allow.iter().find(|n| !valid_name(n)) {
-            return Err(format!("--tls-allow {bad:?}: a host name is letters, digits, '.', '_' and '-'"));
+            return Err(RemoteError::Setting(format!(
+                "--tls-allow {bad:?}: a host name is letters, digits, '.', '_' and '-'"
+            )));
         }
         set("access_control", access_rules(&security.allow))?;
     }
@@ -85,7 +102,7 @@ pub(crate) fn config(
 
 /// Whether `endpoint` and `security` make a configuration (the flags' check, before anything
 /// starts): an error names what is wrong.
-pub fn check(endpoint: &str, security: &Security) -> Result<(), String> {
+pub fn check(endpoint: &str, security: &Security) -> Result<(), RemoteError> {
     config("peer", Some(endpoint), None, security).map(|_| ())
 }
 
@@ -160,14 +177,23 @@ mod tests {
             ("udp/10.0.0.1:7447", "tcp/ and tls/ only"),
             ("tls/10.0.0.1:7447", "--tls-dir"),
         ] {
-            let err = config("peer", Some(e), None, &plain).unwrap_err();
+            let err = config("peer", Some(e), None, &plain).unwrap_err().to_string();
             assert!(err.contains(says), "{e}: {err}");
         }
         let tls = Security { tls_dir: Some("/nonexistent".into()), allow: vec![] };
-        assert!(config("peer", Some("tcp/10.0.0.1:7447"), None, &tls).unwrap_err().contains("use tls/"));
-        assert!(config("peer", Some("tls/10.0.0.1:7447"), None, &tls).unwrap_err().contains("no ca.pem"));
+        let err = |e: &str, s: &Security| config("peer", Some(e), None, s).unwrap_err().to_string();
+        assert!(err("tcp/10.0.0.1:7447", &tls).contains("use tls/"));
+        assert!(err("tls/10.0.0.1:7447", &tls).contains("no ca.pem"));
         let allow = Security { tls_dir: None, allow: vec!["b".into()] };
-        assert!(config("peer", Some("tcp/10.0.0.1:7447"), None, &allow).unwrap_err().contains("needs --tls-dir"));
+        assert!(err("tcp/10.0.0.1:7447", &allow).contains("needs --tls-dir"));
         assert!(valid_name("node-2.rack_1") && !valid_name("a/b") && !valid_name("*") && !valid_name(""));
+    }
+
+    #[test]
+    fn the_roster_lists_exactly_its_sessions() {
+        let r = encode_roster(&[7, u64::MAX >> 1]);
+        assert!(roster_has(&r, 7) && roster_has(&r, u64::MAX >> 1) && !roster_has(&r, 8));
+        assert!(!roster_has(&encode_roster(&[]), 7));
+        assert!(!roster_has(&r[..12], 7), "a payload of a word and a half lists nothing");
     }
 }

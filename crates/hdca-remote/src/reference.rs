@@ -5,9 +5,11 @@
 use hdca_policy::{PolicySpec, Workspace};
 use hdca_tasks::TaskId;
 
+use crate::RemoteError;
+
 /// The hash of `task`'s reference rollouts with a policy of shape `spec`.
-pub fn reference_hash(task: TaskId, spec: &PolicySpec) -> Result<u64, String> {
-    let mut sim = task.load(&hdca_tasks::models_dir()).map_err(|e| format!("cannot load {task}: {e}"))?;
+pub fn reference_hash(task: TaskId, spec: &PolicySpec) -> Result<u64, RemoteError> {
+    let mut sim = task.load(&hdca_tasks::models_dir())?;
     // A small fixed policy that moves every joint (zero actions would test less of the simulator).
     let params: Vec<f64> = (0..spec.num_params()).map(|i| 0.05 * (((i * 7919) % 13) as f64 - 6.0) / 6.0).collect();
     let mut ws = Workspace::new(spec);

@@ -123,6 +123,30 @@ impl Drop for Shared {
     }
 }
 
+/// [`wait_for`], with the tails of `logs` in the message when it times out: a multi-host
+/// failure is only understood from what each side logged.
+fn wait_showing(what: &str, logs: &[&Path], mut ok: impl FnMut() -> bool) {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !ok() {
+        if Instant::now() > deadline {
+            let tails: Vec<String> = logs
+                .iter()
+                .map(|l| {
+                    let text = log_of(l);
+                    let lines: Vec<&str> = text.lines().collect();
+                    format!(
+                        "--- {} (last 40 lines)\n{}",
+                        l.display(),
+                        lines[lines.len().saturating_sub(40)..].join("\n")
+                    )
+                })
+                .collect();
+            panic!("timed out waiting for {what}\n{}", tails.join("\n"));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 /// A plain single-host run's policy bytes: what every spread of the same run must give.
 fn plain_policy(dir: &Path, iterations: &str) -> Vec<u8> {
     let out = bin()
@@ -316,14 +340,24 @@ fn a_cut_off_or_frozen_host_is_given_up_then_rejoins() {
         let mut head =
             hosts.head("head", &run, "1", &listen, &["--wait-workers", "3", "--max-iterations", iterations], &head_log);
         let _agent = Reap(vec![hosts.agent("b", &listen, "2", &[], &agent_log)]);
-        wait_for("two iterations", || metrics_lines(&run) >= 2);
+        let logs = [head_log.as_path(), agent_log.as_path()];
+        wait_showing("two iterations", &logs, || metrics_lines(&run) >= 2);
         let cut = std::time::SystemTime::now();
         hosts.fault(fault, "b");
-        wait_for("the head to give up on host b", || log_of(&head_log).contains("remote host lost"));
+        wait_showing(&format!("{fault}: the head to give up on host b"), &logs, || {
+            log_of(&head_log).contains("remote host lost")
+        });
         let lost = log_time(&log_of(&head_log), "remote host lost");
+        if fault == "drop" {
+            // Silent for longer than the agent's --rejoin (3 s): an address that does not answer
+            // is a network that may heal, and the agent waits for it (--unreachable, 60 s).
+            std::thread::sleep(Duration::from_secs(5));
+        }
         hosts.script(&["heal", "b"]).status().unwrap();
         let healed = std::time::SystemTime::now();
-        wait_for("host b to rejoin", || log_of(&head_log).matches("remote host joined").count() >= 2);
+        wait_showing(&format!("{fault}: host b to rejoin"), &logs, || {
+            log_of(&head_log).matches("remote host joined").count() >= 2
+        });
         let rejoined = log_of(&head_log)
             .lines()
             .filter(|l| l.contains("remote host joined"))

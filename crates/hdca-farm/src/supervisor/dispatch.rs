@@ -239,6 +239,9 @@ impl Farm {
             again.extend(lost);
             let mut host_requeue: Vec<usize> = Vec::new();
             for (host, why) in lost_hosts {
+                if let Some(r) = self.remote.as_mut() {
+                    r.forget(host);
+                }
                 host_requeue.extend(self.drop_host(host, &why));
             }
             for event in self.remote.as_mut().map_or_else(Vec::new, |r| r.poll()) {

@@ -11,7 +11,7 @@
 mod dispatch;
 mod remote;
 
-pub use remote::{HostId, MAX_HOST_LOSSES, Remote, RemoteEvent};
+pub use remote::{HostId, MAX_HOST_LOSSES, Remote, RemoteEvent, SendError};
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};

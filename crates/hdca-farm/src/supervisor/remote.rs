@@ -6,6 +6,9 @@ use hdca_proto::{InHeader, OutHeader};
 
 use crate::pool::InFlight;
 
+/// Why a batch could not be sent: the transport's own error, kept as it is.
+pub type SendError = Box<dyn std::error::Error + Send + Sync + 'static>;
+
 /// A host's session: a new id each time a host joins, so that messages from a session the head
 /// has given up on are recognised as stale and dropped.
 pub type HostId = u64;
@@ -17,10 +20,14 @@ pub trait Remote {
     /// What arrived since the last call, in arrival order, without blocking.
     fn poll(&mut self) -> Vec<RemoteEvent>;
     /// Send `messages` (a policy and jobs, in order) to `host` in one batch. An error means the
-    /// host cannot be reached; the dispatcher then treats it as lost.
-    fn send(&mut self, host: HostId, messages: &[(InHeader, Vec<u64>)]) -> Result<(), String>;
+    /// host cannot be reached; the dispatcher then treats it as lost (the error, the
+    /// transport's own, is logged).
+    fn send(&mut self, host: HostId, messages: &[(InHeader, Vec<u64>)]) -> Result<(), SendError>;
     /// Stop serving `host` (it sent something wrong), telling it why if it can be told.
     fn retire(&mut self, host: HostId, why: &str);
+    /// Stop serving `host` without blaming it (it could not be reached). An agent still there
+    /// must notice and join again, with a new session, rather than wait for jobs that never come.
+    fn forget(&mut self, host: HostId);
 }
 
 /// Something that happened on a remote host.
