@@ -38,6 +38,10 @@ impl LocalPool {
             let waitset =
                 WaitSetBuilder::new().create::<ipc::Service>().map_err(ipc("create the supervisor's waitset"))?;
             let _guard = waitset.attach_notification(&self.listener).map_err(ipc("attach the results listener"))?;
+            let _woken = match &self.waker {
+                Some((_, rx)) => Some(waitset.attach_notification(rx).map_err(ipc("attach the waker's socket"))?),
+                None => None,
+            };
             let r = waitset
                 .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout)
                 .map_err(ipc("wait for results"))?;
@@ -49,6 +53,10 @@ impl LocalPool {
             }
         }
         self.listener.try_wait(|_| {}).map_err(ipc("drain result events"))?;
+        if let Some((_, rx)) = &self.waker {
+            let mut buf = [0u8; 256];
+            while matches!(rx.try_receive(&mut buf), Ok(n) if n > 0) {}
+        }
         let mut dropped: Vec<String> = Vec::new();
         while let Some(sample) = self.results.receive().map_err(ipc("receive a result"))? {
             let h = *sample.user_header();

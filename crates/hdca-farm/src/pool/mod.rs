@@ -24,6 +24,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
+use iceoryx2_bb_posix::socket_pair::StreamingSocket;
 
 use namespace::{Namespace, new_run_id};
 pub use namespace::{reset_doc, sweep_stale_namespaces};
@@ -128,8 +129,9 @@ pub struct LocalPool {
     pub(crate) results: Subscriber<ipc::Service, [u64], OutHeader>,
     pub(crate) listener: Listener<ipc::Service>,
     pub(crate) slots: Vec<Slot>,
-    /// The thread that lets other threads wake the pool's wait, once asked for.
-    waker: Option<WakerThread>,
+    /// What lets other threads wake the pool's wait, once asked for, and the end the wait
+    /// watches.
+    pub(crate) waker: Option<(Waker, StreamingSocket)>,
     /// What happened to the workers so far.
     pub stats: PoolStats,
     /// Dropped messages since the last warning about them, and when that warning was written:
@@ -589,86 +591,34 @@ impl Drop for LocalPool {
 }
 
 /// Wakes a pool's wait ([`LocalPool::pump`]) from any thread, for arrivals the pool does not see
-/// itself (remote hosts' messages): a thread of its own notifies the run's results event
-/// service, which the pool's wait listens to. Wakes coalesce. The pool stops and joins that
-/// thread before its namespace folder goes, so the thread's iceoryx2 node never outlives it.
+/// itself (remote hosts' messages): a byte down a socket pair whose other end the wait watches
+/// beside the results listener. The waking thread writes to the socket itself (an iceoryx2
+/// notifier must stay on the thread that made it, which would cost a hand-off to a thread of
+/// its own, and a context switch, per message). Wakes coalesce: the pool drains the socket each
+/// time it wakes, and a full socket already holds a wake.
 #[derive(Clone)]
 pub struct Waker {
-    tx: std::sync::mpsc::SyncSender<()>,
+    tx: std::sync::Arc<std::sync::Mutex<StreamingSocket>>,
 }
 
 impl Waker {
     /// Wake the pool's wait (at once if it is waiting, else its next wait returns at once).
     pub fn wake(&self) {
-        let _ = self.tx.try_send(());
-    }
-}
-
-/// The pool's end of its waker thread.
-pub(crate) struct WakerThread {
-    waker: Waker,
-    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
-    thread: Option<std::thread::JoinHandle<()>>,
-}
-
-impl Drop for WakerThread {
-    fn drop(&mut self) {
-        self.stop.store(true, std::sync::atomic::Ordering::SeqCst);
-        // A blocking send: the thread may hold a pending wake already, and must see this one.
-        let _ = self.waker.tx.send(());
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
+        if let Ok(tx) = self.tx.lock() {
+            let _ = tx.try_send(&[1]);
         }
     }
 }
 
 impl LocalPool {
-    /// A [`Waker`] for this pool (its thread starts on the first call).
+    /// A [`Waker`] for this pool (its socket pair is made on the first call).
     pub fn waker(&mut self) -> Result<Waker, FarmError> {
-        if let Some(w) = &self.waker {
-            return Ok(w.waker.clone());
+        if let Some((w, _)) = &self.waker {
+            return Ok(w.clone());
         }
-        let run_id = self.run_id.clone();
-        // One pending wake is enough: the pool drains everything each time it wakes.
-        let (tx, rx) = std::sync::mpsc::sync_channel::<()>(1);
-        let (made_tx, made_rx) = std::sync::mpsc::channel();
-        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let stopped = stop.clone();
-        let thread = std::thread::Builder::new()
-            .name("hdca-waker".into())
-            .spawn(move || {
-                // iceoryx2 ports stay on the thread that made them.
-                let made = (|| {
-                    let node = NodeBuilder::new()
-                        .config(&run_config(&run_id))
-                        .create::<ipc::Service>()
-                        .map_err(ipc("create the waker's node"))?;
-                    let name = ServiceName::new(RESULTS_SERVICE).map_err(ipc("name the results service"))?;
-                    let events =
-                        node.service_builder(&name).event().open().map_err(ipc("open the results event service"))?;
-                    let notifier = events
-                        .notifier_builder()
-                        .default_event_id(EVENT_RESULT)
-                        .create()
-                        .map_err(ipc("notify the results event service"))?;
-                    Ok::<_, FarmError>((node, events, notifier))
-                })();
-                match made {
-                    Ok((_node, _events, notifier)) => {
-                        let _ = made_tx.send(Ok(()));
-                        while rx.recv().is_ok() && !stopped.load(std::sync::atomic::Ordering::SeqCst) {
-                            let _ = notifier.notify();
-                        }
-                    }
-                    Err(e) => {
-                        let _ = made_tx.send(Err(e));
-                    }
-                }
-            })
-            .map_err(|e| FarmError::Spawn(format!("the waker thread: {e}")))?;
-        made_rx.recv().map_err(|_| FarmError::Spawn("the waker thread ended at its start".into()))??;
-        let waker = Waker { tx };
-        self.waker = Some(WakerThread { waker: waker.clone(), stop, thread: Some(thread) });
+        let (tx, rx) = StreamingSocket::create_pair().map_err(ipc("create the waker's socket pair"))?;
+        let waker = Waker { tx: std::sync::Arc::new(std::sync::Mutex::new(tx)) };
+        self.waker = Some((waker.clone(), rx));
         Ok(waker)
     }
 }
