@@ -163,15 +163,26 @@ pub fn head(farm_exe: &Path, listen: &str, seconds: f64, reps: usize) -> anyhow:
     let lp = fixed_linear_params(&spec);
     let mut two_local = farm(farm_exe, TaskId::Hopper, linear, 2, 0, listen)?;
     let mut mixed = farm(farm_exe, TaskId::Hopper, linear, 1, 1, listen)?;
+    // Each repetition runs A B B A four times over, in slices of an eighth of `seconds` each
+    // (A: 2 local, B: 1 local + 1 remote): this shared machine's speed drifts by up to a
+    // fifth within seconds, and fine alternation lets a drift fall on both alike.
     let (mut a, mut b) = (Vec::new(), Vec::new());
+    let slice = seconds / 8.0;
     for _ in 0..reps {
-        a.push(farm_steps_per_s(&mut two_local, &lp, seconds, 64)?);
-        b.push(farm_steps_per_s(&mut mixed, &lp, seconds, 64)?);
+        let (mut sa, mut sb) = (0.0, 0.0);
+        for _ in 0..4 {
+            sa += farm_steps_per_s(&mut two_local, &lp, slice, 64)?;
+            sb += farm_steps_per_s(&mut mixed, &lp, slice, 64)?;
+            sb += farm_steps_per_s(&mut mixed, &lp, slice, 64)?;
+            sa += farm_steps_per_s(&mut two_local, &lp, slice, 64)?;
+        }
+        a.push(sa / 8.0);
+        b.push(sb / 8.0);
     }
     let ratios: Vec<f64> = a.iter().zip(&b).map(|(x, y)| y / x).collect();
     let (ma, mb, mr) = (median(&mut a.clone()), median(&mut b.clone()), median(&mut ratios.clone()));
     eprintln!(
-        "env steps/s, Hopper: 2 local {ma:.0}, 1 local + 1 remote {mb:.0}: ratio {mr:.3} (median of {reps}; target >= 0.95)"
+        "env steps/s, Hopper: 2 local {ma:.0}, 1 local + 1 remote {mb:.0}: ratio {mr:.3} (median of {reps} ABBA repetitions; target >= 0.95)"
     );
     println!(
         "{:#}",

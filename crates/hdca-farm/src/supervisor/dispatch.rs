@@ -174,6 +174,12 @@ impl Farm {
                 for host in &mut self.hosts {
                     let share = (left * host.workers).div_ceil(ready.max(1));
                     let credits = (host.workers * REMOTE_DEPTH).min(share).max(host.workers);
+                    // Refill in batches: one put (and one wake of the agent) per job would cost
+                    // both hosts CPU for every result. A host that still holds a job per worker
+                    // and half its credits has work queued past the next round trip.
+                    if host.in_flight.len() >= host.workers && host.in_flight.len() * 2 > credits {
+                        continue;
+                    }
                     let mut batch: Vec<(InHeader, Vec<u64>)> = Vec::new();
                     let mut placed = Vec::new();
                     while host.in_flight.len() + placed.len() < credits
