@@ -93,12 +93,16 @@ struct WorkerFlags {
     /// each using only its own keys (Zenoh access control, default deny).
     #[arg(long, requires = "tls_dir", value_delimiter = ',')]
     tls_allow: Vec<String>,
+    /// For --listen: a file of user:password lines, the hosts that may connect (Zenoh's
+    /// user/password authentication; agents give theirs with `host-agent --auth-file`).
+    #[arg(long, requires = "listen")]
+    auth_file: Option<PathBuf>,
 }
 
 impl WorkerFlags {
     fn shape(self) -> Result<Shape, UserError> {
         let remote = match self.listen {
-            Some(listen) => Some(remote::head_hook(listen, self.tls_dir, self.tls_allow)?),
+            Some(listen) => Some(remote::head_hook(listen, self.tls_dir, self.tls_allow, self.auth_file)?),
             None => None,
         };
         Ok(Shape { workers: self.workers, external: self.external, wait_workers: self.wait_workers, remote })

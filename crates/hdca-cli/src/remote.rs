@@ -17,11 +17,16 @@ const NOT_BUILT: &str = "this hdca-farm was built without remote hosts: run it t
 
 /// `start --listen ENDPOINT [--tls-dir DIR]`: the hook that makes the head's Zenoh side once the
 /// farm exists.
-pub fn head_hook(listen: String, tls_dir: Option<PathBuf>, allow: Vec<String>) -> Result<RemoteHook, UserError> {
+pub fn head_hook(
+    listen: String,
+    tls_dir: Option<PathBuf>,
+    allow: Vec<String>,
+    auth_file: Option<PathBuf>,
+) -> Result<RemoteHook, UserError> {
     #[cfg(feature = "remote")]
     {
         // Bad endpoints and certificate folders are refused before any worker starts.
-        let security = hdca_remote::Security { tls_dir, allow };
+        let security = hdca_remote::Security { tls_dir, allow, auth_file };
         hdca_remote::check(&listen, &security).map_err(|e| UserError(e.to_string()))?;
         Ok(std::sync::Arc::new(move |farm: &mut hdca_farm::Farm| {
             let o = farm.options();
@@ -41,7 +46,7 @@ pub fn head_hook(listen: String, tls_dir: Option<PathBuf>, allow: Vec<String>) -
     }
     #[cfg(not(feature = "remote"))]
     {
-        let _ = (listen, tls_dir, allow);
+        let _ = (listen, tls_dir, allow, auth_file);
         Err(UserError(NOT_BUILT.into()))
     }
 }
@@ -76,6 +81,10 @@ pub struct AgentArgs {
     /// Folder with ca.pem, host.pem and host.key (mutual TLS; make them with scripts/certs).
     #[arg(long)]
     tls_dir: Option<PathBuf>,
+    /// A file whose one line is this host's user:password, for a head started with
+    /// --auth-file.
+    #[arg(long)]
+    auth_file: Option<PathBuf>,
     /// The run to serve, when the endpoint reaches more than one (its id, as the head logs it).
     #[arg(long)]
     run: Option<String>,
@@ -106,8 +115,8 @@ pub fn agent(args: AgentArgs) -> anyhow::Result<()> {
     }
     #[cfg(feature = "remote")]
     {
-        let security = hdca_remote::Security { tls_dir: args.tls_dir, allow: vec![] };
-        hdca_remote::check(&args.connect, &security).map_err(|e| UserError(e.to_string()))?;
+        let security = hdca_remote::Security { tls_dir: args.tls_dir, allow: vec![], auth_file: args.auth_file };
+        hdca_remote::check_agent(&args.connect, &security).map_err(|e| UserError(e.to_string()))?;
         hdca_remote::run_agent(hdca_remote::AgentOptions {
             connect: args.connect,
             workers: args.workers,
@@ -124,7 +133,7 @@ pub fn agent(args: AgentArgs) -> anyhow::Result<()> {
     }
     #[cfg(not(feature = "remote"))]
     {
-        let _ = (args.name, args.tls_dir, args.run, args.connect);
+        let _ = (args.name, args.tls_dir, args.run, args.connect, args.auth_file);
         Err(UserError(NOT_BUILT.into()).into())
     }
 }

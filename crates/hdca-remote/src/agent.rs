@@ -58,8 +58,9 @@ enum Inbound {
 /// refusal with the head's reason, a crash loop of local workers).
 ///
 /// A lost link (the head's host died, or the network between cut it off past the lease) is not
-/// the end at once: for `opts.rejoin` the agent tries to join the same run again, with a new
-/// session, its workers and their models kept. Results of the old session's jobs are dropped
+/// the end at once: the agent tries to join the same run again, with a new session, its workers
+/// and their models kept, for `opts.rejoin` while the head's address refuses and for
+/// `opts.unreachable` while it does not answer at all. Results of the old session's jobs are dropped
 /// when they come (the head re-queued those jobs when it lost the host).
 pub fn run_agent(opts: AgentOptions) -> Result<(), RemoteError> {
     let session = open_session(&opts.connect, &opts.security, opts.wait)?;

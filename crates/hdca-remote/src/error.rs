@@ -22,7 +22,7 @@ pub enum RemoteError {
         source: zenoh::Error,
     },
     /// No Zenoh session could be opened to the head's endpoint in time.
-    #[error("cannot reach the head at {connect} within {wait:?}")]
+    #[error("cannot reach the head at {connect} within {wait:?} (or it refused this host's certificate or password)")]
     Unreachable {
         /// The endpoint.
         connect: String,

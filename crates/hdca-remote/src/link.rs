@@ -24,6 +24,10 @@ pub struct Security {
     /// access control then denies everything by default, and lets each of these hosts use only
     /// the run's shared keys and its own (`hosts/<name>/...`). Empty: any certificate of the CA.
     pub allow: Vec<String>,
+    /// Zenoh's user/password authentication, with or without TLS. For the head, a dictionary
+    /// file: one `user:password` per line, the hosts that may connect. For an agent, a file
+    /// whose one line is its own `user:password`. None: no password.
+    pub auth_file: Option<PathBuf>,
 }
 
 /// A heartbeat's payload: the sessions the head serves, as little-endian u64s.
@@ -84,6 +88,25 @@ pub(crate) fn config(
         set("transport/link/tls/connect_private_key", p("host.key"))?;
         set("transport/link/tls/enable_mtls", true.into())?;
     }
+    if let Some(file) = &security.auth_file {
+        let text = std::fs::read_to_string(file)
+            .map_err(|e| RemoteError::Setting(format!("--auth-file {}: {e}", file.display())))?;
+        let entries =
+            parse_auth(&text).map_err(|e| RemoteError::Setting(format!("--auth-file {}: {e}", file.display())))?;
+        if mode == "client" {
+            let [(user, password)] = entries.as_slice() else {
+                return Err(RemoteError::Setting(format!(
+                    "--auth-file {}: an agent's file holds one user:password line, this one {}",
+                    file.display(),
+                    entries.len()
+                )));
+            };
+            set("transport/auth/usrpwd/user", user.as_str().into())?;
+            set("transport/auth/usrpwd/password", password.as_str().into())?;
+        } else {
+            set("transport/auth/usrpwd/dictionary_file", file.to_string_lossy().into_owned().into())?;
+        }
+    }
     if !security.allow.is_empty() {
         if security.tls_dir.is_none() {
             return Err(RemoteError::Setting(
@@ -100,10 +123,32 @@ pub(crate) fn config(
     Ok(c)
 }
 
+/// The `user:password` lines of an auth file (blank lines skipped), or what is wrong with it.
+fn parse_auth(text: &str) -> Result<Vec<(String, String)>, String> {
+    let mut entries = Vec::new();
+    for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        match line.split_once(':') {
+            Some((u, p)) if !u.trim().is_empty() && !p.trim().is_empty() => {
+                entries.push((u.trim().to_string(), p.trim().to_string()));
+            }
+            _ => return Err(format!("line {}: expected user:password", i + 1)),
+        }
+    }
+    if entries.is_empty() {
+        return Err("no user:password line".into());
+    }
+    Ok(entries)
+}
+
 /// Whether `endpoint` and `security` make a configuration (the flags' check, before anything
 /// starts): an error names what is wrong.
 pub fn check(endpoint: &str, security: &Security) -> Result<(), RemoteError> {
     config("peer", Some(endpoint), None, security).map(|_| ())
+}
+
+/// [`check`] for an agent's `--connect` endpoint and its own credentials.
+pub fn check_agent(endpoint: &str, security: &Security) -> Result<(), RemoteError> {
+    config("client", None, Some(endpoint), security).map(|_| ())
 }
 
 /// Zenoh access control for the head: default deny; each allowed host may use the keys every
@@ -180,13 +225,35 @@ mod tests {
             let err = config("peer", Some(e), None, &plain).unwrap_err().to_string();
             assert!(err.contains(says), "{e}: {err}");
         }
-        let tls = Security { tls_dir: Some("/nonexistent".into()), allow: vec![] };
+        let tls = Security { tls_dir: Some("/nonexistent".into()), ..Default::default() };
         let err = |e: &str, s: &Security| config("peer", Some(e), None, s).unwrap_err().to_string();
         assert!(err("tcp/10.0.0.1:7447", &tls).contains("use tls/"));
         assert!(err("tls/10.0.0.1:7447", &tls).contains("no ca.pem"));
-        let allow = Security { tls_dir: None, allow: vec!["b".into()] };
+        let allow = Security { allow: vec!["b".into()], ..Default::default() };
         assert!(err("tcp/10.0.0.1:7447", &allow).contains("needs --tls-dir"));
         assert!(valid_name("node-2.rack_1") && !valid_name("a/b") && !valid_name("*") && !valid_name(""));
+    }
+
+    #[test]
+    fn auth_files_are_checked() {
+        assert_eq!(
+            parse_auth("b:secret\n\nc: pw \n").unwrap(),
+            [("b".into(), "secret".into()), ("c".into(), "pw".into())]
+        );
+        assert!(parse_auth("b\n").unwrap_err().contains("line 1"));
+        assert!(parse_auth("b:secret\n:pw\n").unwrap_err().contains("line 2"));
+        assert!(parse_auth("\n").unwrap_err().contains("no user:password"));
+        let dir = std::env::temp_dir().join(format!("hdca-auth-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let two = dir.join("two");
+        std::fs::write(&two, "b:x\nc:y\n").unwrap();
+        let s = Security { auth_file: Some(two), ..Default::default() };
+        assert!(config("peer", Some("tcp/10.0.0.1:7447"), None, &s).is_ok(), "a head's dictionary");
+        let err = config("client", None, Some("tcp/10.0.0.1:7447"), &s).unwrap_err().to_string();
+        assert!(err.contains("one user:password line"), "{err}");
+        let s = Security { auth_file: Some(dir.join("missing")), ..Default::default() };
+        assert!(config("client", None, Some("tcp/10.0.0.1:7447"), &s).unwrap_err().to_string().contains("missing"));
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

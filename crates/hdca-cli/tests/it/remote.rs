@@ -450,6 +450,55 @@ fn tls_admits_the_cluster_and_refuses_other_certificates() {
     assert_eq!(std::fs::read(run.join("policy.json")).unwrap(), plain);
 }
 
+/// User/password (`--auth-file`): an agent with its line of the head's dictionary trains the
+/// same bytes; a wrong password, a user the head does not know, or no password at all cannot
+/// connect.
+#[test]
+fn a_password_admits_its_host_and_refuses_others() {
+    let Some(hosts) = Hosts::up(&["head", "b", "c"]) else { return };
+    let tmp = Shared::new("auth");
+    let file = |name: &str, text: &str| {
+        let p = tmp.0.join(name);
+        std::fs::write(&p, text).unwrap();
+        p.to_str().unwrap().to_string()
+    };
+    let dictionary = file("head.auth", "b:right-horse\nd:battery-staple\n");
+    let plain = plain_policy(&tmp.0.join("plain"), "4");
+    let listen = format!("tcp/{}:7447", hosts.ip("head"));
+    let run = tmp.0.join("run");
+    let (head_log, agent_log) = (tmp.0.join("head.log"), tmp.0.join("b.log"));
+    let mut head = hosts.head(
+        "head",
+        &run,
+        "0",
+        &listen,
+        &["--auth-file", &dictionary, "--wait-workers", "2", "--max-iterations", "4"],
+        &head_log,
+    );
+    for (name, auth) in [
+        ("wrong-password", Some(file("wrong.auth", "b:wrong-horse\n"))),
+        ("unknown-user", Some(file("unknown.auth", "e:right-horse\n"))),
+        ("no-password", None),
+    ] {
+        let log = tmp.0.join(format!("{name}.log"));
+        let mut a: Vec<String> =
+            ["host-agent", "--connect", &listen, "--workers", "1", "--wait", "3"].map(String::from).to_vec();
+        if let Some(f) = auth {
+            a.extend(["--auth-file".to_string(), f]);
+        }
+        let mut stranger = hosts.farm("c", &a.iter().map(String::as_str).collect::<Vec<_>>(), &log);
+        let st = wait_exit(&mut stranger, name, &log);
+        assert!(!st.success(), "{name} got in:\n{}", log_of(&log));
+        assert!(log_of(&log).contains("cannot reach the head"), "{name}:\n{}", log_of(&log));
+    }
+    assert_eq!(metrics_lines(&run), 0, "no iteration ran on the strangers");
+    let auth = file("b.auth", "b:right-horse\n");
+    let mut agent = hosts.agent("b", &listen, "2", &["--auth-file", &auth], &agent_log);
+    assert!(wait_exit(&mut head, "the head", &head_log).success(), "{}\n{}", log_of(&head_log), log_of(&agent_log));
+    assert!(wait_exit(&mut agent, "the agent", &agent_log).success(), "{}", log_of(&agent_log));
+    assert_eq!(std::fs::read(run.join("policy.json")).unwrap(), plain);
+}
+
 /// 2% of host b's packets dropped (nft): TCP and Zenoh's reliability redo them; no job is lost,
 /// no host is given up on, and the result is the same.
 #[test]
