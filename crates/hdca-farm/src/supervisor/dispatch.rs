@@ -250,87 +250,7 @@ impl Farm {
                 }
                 host_requeue.extend(self.drop_host(host, &why));
             }
-            for event in self.remote.as_mut().map_or_else(Vec::new, |r| r.poll()) {
-                match event {
-                    RemoteEvent::Messages { host, messages } => {
-                        let Some(hi) = self.hosts.iter().position(|h| h.id == host) else {
-                            self.stale_results += messages.len() as u64; // a session given up on
-                            continue;
-                        };
-                        for (h, words) in messages {
-                            let Some(pos) = self.hosts[hi].in_flight.iter().position(|j| j.job == h.job_id) else {
-                                self.stale_results += 1; // answered already, or re-queued since
-                                continue;
-                            };
-                            let req = self.hosts[hi].in_flight[pos].request;
-                            let outcome = match h.kind {
-                                MSG_RESULT => decode_result(&h, &words)
-                                    .map_err(|e| e.0)
-                                    .and_then(|r| {
-                                        if h.iteration != proposal.iteration {
-                                            Err(format!(
-                                                "a result for iteration {} during {}",
-                                                h.iteration, proposal.iteration
-                                            ))
-                                        } else {
-                                            Ok(r)
-                                        }
-                                    })
-                                    .map(Some),
-                                MSG_ERROR => {
-                                    // Its worker failed running it (crashed, or the env raised).
-                                    tracing::warn!(host = %self.hosts[hi].name, request = req, "a remote job failed: {}", decode_text(h.n_rollouts, &words));
-                                    again.push(Held { request: req, was_running: true, job: h.job_id });
-                                    self.remote_requeued += 1;
-                                    Ok(None)
-                                }
-                                MSG_RETURNED => {
-                                    again.push(Held { request: req, was_running: false, job: h.job_id });
-                                    self.remote_requeued += 1;
-                                    Ok(None)
-                                }
-                                k => Err(format!("message kind {k}")),
-                            };
-                            let outcome = outcome.and_then(|r| match r {
-                                Some(r) if r.returns.iter().any(|x| !x.is_finite()) => {
-                                    // As on a local worker: redone elsewhere, an attempt.
-                                    again.push(Held { request: req, was_running: true, job: h.job_id });
-                                    self.remote_requeued += 1;
-                                    Ok(())
-                                }
-                                Some(r) => {
-                                    results[req] = Some(expect.check(proposal, &results, req, r)?);
-                                    remaining -= 1;
-                                    self.remote_results += 1;
-                                    Ok(())
-                                }
-                                None => Ok(()),
-                            });
-                            match outcome {
-                                Ok(()) => {
-                                    self.hosts[hi].in_flight.remove(pos);
-                                }
-                                Err(why) => {
-                                    // A host that sends a wrong result is not trusted again: the
-                                    // offending request counts an attempt, the rest go back.
-                                    let why = format!("sent a bad message: {why}");
-                                    let name = self.hosts[hi].name.clone();
-                                    tracing::warn!(host = %name, "remote host {why}; retiring it");
-                                    if let Some(r) = self.remote.as_mut() {
-                                        r.retire(host, &why);
-                                    }
-                                    self.hosts[hi].in_flight.remove(pos);
-                                    again.push(Held { request: req, was_running: true, job: h.job_id });
-                                    self.remote_requeued += 1;
-                                    host_requeue.extend(self.drop_host(host, &why));
-                                    break;
-                                }
-                            }
-                        }
-                    }
-                    other => host_requeue.extend(self.host_event(other)),
-                }
-            }
+            self.remote_arrivals(proposal, &expect, &mut results, &mut remaining, &mut again, &mut host_requeue);
             for r in host_requeue {
                 if results[r].is_some() {
                     continue;
@@ -383,6 +303,101 @@ impl Farm {
             }
         }
         Ok(results.into_iter().map(|r| r.expect("all filled")).collect())
+    }
+
+    /// What remote hosts sent since the last look (the pump woke for it, or timed out): results
+    /// are checked and placed by request index; failed and returned jobs go to `again`; the
+    /// requests of a host lost, or retired for a bad message, go to `host_requeue`.
+    fn remote_arrivals(
+        &mut self,
+        proposal: &Proposal,
+        expect: &Expect,
+        results: &mut [Option<EvalResult>],
+        remaining: &mut usize,
+        again: &mut Vec<Held>,
+        host_requeue: &mut Vec<usize>,
+    ) {
+        for event in self.remote.as_mut().map_or_else(Vec::new, |r| r.poll()) {
+            match event {
+                RemoteEvent::Messages { host, messages } => {
+                    let Some(hi) = self.hosts.iter().position(|h| h.id == host) else {
+                        self.stale_results += messages.len() as u64; // a session given up on
+                        continue;
+                    };
+                    for (h, words) in messages {
+                        let Some(pos) = self.hosts[hi].in_flight.iter().position(|j| j.job == h.job_id) else {
+                            self.stale_results += 1; // answered already, or re-queued since
+                            continue;
+                        };
+                        let req = self.hosts[hi].in_flight[pos].request;
+                        let outcome = match h.kind {
+                            MSG_RESULT => decode_result(&h, &words)
+                                .map_err(|e| e.0)
+                                .and_then(|r| {
+                                    if h.iteration != proposal.iteration {
+                                        Err(format!(
+                                            "a result for iteration {} during {}",
+                                            h.iteration, proposal.iteration
+                                        ))
+                                    } else {
+                                        Ok(r)
+                                    }
+                                })
+                                .map(Some),
+                            MSG_ERROR => {
+                                // Its worker failed running it (crashed, or the env raised).
+                                tracing::warn!(host = %self.hosts[hi].name, request = req, "a remote job failed: {}", decode_text(h.n_rollouts, &words));
+                                again.push(Held { request: req, was_running: true, job: h.job_id });
+                                self.remote_requeued += 1;
+                                Ok(None)
+                            }
+                            MSG_RETURNED => {
+                                again.push(Held { request: req, was_running: false, job: h.job_id });
+                                self.remote_requeued += 1;
+                                Ok(None)
+                            }
+                            k => Err(format!("message kind {k}")),
+                        };
+                        let outcome = outcome.and_then(|r| match r {
+                            Some(r) if r.returns.iter().any(|x| !x.is_finite()) => {
+                                // As on a local worker: redone elsewhere, an attempt.
+                                again.push(Held { request: req, was_running: true, job: h.job_id });
+                                self.remote_requeued += 1;
+                                Ok(())
+                            }
+                            Some(r) => {
+                                results[req] = Some(expect.check(proposal, results, req, r)?);
+                                *remaining -= 1;
+                                self.remote_results += 1;
+                                Ok(())
+                            }
+                            None => Ok(()),
+                        });
+                        match outcome {
+                            Ok(()) => {
+                                self.hosts[hi].in_flight.remove(pos);
+                            }
+                            Err(why) => {
+                                // A host that sends a wrong result is not trusted again: the
+                                // offending request counts an attempt, the rest go back.
+                                let why = format!("sent a bad message: {why}");
+                                let name = self.hosts[hi].name.clone();
+                                tracing::warn!(host = %name, "remote host {why}; retiring it");
+                                if let Some(r) = self.remote.as_mut() {
+                                    r.retire(host, &why);
+                                }
+                                self.hosts[hi].in_flight.remove(pos);
+                                again.push(Held { request: req, was_running: true, job: h.job_id });
+                                self.remote_requeued += 1;
+                                host_requeue.extend(self.drop_host(host, &why));
+                                break;
+                            }
+                        }
+                    }
+                }
+                other => host_requeue.extend(self.host_event(other)),
+            }
+        }
     }
 
     /// A host joined or was lost; returns the requests a lost host held.
