@@ -82,6 +82,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
 }
 
 fn main() -> ExitCode {
+    // The farm's own Zenoh runtime (one thread), as `hdca-farm` sets it.
+    #[cfg(feature = "remote")]
+    hdca_remote::init_runtime();
     tracing_subscriber::fmt().with_env_filter("warn").with_ansi(false).with_writer(std::io::stderr).init();
     hdca_tasks::route_mujoco_logs();
     match run(Cli::parse()) {

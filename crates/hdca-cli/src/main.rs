@@ -345,6 +345,8 @@ fn quiet_broken_pipe() {
 }
 
 fn main() -> ExitCode {
+    #[cfg(feature = "remote")]
+    hdca_remote::init_runtime();
     // Run files (configs, policies, metrics, checkpoints, logs) are the user's own: nobody else
     // on the machine reads them, and workers inherit the same mask.
     nix::sys::stat::umask(nix::sys::stat::Mode::from_bits_truncate(0o077));

@@ -34,4 +34,4 @@ mod reference;
 pub use agent::{AgentOptions, run_agent};
 pub use error::RemoteError;
 pub use head::{Head, HeadOptions};
-pub use link::{LEASE, Security, check, check_agent};
+pub use link::{LEASE, RUNTIME, Security, check, check_agent, init_runtime};

@@ -13,6 +13,25 @@ pub const LEASE: Duration = Duration::from_secs(2);
 /// The head's heartbeat period: an agent that hears none for [`LEASE`] has lost its head.
 pub(crate) const BEAT: Duration = Duration::from_millis(250);
 
+/// Zenoh's runtime as the farm sets it: every Zenoh task on one thread. By default Zenoh keeps
+/// runtimes of their own for receiving, sending, the network and accepting links, so each
+/// message crosses threads on its way to a callback. On this project's 2-core machine one thread
+/// cut the added round trip of a remote job from about +260 to +138 µs and raised 1 local + 1
+/// remote worker from 0.934 to 0.965 of 2 local ones (docs/benchmarks.md).
+pub const RUNTIME: &str =
+    "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app), app: (worker_threads: 1))";
+
+/// Make [`RUNTIME`] Zenoh's runtime, unless the user set `ZENOH_RUNTIME` already. Zenoh reads
+/// that variable when it first starts a runtime; call this at the start of `main`, before any
+/// other thread exists.
+pub fn init_runtime() {
+    if std::env::var_os("ZENOH_RUNTIME").is_none() {
+        // SAFETY: called at the start of main, before any other thread exists, so nothing reads
+        // or writes the environment at the same time.
+        unsafe { std::env::set_var("ZENOH_RUNTIME", RUNTIME) };
+    }
+}
+
 /// How a session proves who it is.
 #[derive(Clone, Debug, Default)]
 pub struct Security {
