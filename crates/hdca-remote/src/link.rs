@@ -108,10 +108,9 @@ pub(crate) fn config(
         set("transport/link/tls/enable_mtls", true.into())?;
     }
     if let Some(file) = &security.auth_file {
-        let text = std::fs::read_to_string(file)
-            .map_err(|e| RemoteError::Setting(format!("--auth-file {}: {e}", file.display())))?;
-        let entries =
-            parse_auth(&text).map_err(|e| RemoteError::Setting(format!("--auth-file {}: {e}", file.display())))?;
+        let bad = |e: &dyn std::fmt::Display| RemoteError::Setting(format!("--auth-file {}: {e}", file.display()));
+        let text = std::fs::read_to_string(file).map_err(|e| bad(&e))?;
+        let entries = parse_auth(&text).map_err(|e| bad(&e))?;
         if mode == "client" {
             let [(user, password)] = entries.as_slice() else {
                 return Err(RemoteError::Setting(format!(

@@ -384,6 +384,18 @@ fn a_cut_off_or_frozen_host_is_given_up_then_rejoins() {
     }
 }
 
+/// A one-worker agent `name` on host c, connecting to `connect` with `args`, does not get in: it
+/// exits with an error, and its log (in `dir`) says `says`.
+fn stranger_is_refused(hosts: &Hosts, dir: &Path, name: &str, connect: &str, args: &[String], says: &str) {
+    let log = dir.join(format!("{name}.log"));
+    let mut a: Vec<&str> = vec!["host-agent", "--connect", connect, "--workers", "1", "--wait", "3"];
+    a.extend(args.iter().map(String::as_str));
+    let mut stranger = hosts.farm("c", &a, &log);
+    let st = wait_exit(&mut stranger, name, &log);
+    assert!(!st.success(), "{name} got in:\n{}", log_of(&log));
+    assert!(log_of(&log).contains(says), "{name}:\n{}", log_of(&log));
+}
+
 /// Mutual TLS (scripts/certs) and access control: an allowed agent with a certificate of the
 /// cluster's CA trains the same bytes; one whose certificate another CA signed, or with no TLS
 /// at all, cannot connect; one with a cluster certificate outside `--tls-allow` (under its own
@@ -427,21 +439,14 @@ fn tls_admits_the_cluster_and_refuses_other_certificates() {
         ("c-posing-as-b", vec!["--tls-dir".to_string(), dir("cluster/c"), "--name".into(), "b".into()]),
         ("c-no-tls", vec![]),
     ] {
-        let log = tmp.0.join(format!("{name}.log"));
         let connect = if args.is_empty() { format!("tcp/{ip}:7447") } else { listen.clone() };
-        let mut a: Vec<String> =
-            ["host-agent", "--connect", &connect, "--workers", "1", "--wait", "3"].map(String::from).to_vec();
-        a.extend(args);
-        let mut stranger = hosts.farm("c", &a.iter().map(String::as_str).collect::<Vec<_>>(), &log);
-        let st = wait_exit(&mut stranger, name, &log);
-        assert!(!st.success(), "{name} got in:\n{}", log_of(&log));
         // Outside the access rules: connected, but not even the run's description comes back.
         let says = if name.starts_with("c-not") || name.starts_with("c-posing") {
             "no run answers"
         } else {
             "cannot reach the head"
         };
-        assert!(log_of(&log).contains(says), "{name}:\n{}", log_of(&log));
+        stranger_is_refused(&hosts, &tmp.0, name, &connect, &args, says);
     }
     assert_eq!(metrics_lines(&run), 0, "no iteration ran on the strangers");
     let mut agent = hosts.agent("b", &listen, "2", &["--tls-dir", &dir("cluster/b")], &agent_log);
@@ -480,16 +485,8 @@ fn a_password_admits_its_host_and_refuses_others() {
         ("unknown-user", Some(file("unknown.auth", "e:right-horse\n"))),
         ("no-password", None),
     ] {
-        let log = tmp.0.join(format!("{name}.log"));
-        let mut a: Vec<String> =
-            ["host-agent", "--connect", &listen, "--workers", "1", "--wait", "3"].map(String::from).to_vec();
-        if let Some(f) = auth {
-            a.extend(["--auth-file".to_string(), f]);
-        }
-        let mut stranger = hosts.farm("c", &a.iter().map(String::as_str).collect::<Vec<_>>(), &log);
-        let st = wait_exit(&mut stranger, name, &log);
-        assert!(!st.success(), "{name} got in:\n{}", log_of(&log));
-        assert!(log_of(&log).contains("cannot reach the head"), "{name}:\n{}", log_of(&log));
+        let args: Vec<String> = auth.into_iter().flat_map(|f| ["--auth-file".to_string(), f]).collect();
+        stranger_is_refused(&hosts, &tmp.0, name, &listen, &args, "cannot reach the head");
     }
     assert_eq!(metrics_lines(&run), 0, "no iteration ran on the strangers");
     let auth = file("b.auth", "b:right-horse\n");

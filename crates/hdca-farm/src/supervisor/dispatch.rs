@@ -167,10 +167,12 @@ impl Farm {
             // the other workers, done, stand idle (1 local + 1 remote worker lost about a tenth
             // of their env steps/s to that tail at 64 jobs an iteration).
             let mut lost_hosts: Vec<(HostId, String)> = Vec::new();
-            let left = queue.len()
-                + self.pool.slots.iter().map(|s| s.in_flight.len()).sum::<usize>()
-                + self.hosts.iter().map(|h| h.in_flight.len()).sum::<usize>();
-            if let Some(remote) = self.remote.as_mut() {
+            if let Some(remote) = self.remote.as_mut()
+                && !self.hosts.is_empty()
+            {
+                let left = queue.len()
+                    + self.pool.slots.iter().map(|s| s.in_flight.len()).sum::<usize>()
+                    + self.hosts.iter().map(|h| h.in_flight.len()).sum::<usize>();
                 for host in &mut self.hosts {
                     let share = (left * host.workers).div_ceil(ready.max(1));
                     let credits = (host.workers * REMOTE_DEPTH).min(share).max(host.workers);
