@@ -262,6 +262,11 @@ pub struct Geometry {
     /// The step lengths tried along that direction, in multiples of a radius-1 candidate's
     /// norm: one candidate per entry (a line search whose points are tested like the rest).
     pub gradient_scales: Vec<f64>,
+    /// β in [0, 1): the direction of those candidates is G_t = β·G_{t−1} + ĝ_t, where ĝ_t is this
+    /// iteration's pairs' step divided by the spread of their slopes (ARS's σ_R), so every
+    /// iteration counts alike. While candidates are rejected θ stays put and G averages the
+    /// noise of the iterations' estimates away; 0 (the default) uses ĝ_t alone.
+    pub gradient_memory: f64,
 }
 
 impl Default for Geometry {
@@ -275,6 +280,7 @@ impl Default for Geometry {
             antithetic: false,
             gradient_candidate: false,
             gradient_scales: vec![1.0],
+            gradient_memory: 0.0,
         }
     }
 }
@@ -393,6 +399,12 @@ impl HdcaConfig {
                 "geometry.gradient-scales",
                 format!("needs 1 to {} positive finite entries, got {:?}", limits::MAX_RADII, g.gradient_scales),
             );
+        }
+        if !(0.0..1.0).contains(&g.gradient_memory) {
+            return bad("geometry.gradient-memory", format!("must be in [0, 1), got {}", g.gradient_memory));
+        }
+        if g.gradient_memory > 0.0 && !g.gradient_candidate {
+            return bad("geometry.gradient-memory", "needs gradient-candidate = true".into());
         }
         if screening && !self.reevaluate_current {
             return bad(

@@ -97,6 +97,7 @@ impl Hdca {
                 last_step: None,
                 last_verified: None,
                 verification_env_steps: 0,
+                gradient: None,
             },
             pending: None,
             stage: Stage::First,

@@ -84,13 +84,35 @@ pub(crate) fn start(
 }
 
 /// The step Σ_k (d⁺_k − d⁻_k)/2 · δ_k over the mirrored pairs of the first round (candidates 2k−1
-/// and 2k at positions 2k−1 and 2k), scaled to m·r·√(d/3) for each m in `gradient-scales`, where
-/// r·√(d/3) is the norm of a Uniform(−r, r) step in all d coordinates at the base radius.
-/// Candidate indices n + 2, n + 3, ... (n + 1 is the momentum candidate). None when no pair ran or
-/// the pairs cancel out.
-fn gradient_candidates(opt: &Hdca, s: &Screen) -> Vec<EvalRequest> {
+/// and 2k at positions 2k−1 and 2k), or with `gradient-memory` β > 0 the remembered direction
+/// G_t = β·G_{t−1} + that step / σ (σ: the spread of the pairs' slopes), scaled to m·r·√(d/3)
+/// for each m in `gradient-scales`, where r·√(d/3) is the norm of a Uniform(−r, r) step in all d
+/// coordinates at the base radius. Candidate indices n + 2, n + 3, ... (n + 1 is the momentum
+/// candidate). None when no pair ran or the pairs cancel out.
+///
+/// G is stored in the state here, in the iteration's first round: checkpoints are taken between
+/// iterations, so a resume recomputes it from the same G_{t−1} and the same rollouts.
+fn gradient_candidates(opt: &mut Hdca, s: &Screen) -> Vec<EvalRequest> {
+    let beta = opt.state.config.geometry.gradient_memory;
+    let fresh = pairs_step(opt, s);
+    let g = if beta > 0.0 {
+        let fresh = fresh.map(|(g, sigma)| g.into_iter().map(|x| x / sigma).collect::<Vec<f64>>());
+        let g = match (opt.state.gradient.take(), fresh) {
+            (Some(old), Some(new)) => Some(old.iter().zip(&new).map(|(o, n)| beta * o + n).collect()),
+            (Some(old), None) => Some(old.iter().map(|o| beta * o).collect()),
+            (None, new) => new,
+        };
+        opt.state.gradient = g.clone();
+        g
+    } else {
+        fresh.map(|(g, _)| g)
+    };
+    let Some(g) = g else { return Vec::new() };
+    let norm = g.iter().map(|x| x * x).sum::<f64>().sqrt();
+    if !(norm.is_finite() && norm > 0.0) {
+        return Vec::new();
+    }
     let cfg = &opt.state.config;
-    let Some((g, norm)) = gradient_direction(opt, s) else { return Vec::new() };
     let d = g.len();
     cfg.geometry
         .gradient_scales
@@ -110,27 +132,30 @@ fn gradient_candidates(opt: &Hdca, s: &Screen) -> Vec<EvalRequest> {
         .collect()
 }
 
-/// The pairs' step direction and its norm.
-fn gradient_direction(opt: &Hdca, s: &Screen) -> Option<(Vec<f64>, f64)> {
+/// The pairs' step Σ_k slope_k·δ_k and the standard deviation of the slopes (1 when fewer than
+/// two pairs ran or they all agree, so the step is then not rescaled). None when no pair ran.
+fn pairs_step(opt: &Hdca, s: &Screen) -> Option<(Vec<f64>, f64)> {
     let cfg = &opt.state.config;
     let d = opt.state.params.len();
     let mut g = vec![0.0; d];
+    let mut slopes = Vec::new();
     for k in 1..=cfg.candidates / 2 {
         let (plus, minus) = (2 * k - 1, 2 * k);
         if s.diffs[plus].is_empty() || s.diffs[minus].is_empty() {
             continue;
         }
         let slope = (score(&s.diffs[plus]) - score(&s.diffs[minus])) / 2.0;
+        slopes.push(slope);
         let req = &s.first.evals[plus];
         for (&b, &delta) in req.block_in(&s.first).iter().zip(&req.deltas) {
             g[b as usize] += slope * delta;
         }
     }
-    let norm = g.iter().map(|x| x * x).sum::<f64>().sqrt();
-    if !(norm.is_finite() && norm > 0.0) {
+    if slopes.is_empty() {
         return None;
     }
-    Some((g, norm))
+    let sigma = if slopes.len() >= 2 { SampleStats::of(&slopes).std() } else { 0.0 };
+    Some((g, if sigma.is_finite() && sigma > 0.0 { sigma } else { 1.0 }))
 }
 
 /// Decide what comes after the rounds done so far: another screening round, the confirmation,

@@ -62,4 +62,7 @@ pub struct OptimizerState {
     /// Env steps spent on verifications so far (they count in `env_steps` too).
     #[serde(default)]
     pub verification_env_steps: u64,
+    /// The remembered direction G of the gradient candidates (`geometry.gradient-memory` > 0).
+    #[serde(default)]
+    pub gradient: Option<Vec<f64>>,
 }

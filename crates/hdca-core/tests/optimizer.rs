@@ -285,6 +285,7 @@ fn sequential(seed: u64) -> HdcaConfig {
             antithetic: true,
             gradient_candidate: true,
             gradient_scales: vec![1.0],
+            gradient_memory: 0.0,
         },
         objective: Objective { shift_per_step: 0.5 },
         verify: VerifyConfig { episodes: 12, interval: 3 },
@@ -380,6 +381,92 @@ fn screen_confirm_resumes_mid_run_to_the_same_bytes() {
     let (_, rest) = run_rounds(&mut resumed, &never);
     assert_eq!(rest.last(), whole.last());
     assert_eq!(resumed.state(), full.state());
+}
+
+/// The cosine, in each iteration, between the first gradient candidate's step and ∇f at θ = 0,
+/// with every confirmation made to fail so θ stays at 0 and each iteration estimates the same
+/// gradient. The noise is drawn per (seed, candidate), so the pairs do not cancel it.
+fn gradient_cosines(memory: f64, iterations: u64) -> Vec<f64> {
+    let mut cfg = sequential(9);
+    cfg.geometry.gradient_memory = memory;
+    cfg.termination = Termination { max_iterations: Some(iterations), ..Default::default() };
+    let n = cfg.candidates as u32;
+    let mut opt = Hdca::new(cfg, vec![0.0; 6], None).unwrap();
+    let (mut cosines, mut seen) = (Vec::new(), None);
+    while let Ok(p) = opt.ask() {
+        let mut results = evaluate(&opt, &p, 0.0);
+        for (r, e) in results.iter_mut().zip(&p.evals) {
+            for (x, &s) in r.returns.iter_mut().zip(&e.seeds) {
+                *x += 2.0 * Stream::from_key(s ^ (u64::from(e.index) << 40)).normal();
+            }
+            if p.confirmation && e.index != 0 {
+                r.returns.iter_mut().for_each(|x| *x -= 100.0);
+            }
+        }
+        // The candidate is built after the first round and may race in later rounds too.
+        let fresh = seen != Some(p.iteration);
+        if let Some(g) = p.evals.iter().find(|e| e.index == n + 2 && !p.confirmation).filter(|_| fresh) {
+            seen = Some(p.iteration);
+            // ∇f(0) = 2·(1, ..., 1): the cosine is Σδ / (|δ|·√d).
+            let norm = g.deltas.iter().map(|x| x * x).sum::<f64>().sqrt();
+            cosines.push(g.deltas.iter().sum::<f64>() / (norm * (g.deltas.len() as f64).sqrt()));
+        }
+        let r = opt.tell(&results).unwrap();
+        assert!(!r.accepted, "every confirmation fails, so θ stays put");
+        if r.stop.is_some() {
+            break;
+        }
+    }
+    assert_eq!(opt.params(), &[0.0; 6][..]);
+    cosines
+}
+
+#[test]
+fn gradient_memory_averages_the_noise_of_repeated_estimates() {
+    let single = gradient_cosines(0.0, 16);
+    let memory = gradient_cosines(0.9, 16);
+    assert_eq!(single.len(), 16);
+    assert_eq!(memory.len(), 16);
+    assert!((single[0] - memory[0]).abs() < 1e-12, "the first iteration has nothing to remember");
+    let late = |c: &[f64]| c[8..].iter().sum::<f64>() / 8.0;
+    // Four noisy pairs in 6 dimensions point loosely (0.39 on average over the last 8 here); ten or
+    // so iterations of them better (0.73).
+    assert!(late(&memory) > 0.6, "remembered direction's cosine {:.3}", late(&memory));
+    assert!(late(&memory) > late(&single) + 0.2, "memory {:.3} against single {:.3}", late(&memory), late(&single));
+}
+
+#[test]
+fn gradient_memory_resumes_mid_iteration_to_the_same_bytes_and_is_checked() {
+    let mut cfg = sequential(4);
+    cfg.geometry.gradient_memory = 0.8;
+    let never = |_, _, _| false;
+    let mut full = Hdca::new(cfg.clone(), vec![0.0; 6], None).unwrap();
+    let (_, whole) = run_rounds(&mut full, &never);
+    assert!(full.state().gradient.is_some(), "the direction is remembered");
+    let mut first = Hdca::new(cfg.clone(), vec![0.0; 6], None).unwrap();
+    let mut state = first.state();
+    loop {
+        let p = first.ask().unwrap();
+        let r = first.tell(&evaluate(&first, &p, 0.3)).unwrap();
+        if !r.round_pending {
+            state = first.state();
+        } else if state.iteration >= 3 {
+            break; // inside iteration 4, after the round that updated the direction
+        }
+    }
+    let json = serde_json::to_string(&state).unwrap();
+    let mut resumed = Hdca::restore(serde_json::from_str(&json).unwrap()).unwrap();
+    let (_, rest) = run_rounds(&mut resumed, &never);
+    assert_eq!(rest.last(), whole.last());
+    assert_eq!(resumed.state(), full.state());
+
+    for (beta, gradient, why) in [(1.0, true, "[0, 1)"), (-0.1, true, "[0, 1)"), (0.5, false, "gradient-candidate")] {
+        let mut bad = sequential(4);
+        bad.geometry.gradient_memory = beta;
+        bad.geometry.gradient_candidate = gradient;
+        let err = Hdca::new(bad, vec![0.0; 6], None).unwrap_err().to_string();
+        assert!(err.contains("gradient-memory") && err.contains(why), "{err}");
+    }
 }
 
 #[test]

@@ -93,6 +93,8 @@ pub struct GeometrySection {
     pub gradient_candidate: Option<bool>,
     /// Step lengths of those candidates, in multiples of a radius-1 candidate's norm.
     pub gradient_scales: Option<Vec<f64>>,
+    /// β: how much of the previous iterations' direction those candidates keep.
+    pub gradient_memory: Option<f64>,
 }
 
 /// `[objective]`: what tests and updates see.
@@ -303,7 +305,8 @@ impl ConfigFile {
                 momentum,
                 antithetic,
                 gradient_candidate,
-                gradient_scales
+                gradient_scales,
+                gradient_memory
             );
         }
         if let Some(x) = &other.objective {
@@ -443,6 +446,7 @@ impl Settings {
                     antithetic: x.antithetic.unwrap_or(d.antithetic),
                     gradient_candidate: x.gradient_candidate.unwrap_or(d.gradient_candidate),
                     gradient_scales: x.gradient_scales.unwrap_or(d.gradient_scales),
+                    gradient_memory: x.gradient_memory.unwrap_or(d.gradient_memory),
                 }
             },
             objective: hdca_core::Objective {
