@@ -51,24 +51,36 @@ pub(crate) fn update(
     if ok.is_empty() {
         return;
     }
-    let noise = |k: usize| dense_noise(&proposal.evals[k].noise.expect("ARS requests carry noise"), d);
+    let noise: Vec<Vec<f64>> = ok
+        .iter()
+        .map(|&k| dense_noise(&proposal.evals[1 + 2 * k].noise.expect("ARS requests carry noise"), d))
+        .collect();
+    let step = step(&a, &rp, &rm, &noise);
+    st.params.iter_mut().zip(&step).for_each(|(p, s)| *p += s);
+    report.accepted = true;
+    st.accepted += 1;
+}
+
+/// ARS's update from complete pairs: returns r⁺, r⁻ and the ν-scaled directions ν·δ_k of each
+/// pair, the step α/(b·σ_R)·Σ_top (r⁺ − r⁻)·δ_k. Shared by `--algo ars` and HDCA's
+/// chain-confirm candidates ([`crate::chain`]).
+pub(crate) fn step(a: &ArsConfig, rp: &[f64], rm: &[f64], noise: &[Vec<f64>]) -> Vec<f64> {
+    let d = noise.first().map_or(0, Vec::len);
     let mut step = vec![0.0; d];
     // Top b directions by max(r+, r-); ties keep the lower index.
-    let mut order: Vec<usize> = (0..ok.len()).collect();
+    let mut order: Vec<usize> = (0..rp.len()).collect();
     order.sort_by(|&x, &y| rp[y].max(rm[y]).partial_cmp(&rp[x].max(rm[x])).unwrap().then(x.cmp(&y)));
-    order.truncate(a.top.clamp(1, ok.len()));
+    order.truncate(a.top.clamp(1, rp.len().max(1)));
     let used: Vec<f64> = order.iter().flat_map(|&x| [rp[x], rm[x]]).collect();
     let mu = mean(&used);
     let sigma_r = (used.iter().map(|r| (r - mu) * (r - mu)).sum::<f64>() / used.len() as f64).sqrt();
     let sigma_r = if sigma_r > 0.0 { sigma_r } else { 1.0 };
     for &x in &order {
-        let delta = noise(1 + 2 * ok[x]);
-        // noise() already carries ν; ARS's update uses the unit direction δ.
+        // noise[x] carries ν; ARS's update uses the unit direction δ.
         let w = (rp[x] - rm[x]) / a.noise;
-        step.iter_mut().zip(&delta).for_each(|(s, dv)| *s += w * dv);
+        step.iter_mut().zip(&noise[x]).for_each(|(s, dv)| *s += w * dv);
     }
     let lr = a.step_size / (order.len() as f64 * sigma_r);
-    st.params.iter_mut().zip(&step).for_each(|(p, s)| *p += lr * s);
-    report.accepted = true;
-    st.accepted += 1;
+    step.iter_mut().for_each(|s| *s *= lr);
+    step
 }

@@ -213,6 +213,10 @@ pub enum Evaluation {
     /// and accept the winner only if a paired test on fresh confirmation seeds passes
     /// (see [`crate::screen`]).
     ScreenConfirm,
+    /// One candidate per iteration, the end of `screen.chain-steps` ARS steps from θ (`[ars]`
+    /// settings), accepted only if a paired test on fresh confirmation seeds passes (see
+    /// [`crate::chain`]).
+    ChainConfirm,
 }
 
 /// Settings of `evaluation = screen-confirm`.
@@ -225,11 +229,13 @@ pub struct ScreenConfig {
     pub rounds: usize,
     /// Paired rollouts of the winner and the current policy on fresh seeds (>= 2).
     pub confirm_rollouts: usize,
+    /// `evaluation = chain-confirm`: ARS steps chained into the iteration's candidate.
+    pub chain_steps: usize,
 }
 
 impl Default for ScreenConfig {
     fn default() -> Self {
-        Self { rollouts: 1, rounds: 3, confirm_rollouts: 4 }
+        Self { rollouts: 1, rounds: 3, confirm_rollouts: 4, chain_steps: 8 }
     }
 }
 
@@ -332,6 +338,11 @@ impl HdcaConfig {
         self.evaluation == Evaluation::ScreenConfirm && self.algorithm == Algorithm::Hdca
     }
 
+    /// This run uses the chain-confirm mode (HDCA with `evaluation = "chain-confirm"`).
+    pub fn chaining(&self) -> bool {
+        self.evaluation == Evaluation::ChainConfirm && self.algorithm == Algorithm::Hdca
+    }
+
     /// Check the hyperparameters against a policy of `dim` parameters.
     pub fn validate(&self, dim: usize) -> Result<(), CoreError> {
         let bad = |key: &'static str, why: String| Err(CoreError::Config { key, why });
@@ -384,6 +395,36 @@ impl HdcaConfig {
                         self.screen.confirm_rollouts
                     ),
                 );
+            }
+        }
+        if self.chaining() {
+            if self.screen.chain_steps == 0 || self.screen.chain_steps > limits::MAX_CHAIN_STEPS {
+                return bad(
+                    "screen.chain-steps",
+                    format!("must be in 1..={}, got {}", limits::MAX_CHAIN_STEPS, self.screen.chain_steps),
+                );
+            }
+            if a.directions == 0 || a.top == 0 || a.top > a.directions || !(a.noise > 0.0 && a.step_size > 0.0) {
+                return bad(
+                    "ars",
+                    format!(
+                        "chain-confirm steps by ARS: needs 1 <= top <= directions and positive noise and step-size, \
+                         got top {} of {}, noise {}, step-size {}",
+                        a.top, a.directions, a.noise, a.step_size
+                    ),
+                );
+            }
+            if self.screen.confirm_rollouts < 2 {
+                return bad(
+                    "screen.confirm-rollouts",
+                    format!(
+                        "must be at least 2 (the paired test needs a variance), got {}",
+                        self.screen.confirm_rollouts
+                    ),
+                );
+            }
+            if !self.reevaluate_current {
+                return bad("evaluation", "chain-confirm needs reevaluate-current = true".into());
             }
         }
         let g = &self.geometry;
@@ -508,6 +549,8 @@ pub mod limits {
     pub const MAX_ROLLOUTS: usize = 10_000;
     /// Screening rounds.
     pub const MAX_ROUNDS: usize = 64;
+    /// ARS steps chained into one chain-confirm candidate.
+    pub const MAX_CHAIN_STEPS: usize = 1_000;
     /// Radii (geometry.radii entries, gld.radii).
     pub const MAX_RADII: usize = 64;
     /// Rollouts of one round of one iteration.

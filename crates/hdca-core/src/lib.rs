@@ -1,6 +1,6 @@
-//! The pure core of hdca-farm: the HDCA and ABCA optimizers (the paper's fixed evaluation and a
-//! sequential screen-confirm mode), the baselines ARS, ES and GLD, the Welch and paired tests
-//! they rest on, counter-based seeding and mergeable observation statistics.
+//! The pure core of hdca-farm: the HDCA and ABCA optimizers (the paper's fixed evaluation, and the
+//! screen-confirm and chain-confirm modes), the baselines ARS, ES and GLD, the Welch and paired
+//! tests they rest on, counter-based seeding and mergeable observation statistics.
 //!
 //! This crate does no IO, starts no processes and reads no clock; it knows nothing of MuJoCo or
 //! iceoryx2. A driver (the in-process trainer, or the farm's supervisor) asks the optimizer what
@@ -40,6 +40,7 @@ pub mod state;
 
 // The driver every method runs under, and the methods.
 pub mod ars;
+pub mod chain;
 pub mod dense;
 pub mod es;
 pub mod gld;

@@ -35,6 +35,8 @@ pub(crate) enum Stage {
     Confirm(Box<crate::hdca::PendingConfirmation>),
     /// A screening or confirmation round of screen-confirm.
     Screen(Box<crate::screen::Screen>),
+    /// A chain or confirmation round of chain-confirm.
+    Chain(Box<crate::chain::Chain>),
 }
 
 /// What an iteration has spent so far, over all of its rounds.
@@ -175,6 +177,7 @@ impl Hdca {
 
     fn propose(&self) -> Proposal {
         match self.state.config.algorithm {
+            Algorithm::Hdca if self.state.config.chaining() => crate::chain::propose(self),
             Algorithm::Hdca | Algorithm::Abca => crate::hdca::propose(self),
             Algorithm::Ars => crate::ars::propose(&self.state),
             Algorithm::Es => crate::es::propose(&self.state),
@@ -197,14 +200,10 @@ impl Hdca {
     }
 
     /// Ask for another round of the same iteration.
-    pub(crate) fn next_round(
-        &mut self,
-        proposal: Proposal,
-        stage_screen: Option<crate::screen::Screen>,
-    ) -> IterationReport {
+    pub(crate) fn next_round(&mut self, proposal: Proposal, stage: Option<Stage>) -> IterationReport {
         self.pending = Some(proposal);
-        if let Some(s) = stage_screen {
-            self.stage = Stage::Screen(Box::new(s));
+        if let Some(s) = stage {
+            self.stage = s;
         }
         let mut r = IterationReport::empty(self.state.iteration, self.radius());
         r.round_pending = true;
@@ -397,6 +396,7 @@ impl Hdca {
                 self.finish_iteration(report)
             }
             Algorithm::Hdca if cfg.screening() => crate::screen::start(self, proposal, &results, report),
+            Algorithm::Hdca if cfg.chaining() => crate::chain::start(self, proposal, &results, report),
             Algorithm::Hdca | Algorithm::Abca => crate::hdca::update(
                 self,
                 crate::hdca::FirstRound { proposal, results, report, current_returns, current_shaped, cand_offset },
@@ -510,6 +510,7 @@ impl Optimizer for Hdca {
             Stage::Verify { round1, results: first } => self.after_verification(round1, first, results),
             Stage::Confirm(conf) => self.after_confirmation(*conf, results),
             Stage::Screen(screen) => crate::screen::next(self, *screen, &proposal, results),
+            Stage::Chain(chain) => crate::chain::next(self, *chain, &proposal, results),
         })
     }
 

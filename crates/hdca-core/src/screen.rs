@@ -20,7 +20,7 @@
 
 use crate::config::HdcaConfig;
 use crate::draws::{derive, kind};
-use crate::optimizer::Hdca;
+use crate::optimizer::{Hdca, Stage};
 use crate::proposal::{EvalRequest, EvalResult, Proposal, shaped};
 use crate::report::IterationReport;
 use crate::welch::{SampleStats, paired_test};
@@ -180,7 +180,7 @@ fn advance(opt: &mut Hdca, mut s: Screen) -> IterationReport {
             evals.push(EvalRequest { seeds: seeds.clone(), block: r.block_in(&s.first).to_vec(), ..r.clone() });
         }
         let next = Proposal { iteration: i, block: s.first.block.clone(), evals, confirmation: false };
-        return opt.next_round(next, Some(s));
+        return opt.next_round(next, Some(Stage::Screen(Box::new(s))));
     }
     let winner = s.alive[0];
     let w = &s.first.evals[winner];
@@ -199,7 +199,7 @@ fn advance(opt: &mut Hdca, mut s: Screen) -> IterationReport {
     ];
     let next = Proposal { iteration: i, block: s.first.block.clone(), evals, confirmation: true };
     s.confirming = Some(winner);
-    opt.next_round(next, Some(s))
+    opt.next_round(next, Some(Stage::Screen(Box::new(s))))
 }
 
 /// A screening or confirmation round has been answered.

@@ -39,7 +39,7 @@ fn screen_config(seed: u64, n: usize) -> HdcaConfig {
     HdcaConfig {
         candidates: n,
         evaluation: Evaluation::ScreenConfirm,
-        screen: ScreenConfig { rollouts: 2, rounds: 3, confirm_rollouts: 4 },
+        screen: ScreenConfig { rollouts: 2, rounds: 3, confirm_rollouts: 4, ..Default::default() },
         geometry: Geometry { radii: vec![0.5, 1.0, 2.0], block_per_candidate: true, ..Default::default() },
         ..config(seed, Correction::None, false, false)
     }

@@ -1,8 +1,8 @@
 //! Behaviour of the HDCA/ABCA core on a synthetic noisy objective.
 
 use hdca_core::{
-    Algorithm, CoreError, EvalResult, Evaluation, Geometry, Hdca, HdcaConfig, Objective, Optimizer, OptimizerState,
-    Proposal, ScreenConfig, StopReason, Termination, VerifyConfig, candidate_params, draws::Stream,
+    Algorithm, ArsConfig, CoreError, EvalResult, Evaluation, Geometry, Hdca, HdcaConfig, Objective, Optimizer,
+    OptimizerState, Proposal, ScreenConfig, StopReason, Termination, VerifyConfig, candidate_params, draws::Stream,
 };
 
 fn config(algorithm: Algorithm, seed: u64) -> HdcaConfig {
@@ -275,7 +275,7 @@ fn failed_evaluations_are_never_accepted() {
 fn sequential(seed: u64) -> HdcaConfig {
     HdcaConfig {
         evaluation: Evaluation::ScreenConfirm,
-        screen: ScreenConfig { rollouts: 2, rounds: 3, confirm_rollouts: 4 },
+        screen: ScreenConfig { rollouts: 2, rounds: 3, confirm_rollouts: 4, ..Default::default() },
         geometry: Geometry {
             radii: vec![0.5, 1.0, 2.0],
             adapt_radius: true,
@@ -478,6 +478,101 @@ fn screen_confirm_survives_failed_evaluations_in_every_round() {
     let (_, b) = run_rounds(&mut Hdca::new(sequential(5), vec![0.0; 6], None).unwrap(), &faults);
     assert_eq!(a, b);
     assert!(a.len() > 5, "the run should go on through the faults");
+}
+
+/// The chain-confirm mode: 3 ARS steps of 4 pairs per candidate, shaping and verification.
+fn chained(seed: u64) -> HdcaConfig {
+    HdcaConfig {
+        evaluation: Evaluation::ChainConfirm,
+        screen: ScreenConfig { confirm_rollouts: 4, chain_steps: 3, ..Default::default() },
+        ars: ArsConfig { step_size: 0.05, noise: 0.05, directions: 4, top: 2, reward_shift: 0.0 },
+        objective: Objective { shift_per_step: 0.5 },
+        verify: VerifyConfig { episodes: 12, interval: 3 },
+        termination: Termination { max_iterations: Some(25), target: Some(9.5), ..Default::default() },
+        ..config(Algorithm::Hdca, seed)
+    }
+}
+
+#[test]
+fn chain_confirm_is_deterministic_improves_and_tests_every_chain() {
+    let never = |_, _, _| false;
+    let (pa, a) = run_rounds(&mut Hdca::new(chained(3), vec![0.0; 6], None).unwrap(), &never);
+    let (pb, b) = run_rounds(&mut Hdca::new(chained(3), vec![0.0; 6], None).unwrap(), &never);
+    assert_eq!(a, b, "same seed, same policies bit for bit");
+    assert_eq!(pa, pb, "same seed, same rounds");
+    let last: Vec<f64> = a.last().unwrap().iter().map(|&x| f64::from_bits(x)).collect();
+    assert!(objective(&last) > objective(&[0.0; 6]) + 3.0, "f went from 4 to {}", objective(&last));
+    // Every iteration that ran to its end: 3 rounds of 4 pairs (the first with the current
+    // policy), then the confirmation of one candidate against the current policy on fresh seeds.
+    let first = &pa[0];
+    assert_eq!(first.evals.len(), 1 + 8);
+    assert!(pa[1].evals.len() == 8 && pa[2].evals.len() == 8 && !pa[2].confirmation);
+    let conf = &pa[3];
+    assert!(conf.confirmation && conf.evals.len() == 2 && conf.evals[0].index == 0);
+    let chain_seeds: std::collections::HashSet<u64> =
+        pa[..3].iter().flat_map(|p| p.evals.iter().flat_map(|e| e.seeds.clone())).collect();
+    assert!(conf.evals.iter().flat_map(|e| &e.seeds).all(|s| !chain_seeds.contains(s)), "fresh seeds");
+    assert!(conf.evals[1].deltas.iter().any(|x| *x != 0.0));
+}
+
+#[test]
+fn chain_confirm_resumes_mid_iteration_and_survives_faults() {
+    let never = |_, _, _| false;
+    let mut full = Hdca::new(chained(4), vec![0.0; 6], None).unwrap();
+    let (_, whole) = run_rounds(&mut full, &never);
+    let mut first = Hdca::new(chained(4), vec![0.0; 6], None).unwrap();
+    let mut state = first.state();
+    loop {
+        let p = first.ask().unwrap();
+        let r = first.tell(&evaluate(&first, &p, 0.3)).unwrap();
+        if !r.round_pending {
+            state = first.state();
+        } else if state.iteration >= 2 {
+            break; // inside iteration 3, after one of its chain rounds
+        }
+    }
+    let json = serde_json::to_string(&state).unwrap();
+    let mut resumed = Hdca::restore(serde_json::from_str(&json).unwrap()).unwrap();
+    let (_, rest) = run_rounds(&mut resumed, &never);
+    assert_eq!(rest.last(), whole.last());
+    assert_eq!(resumed.state(), full.state());
+
+    // Faults in chain rounds and confirmations: the run goes on, and the same faults give the
+    // same bytes; a failed confirmation of either side accepts nothing.
+    let faults = |i: u64, round: u32, k: usize| (i * 7 + round as u64 * 3 + k as u64).is_multiple_of(4);
+    let (_, a) = run_rounds(&mut Hdca::new(chained(5), vec![0.0; 6], None).unwrap(), &faults);
+    let (_, b) = run_rounds(&mut Hdca::new(chained(5), vec![0.0; 6], None).unwrap(), &faults);
+    assert_eq!(a, b);
+    assert!(a.len() > 5, "the run should go on through the faults");
+    let mut opt = Hdca::new(chained(6), vec![0.0; 6], None).unwrap();
+    loop {
+        let p = opt.ask().unwrap();
+        let mut results = evaluate(&opt, &p, 0.3);
+        if p.confirmation {
+            results[1] = EvalResult::failed();
+            let before = opt.params().to_vec();
+            let r = opt.tell(&results).unwrap();
+            assert!(!r.accepted && r.confirmation_failed);
+            assert_eq!(opt.params(), &before[..]);
+            break;
+        }
+        opt.tell(&results).unwrap();
+    }
+
+    for (cfg, key) in [
+        (
+            HdcaConfig { screen: ScreenConfig { chain_steps: 0, ..chained(1).screen }, ..chained(1) },
+            "screen.chain-steps",
+        ),
+        (HdcaConfig { ars: ArsConfig { top: 5, ..chained(1).ars }, ..chained(1) }, "ars"),
+        (
+            HdcaConfig { screen: ScreenConfig { confirm_rollouts: 1, ..chained(1).screen }, ..chained(1) },
+            "screen.confirm-rollouts",
+        ),
+    ] {
+        let err = Hdca::new(cfg, vec![0.0; 6], None).unwrap_err().to_string();
+        assert!(err.contains(key), "{err}");
+    }
 }
 
 #[test]

@@ -71,6 +71,8 @@ pub struct ScreenSection {
     pub rounds: Option<usize>,
     /// Paired confirmation rollouts (>= 2).
     pub confirm_rollouts: Option<usize>,
+    /// chain-confirm: ARS steps chained into the candidate.
+    pub chain_steps: Option<usize>,
 }
 
 /// `[geometry]`: where candidates are drawn.
@@ -210,7 +212,7 @@ pub struct HdcaSection {
     pub common_random_numbers: Option<bool>,
     /// Re-evaluate the winner with fresh rollouts before accepting.
     pub confirm: Option<bool>,
-    /// fixed | screen-confirm.
+    /// fixed | screen-confirm | chain-confirm.
     pub evaluation: Option<hdca_core::Evaluation>,
     /// HDCA/ABCA: freeze the normalisation statistics after this many iterations (0 = never).
     pub normalize_until: Option<u64>,
@@ -291,7 +293,7 @@ impl ConfigFile {
         }
         if let Some(x) = &other.screen {
             let mine = self.screen.get_or_insert_with(Default::default);
-            overlay!(mine, x, rollouts, rounds, confirm_rollouts);
+            overlay!(mine, x, rollouts, rounds, confirm_rollouts, chain_steps);
         }
         if let Some(x) = &other.geometry {
             let mine = self.geometry.get_or_insert_with(Default::default);
@@ -433,6 +435,7 @@ impl Settings {
                     rollouts: x.rollouts.unwrap_or(d.rollouts),
                     rounds: x.rounds.unwrap_or(d.rounds),
                     confirm_rollouts: x.confirm_rollouts.unwrap_or(d.confirm_rollouts),
+                    chain_steps: x.chain_steps.unwrap_or(d.chain_steps),
                 }
             },
             geometry: {

@@ -1,0 +1,159 @@
+//! HDCA's chained evaluation (`evaluation = "chain-confirm"`): a candidate built by ARS steps,
+//! accepted only by the test.
+//!
+//! One iteration, in ask/tell rounds:
+//! 1. **Chain.** K = `screen.chain-steps` rounds of N = `ars.directions` mirrored pairs around
+//!    θ + o_k (o_0 = 0), one rollout per pair on a seed both halves share, and
+//!    o_{k+1} = o_k + ARS's step from those pairs (top b by max(r⁺, r⁻), scaled by α/(b·σ_R)),
+//!    on the shaped return. The first round also measures the current policy for the stop rule.
+//! 2. **Confirm.** θ + o_K and θ run on `screen.confirm-rollouts` seeds no chain round used. The
+//!    candidate replaces θ only if a one-sided paired t-test at α passes on those data alone.
+//!
+//! Why: near Hopper's top a random candidate of any radius is worse, and a single ARS-sized step
+//! improves too little for a few paired rollouts to show it; K steps along ARS's estimates add up
+//! to an improvement the test can see. As in [`crate::screen`], the confirmation data are
+//! independent of how the candidate was built, so a candidate that is not better is accepted
+//! with probability at most α. What the test costs is the confirmation's 2 × confirm-rollouts
+//! rollouts per K·2N, and a rejected chain's rollouts.
+
+use crate::dense::{DenseNoise, dense_noise};
+use crate::draws::{derive, kind};
+use crate::optimizer::{Hdca, Stage};
+use crate::proposal::{EvalRequest, EvalResult, Proposal, shaped};
+use crate::report::IterationReport;
+use crate::welch::{SampleStats, paired_test};
+
+/// An iteration between its rounds.
+#[derive(Clone, Debug)]
+pub(crate) struct Chain {
+    /// o_k: where the chain has got to, relative to θ (all coordinates).
+    offset: Vec<f64>,
+    /// Chain rounds answered so far.
+    steps_done: usize,
+    /// The report begun in the first round (the current policy's statistics).
+    report: IterationReport,
+}
+
+/// The first round: the current policy's M rollouts, then the first round of pairs around θ.
+pub(crate) fn propose(opt: &Hdca) -> Proposal {
+    let d = opt.state.params.len();
+    let current = EvalRequest {
+        index: 0,
+        deltas: Vec::new(),
+        seeds: opt.rollout_seeds(0, 0..opt.state.config.rollouts as u64),
+        noise: None,
+        block: Vec::new(),
+    };
+    let mut p = pairs_round(opt, 0, &vec![0.0; d]);
+    p.evals.insert(0, current);
+    p
+}
+
+/// Round k's N pairs θ + o_k ± ν·δ, as block deltas over every coordinate (the wire carries a
+/// block or a dense seed, not both). Indices 1..=2N in pair order.
+fn pairs_round(opt: &Hdca, k: u64, offset: &[f64]) -> Proposal {
+    let cfg = &opt.state.config;
+    let (i, d) = (opt.state.iteration, offset.len());
+    let mut evals = Vec::with_capacity(2 * cfg.ars.directions + 1);
+    for p in 0..cfg.ars.directions as u64 {
+        let delta = pair_noise(opt, k, p);
+        let seeds = vec![derive(cfg.seed, &[kind::SCREEN, i, k, p])];
+        for (j, sign) in [(1, 1.0), (2, -1.0)] {
+            evals.push(EvalRequest {
+                index: (2 * p + j) as u32,
+                deltas: offset.iter().zip(&delta).map(|(o, x)| o + sign * x).collect(),
+                seeds: seeds.clone(),
+                noise: None,
+                block: (0..d as u32).collect(),
+            });
+        }
+    }
+    Proposal { iteration: i, block: Vec::new(), evals, confirmation: false }
+}
+
+/// ν·δ of pair p in chain round k.
+fn pair_noise(opt: &Hdca, k: u64, p: u64) -> Vec<f64> {
+    let cfg = &opt.state.config;
+    let key = derive(cfg.seed, &[kind::PERTURB, opt.state.iteration, k, p]);
+    dense_noise(&DenseNoise { seed: key, scale: cfg.ars.noise, ball: false }, opt.state.params.len())
+}
+
+/// The first round has been answered (and the stop rule applied): take the first step.
+pub(crate) fn start(
+    opt: &mut Hdca,
+    first: Proposal,
+    results: &[EvalResult],
+    report: IterationReport,
+) -> IterationReport {
+    let d = opt.state.params.len();
+    let c = Chain { offset: vec![0.0; d], steps_done: 0, report };
+    step_then_advance(opt, c, &first.evals[1..], &results[1..])
+}
+
+/// ARS's step from a round's pairs (a pair with a failed half is dropped; a round without a
+/// complete pair does not move the chain), then the next round.
+fn step_then_advance(opt: &mut Hdca, mut c: Chain, evals: &[EvalRequest], results: &[EvalResult]) -> IterationReport {
+    let cfg = opt.state.config.clone();
+    let shift = cfg.objective.shift_per_step;
+    let (mut rp, mut rm, mut noise) = (Vec::new(), Vec::new(), Vec::new());
+    debug_assert_eq!(evals.len(), 2 * cfg.ars.directions);
+    for (p, res) in results.chunks(2).enumerate() {
+        if res[0].failed || res[1].failed {
+            continue;
+        }
+        let ret = |r: &EvalResult| shaped(r, shift)[0] - cfg.ars.reward_shift * r.steps[0] as f64;
+        rp.push(ret(&res[0]));
+        rm.push(ret(&res[1]));
+        // Regenerated, not taken as deltas − o_k, which would round.
+        noise.push(pair_noise(opt, c.steps_done as u64, p as u64));
+    }
+    if !rp.is_empty() {
+        let step = crate::ars::step(&cfg.ars, &rp, &rm, &noise);
+        c.offset.iter_mut().zip(&step).for_each(|(o, s)| *o += s);
+    }
+    c.steps_done += 1;
+    let i = c.report.iteration;
+    if c.steps_done < cfg.screen.chain_steps {
+        let next = pairs_round(opt, c.steps_done as u64, &c.offset);
+        return opt.next_round(next, Some(Stage::Chain(Box::new(c))));
+    }
+    if c.offset.iter().all(|&o| o == 0.0) {
+        // No round had a complete pair: nothing to test.
+        return opt.finish_iteration(c.report);
+    }
+    let seeds: Vec<u64> =
+        (0..cfg.screen.confirm_rollouts as u64).map(|m| derive(cfg.seed, &[kind::CONFIRM, i, 0, m])).collect();
+    let d = c.offset.len() as u32;
+    let evals = vec![
+        EvalRequest { index: 0, deltas: vec![], seeds: seeds.clone(), noise: None, block: vec![] },
+        EvalRequest { index: 1, deltas: c.offset.clone(), seeds, noise: None, block: (0..d).collect() },
+    ];
+    let next = Proposal { iteration: i, block: Vec::new(), evals, confirmation: true };
+    c.steps_done += 1;
+    opt.next_round(next, Some(Stage::Chain(Box::new(c))))
+}
+
+/// A chain or confirmation round has been answered.
+pub(crate) fn next(opt: &mut Hdca, mut c: Chain, proposal: &Proposal, results: &[EvalResult]) -> IterationReport {
+    let cfg = opt.state.config.clone();
+    if c.steps_done < cfg.screen.chain_steps {
+        return step_then_advance(opt, c, &proposal.evals, results);
+    }
+    let shift = cfg.objective.shift_per_step;
+    c.report.best_candidate = Some(1);
+    let (cur, cand) = (&results[0], &results[1]);
+    if cur.failed || cand.failed {
+        c.report.confirmation_failed = true;
+        return opt.finish_iteration(c.report);
+    }
+    let test = paired_test(&shaped(cand, shift), &shaped(cur, shift), cfg.alpha);
+    c.report.best_margin = test.margin;
+    c.report.best_mean = SampleStats::of(&cand.returns).mean;
+    c.report.accepted = test.margin > 0.0;
+    c.report.confirmation_failed = !c.report.accepted;
+    if c.report.accepted {
+        let block: Vec<u32> = (0..c.offset.len() as u32).collect();
+        opt.accept(&block, &c.offset, 1);
+    }
+    opt.finish_iteration(c.report)
+}
