@@ -4,7 +4,9 @@
 //! often than α; the corrected variants must stay at or below α.
 
 use hdca_core::synthetic::NoisyQuadratic;
-use hdca_core::{Algorithm, Correction, Evaluation, Geometry, Hdca, HdcaConfig, Optimizer, ScreenConfig, Termination};
+use hdca_core::{
+    Algorithm, ArsConfig, Correction, Evaluation, Geometry, Hdca, HdcaConfig, Optimizer, ScreenConfig, Termination,
+};
 
 const TRIALS: u64 = 3000;
 const ALPHA: f64 = 0.05;
@@ -120,6 +122,44 @@ fn screen_confirm_has_power_when_some_candidates_are_better() {
     eprintln!("true improvements accepted in 400 iterations: screen-confirm {screen}, fixed + Bonferroni {fixed}");
     assert!(screen >= 240, "screen-confirm accepted a true improvement in only {screen} of 400 iterations");
     assert!(screen > fixed, "screen-confirm {screen} vs fixed + Bonferroni {fixed}");
+}
+
+/// The chain-confirm mode: 4 ARS steps of 4 pairs, each step of length about `step`.
+fn chain_config(seed: u64, step: f64) -> HdcaConfig {
+    HdcaConfig {
+        evaluation: Evaluation::ChainConfirm,
+        screen: ScreenConfig { confirm_rollouts: 4, chain_steps: 4, ..Default::default() },
+        ars: ArsConfig { step_size: step, noise: step, directions: 4, top: 2, reward_shift: 0.0 },
+        ..config(seed, Correction::None, false, false)
+    }
+}
+
+#[test]
+fn chain_confirm_keeps_false_acceptance_at_or_below_alpha() {
+    // From the optimum every chain ends somewhere worse; only the fresh confirmation decides.
+    let rate = rate_of(TRIALS, |seed| chain_config(seed, 1e-3));
+    eprintln!("chain-confirm: false-acceptance rate {rate:.4}");
+    assert!(rate <= bound(), "rate {rate} > {}", bound());
+}
+
+#[test]
+fn chain_confirm_has_power_away_from_the_optimum() {
+    let task = NoisyQuadratic { optimum: vec![0.5; 6], noise: 0.3, shared: 0.7 };
+    let improved: u64 = (0..400)
+        .map(|seed| {
+            let mut opt = Hdca::new(chain_config(seed, 0.05), vec![0.0; 6], None).unwrap();
+            let before = task.value(opt.params());
+            loop {
+                let p = opt.ask().unwrap();
+                let r = opt.tell(&task.evaluate(opt.params(), &p)).unwrap();
+                if !r.round_pending {
+                    return (r.accepted && task.value(opt.params()) > before) as u64;
+                }
+            }
+        })
+        .sum();
+    eprintln!("chain-confirm: true improvements accepted in {improved} of 400 iterations");
+    assert!(improved >= 240, "chain-confirm accepted a true improvement in only {improved} of 400 iterations");
 }
 
 #[test]
