@@ -383,19 +383,14 @@ impl HdcaConfig {
         // Screen-confirm and its geometry are HDCA's; the other methods ignore them, so one task
         // config serves every `--algo`.
         let screening = self.screening();
-        if screening {
-            if self.screen.rollouts == 0 || self.screen.rounds == 0 {
-                return bad("screen.rollouts", "screening needs at least 1 rollout and 1 round".into());
-            }
-            if self.screen.confirm_rollouts < 2 {
-                return bad(
-                    "screen.confirm-rollouts",
-                    format!(
-                        "must be at least 2 (the paired test needs a variance), got {}",
-                        self.screen.confirm_rollouts
-                    ),
-                );
-            }
+        if screening && (self.screen.rollouts == 0 || self.screen.rounds == 0) {
+            return bad("screen.rollouts", "screening needs at least 1 rollout and 1 round".into());
+        }
+        if (screening || self.chaining()) && self.screen.confirm_rollouts < 2 {
+            return bad(
+                "screen.confirm-rollouts",
+                format!("must be at least 2 (the paired test needs a variance), got {}", self.screen.confirm_rollouts),
+            );
         }
         if self.chaining() {
             if self.screen.chain_steps == 0 || self.screen.chain_steps > limits::MAX_CHAIN_STEPS {
@@ -411,15 +406,6 @@ impl HdcaConfig {
                         "chain-confirm steps by ARS: needs 1 <= top <= directions and positive noise and step-size, \
                          got top {} of {}, noise {}, step-size {}",
                         a.top, a.directions, a.noise, a.step_size
-                    ),
-                );
-            }
-            if self.screen.confirm_rollouts < 2 {
-                return bad(
-                    "screen.confirm-rollouts",
-                    format!(
-                        "must be at least 2 (the paired test needs a variance), got {}",
-                        self.screen.confirm_rollouts
                     ),
                 );
             }

@@ -68,6 +68,25 @@ fn rate_of(trials: u64, config: impl Fn(u64) -> HdcaConfig) -> f64 {
     false_accepts as f64 / trials as f64
 }
 
+/// In how many of `trials` single iterations from θ = 0 (away from the optimum, where candidates
+/// can really improve f) a candidate was accepted and f rose.
+fn improvements(trials: u64, cfg: &dyn Fn(u64) -> HdcaConfig) -> u64 {
+    let task = NoisyQuadratic { optimum: vec![0.5; 6], noise: 0.3, shared: 0.7 };
+    (0..trials)
+        .map(|seed| {
+            let mut opt = Hdca::new(cfg(seed), vec![0.0; 6], None).unwrap();
+            let before = task.value(opt.params());
+            loop {
+                let p = opt.ask().unwrap();
+                let r = opt.tell(&task.evaluate(opt.params(), &p)).unwrap();
+                if !r.round_pending {
+                    return (r.accepted && task.value(opt.params()) > before) as u64;
+                }
+            }
+        })
+        .sum()
+}
+
 /// α plus three binomial standard errors: a correct test exceeds this by chance ~0.1% of the time.
 fn bound() -> f64 {
     bound_for(TRIALS)
@@ -97,22 +116,7 @@ fn screen_confirm_keeps_false_acceptance_at_or_below_alpha_with_5000_candidates(
 fn screen_confirm_has_power_when_some_candidates_are_better() {
     // Away from the optimum, with candidates that really improve f, the mode must accept most
     // iterations; the paper's fixed test with Bonferroni (also ≤ α) is the comparison.
-    let task = NoisyQuadratic { optimum: vec![0.5; 6], noise: 0.3, shared: 0.7 };
-    let accepted = |cfg: &dyn Fn(u64) -> HdcaConfig| -> u64 {
-        (0..400)
-            .map(|seed| {
-                let mut opt = Hdca::new(cfg(seed), vec![0.0; 6], None).unwrap();
-                let before = task.value(opt.params());
-                loop {
-                    let p = opt.ask().unwrap();
-                    let r = opt.tell(&task.evaluate(opt.params(), &p)).unwrap();
-                    if !r.round_pending {
-                        return (r.accepted && task.value(opt.params()) > before) as u64;
-                    }
-                }
-            })
-            .sum()
-    };
+    let accepted = |cfg: &dyn Fn(u64) -> HdcaConfig| improvements(400, cfg);
     let wide = |mut c: HdcaConfig| {
         c.search_range = 0.3;
         c
@@ -144,20 +148,7 @@ fn chain_confirm_keeps_false_acceptance_at_or_below_alpha() {
 
 #[test]
 fn chain_confirm_has_power_away_from_the_optimum() {
-    let task = NoisyQuadratic { optimum: vec![0.5; 6], noise: 0.3, shared: 0.7 };
-    let improved: u64 = (0..400)
-        .map(|seed| {
-            let mut opt = Hdca::new(chain_config(seed, 0.05), vec![0.0; 6], None).unwrap();
-            let before = task.value(opt.params());
-            loop {
-                let p = opt.ask().unwrap();
-                let r = opt.tell(&task.evaluate(opt.params(), &p)).unwrap();
-                if !r.round_pending {
-                    return (r.accepted && task.value(opt.params()) > before) as u64;
-                }
-            }
-        })
-        .sum();
+    let improved = improvements(400, &|seed| chain_config(seed, 0.05));
     eprintln!("chain-confirm: true improvements accepted in {improved} of 400 iterations");
     assert!(improved >= 240, "chain-confirm accepted a true improvement in only {improved} of 400 iterations");
 }

@@ -358,22 +358,22 @@ fn gradient_scales_give_one_candidate_per_step_length_along_one_direction() {
     assert!(Hdca::new(bad, vec![0.0; 6], None).is_err(), "a negative scale is refused");
 }
 
-#[test]
-fn screen_confirm_resumes_mid_run_to_the_same_bytes() {
+/// Run `cfg` whole; run it again, stop inside iteration `inside` + 1 (after one of its rounds),
+/// checkpoint the state as of that iteration's start and resume: the iteration re-runs from its
+/// first round, and the two runs end with the same parameters and state. Returns the whole run.
+fn resumes_mid_iteration_to_the_same_bytes(cfg: HdcaConfig, inside: u64) -> Hdca {
     let never = |_, _, _| false;
-    let mut full = Hdca::new(sequential(4), vec![0.0; 6], None).unwrap();
+    let mut full = Hdca::new(cfg.clone(), vec![0.0; 6], None).unwrap();
     let (_, whole) = run_rounds(&mut full, &never);
-    // Stop in the middle of an iteration (after its first screening round), checkpoint the
-    // state as of the iteration's start, and resume: the iteration re-runs from its first round.
-    let mut first = Hdca::new(sequential(4), vec![0.0; 6], None).unwrap();
+    let mut first = Hdca::new(cfg, vec![0.0; 6], None).unwrap();
     let mut state = first.state();
     loop {
         let p = first.ask().unwrap();
         let r = first.tell(&evaluate(&first, &p, 0.3)).unwrap();
         if !r.round_pending {
             state = first.state();
-        } else if state.iteration >= 2 {
-            break; // inside iteration 3, after one of its rounds
+        } else if state.iteration >= inside {
+            break;
         }
     }
     let json = serde_json::to_string(&state).unwrap();
@@ -381,6 +381,12 @@ fn screen_confirm_resumes_mid_run_to_the_same_bytes() {
     let (_, rest) = run_rounds(&mut resumed, &never);
     assert_eq!(rest.last(), whole.last());
     assert_eq!(resumed.state(), full.state());
+    full
+}
+
+#[test]
+fn screen_confirm_resumes_mid_run_to_the_same_bytes() {
+    resumes_mid_iteration_to_the_same_bytes(sequential(4), 2);
 }
 
 /// The cosine, in each iteration, between the first gradient candidate's step and ∇f at θ = 0,
@@ -439,26 +445,9 @@ fn gradient_memory_averages_the_noise_of_repeated_estimates() {
 fn gradient_memory_resumes_mid_iteration_to_the_same_bytes_and_is_checked() {
     let mut cfg = sequential(4);
     cfg.geometry.gradient_memory = 0.8;
-    let never = |_, _, _| false;
-    let mut full = Hdca::new(cfg.clone(), vec![0.0; 6], None).unwrap();
-    let (_, whole) = run_rounds(&mut full, &never);
+    // Inside iteration 4, after the round that updated the direction.
+    let full = resumes_mid_iteration_to_the_same_bytes(cfg, 3);
     assert!(full.state().gradient.is_some(), "the direction is remembered");
-    let mut first = Hdca::new(cfg.clone(), vec![0.0; 6], None).unwrap();
-    let mut state = first.state();
-    loop {
-        let p = first.ask().unwrap();
-        let r = first.tell(&evaluate(&first, &p, 0.3)).unwrap();
-        if !r.round_pending {
-            state = first.state();
-        } else if state.iteration >= 3 {
-            break; // inside iteration 4, after the round that updated the direction
-        }
-    }
-    let json = serde_json::to_string(&state).unwrap();
-    let mut resumed = Hdca::restore(serde_json::from_str(&json).unwrap()).unwrap();
-    let (_, rest) = run_rounds(&mut resumed, &never);
-    assert_eq!(rest.last(), whole.last());
-    assert_eq!(resumed.state(), full.state());
 
     for (beta, gradient, why) in [(1.0, true, "[0, 1)"), (-0.1, true, "[0, 1)"), (0.5, false, "gradient-candidate")] {
         let mut bad = sequential(4);
@@ -517,25 +506,7 @@ fn chain_confirm_is_deterministic_improves_and_tests_every_chain() {
 
 #[test]
 fn chain_confirm_resumes_mid_iteration_and_survives_faults() {
-    let never = |_, _, _| false;
-    let mut full = Hdca::new(chained(4), vec![0.0; 6], None).unwrap();
-    let (_, whole) = run_rounds(&mut full, &never);
-    let mut first = Hdca::new(chained(4), vec![0.0; 6], None).unwrap();
-    let mut state = first.state();
-    loop {
-        let p = first.ask().unwrap();
-        let r = first.tell(&evaluate(&first, &p, 0.3)).unwrap();
-        if !r.round_pending {
-            state = first.state();
-        } else if state.iteration >= 2 {
-            break; // inside iteration 3, after one of its chain rounds
-        }
-    }
-    let json = serde_json::to_string(&state).unwrap();
-    let mut resumed = Hdca::restore(serde_json::from_str(&json).unwrap()).unwrap();
-    let (_, rest) = run_rounds(&mut resumed, &never);
-    assert_eq!(rest.last(), whole.last());
-    assert_eq!(resumed.state(), full.state());
+    resumes_mid_iteration_to_the_same_bytes(chained(4), 2);
 
     // Faults in chain rounds and confirmations: the run goes on, and the same faults give the
     // same bytes; a failed confirmation of either side accepts nothing.
