@@ -30,6 +30,8 @@ pub(crate) struct Chain {
     offset: Vec<f64>,
     /// Chain rounds answered so far.
     steps_done: usize,
+    /// The confirmation round has been asked for.
+    confirming: bool,
     /// The report begun in the first round (the current policy's statistics).
     report: IterationReport,
 }
@@ -79,24 +81,19 @@ fn pair_noise(opt: &Hdca, k: u64, p: u64) -> Vec<f64> {
 }
 
 /// The first round has been answered (and the stop rule applied): take the first step.
-pub(crate) fn start(
-    opt: &mut Hdca,
-    first: Proposal,
-    results: &[EvalResult],
-    report: IterationReport,
-) -> IterationReport {
+pub(crate) fn start(opt: &mut Hdca, results: &[EvalResult], report: IterationReport) -> IterationReport {
     let d = opt.state.params.len();
-    let c = Chain { offset: vec![0.0; d], steps_done: 0, report };
-    step_then_advance(opt, c, &first.evals[1..], &results[1..])
+    let c = Chain { offset: vec![0.0; d], steps_done: 0, confirming: false, report };
+    step_then_advance(opt, c, &results[1..])
 }
 
 /// ARS's step from a round's pairs (a pair with a failed half is dropped; a round without a
 /// complete pair does not move the chain), then the next round.
-fn step_then_advance(opt: &mut Hdca, mut c: Chain, evals: &[EvalRequest], results: &[EvalResult]) -> IterationReport {
+fn step_then_advance(opt: &mut Hdca, mut c: Chain, results: &[EvalResult]) -> IterationReport {
     let cfg = opt.state.config.clone();
     let shift = cfg.objective.shift_per_step;
     let (mut rp, mut rm, mut noise) = (Vec::new(), Vec::new(), Vec::new());
-    debug_assert_eq!(evals.len(), 2 * cfg.ars.directions);
+    debug_assert_eq!(results.len(), 2 * cfg.ars.directions);
     for (p, res) in results.chunks(2).enumerate() {
         if res[0].failed || res[1].failed {
             continue;
@@ -129,15 +126,15 @@ fn step_then_advance(opt: &mut Hdca, mut c: Chain, evals: &[EvalRequest], result
         EvalRequest { index: 1, deltas: c.offset.clone(), seeds, noise: None, block: (0..d).collect() },
     ];
     let next = Proposal { iteration: i, block: Vec::new(), evals, confirmation: true };
-    c.steps_done += 1;
+    c.confirming = true;
     opt.next_round(next, Some(Stage::Chain(Box::new(c))))
 }
 
 /// A chain or confirmation round has been answered.
-pub(crate) fn next(opt: &mut Hdca, mut c: Chain, proposal: &Proposal, results: &[EvalResult]) -> IterationReport {
+pub(crate) fn next(opt: &mut Hdca, mut c: Chain, results: &[EvalResult]) -> IterationReport {
     let cfg = opt.state.config.clone();
-    if c.steps_done < cfg.screen.chain_steps {
-        return step_then_advance(opt, c, &proposal.evals, results);
+    if !c.confirming {
+        return step_then_advance(opt, c, results);
     }
     let shift = cfg.objective.shift_per_step;
     c.report.best_candidate = Some(1);

@@ -396,7 +396,7 @@ impl Hdca {
                 self.finish_iteration(report)
             }
             Algorithm::Hdca if cfg.screening() => crate::screen::start(self, proposal, &results, report),
-            Algorithm::Hdca if cfg.chaining() => crate::chain::start(self, proposal, &results, report),
+            Algorithm::Hdca if cfg.chaining() => crate::chain::start(self, &results, report),
             Algorithm::Hdca | Algorithm::Abca => crate::hdca::update(
                 self,
                 crate::hdca::FirstRound { proposal, results, report, current_returns, current_shaped, cand_offset },
@@ -510,7 +510,7 @@ impl Optimizer for Hdca {
             Stage::Verify { round1, results: first } => self.after_verification(round1, first, results),
             Stage::Confirm(conf) => self.after_confirmation(*conf, results),
             Stage::Screen(screen) => crate::screen::next(self, *screen, &proposal, results),
-            Stage::Chain(chain) => crate::chain::next(self, *chain, &proposal, results),
+            Stage::Chain(chain) => crate::chain::next(self, *chain, results),
         })
     }
 
