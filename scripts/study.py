@@ -25,6 +25,9 @@ from dataclasses import dataclass, field
 
 import tomllib
 
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import runs_archive  # noqa: E402
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 # STUDY_BIN: a copy of the binary to run (so a rebuild during a long study cannot change it).
 BIN = pathlib.Path(os.environ["STUDY_BIN"]) if os.environ.get("STUDY_BIN") else ROOT / "target" / "release" / "hdca-farm"
@@ -331,7 +334,35 @@ def run_child(argv, log):
         raise
 
 
+def archived(plan):
+    """Whether the plan's runs are below runs/, where the run archive keeps them (docs/runs)."""
+    try:
+        runs_archive.archive_path(plan.out)
+        return True
+    except runs_archive.ArchiveError:
+        return False
+
+
+def archive_run(plan, task, v, d):
+    """Keep a finished run (and its variant's overlay) in docs/runs for the next checkout."""
+    if not archived(plan) or not runs_archive.is_finished(d):
+        return
+    runs_archive.save(d)
+    if v.set and overlay_path(plan, task, v).is_file():
+        runs_archive.save(overlay_path(plan, task, v))
+
+
+def restore_archived(plan):
+    """Bring back the plan's finished runs from docs/runs that runs/ lacks (a new checkout)."""
+    if archived(plan):
+        n = runs_archive.restore(plan.out)
+        if n:
+            print(f"study: {n} finished run(s) restored from {runs_archive.archive_path(plan.out)}", file=sys.stderr)
+
+
 def execute(plan, dry_run):
+    if dry_run and archived(plan):
+        print(f"# restore the finished runs archived in {runs_archive.archive_path(plan.out)} that {plan.out} lacks")
     runs = plan_runs(plan)
     failed = []
     log_path = plan.out / "log.txt"
@@ -341,6 +372,8 @@ def execute(plan, dry_run):
         head = f"study: [{k}/{len(runs)}] {task} {v.name} seed {seed}"
         if action == "skip":
             print(f"{head} finished, skipped", file=sys.stderr)
+            if not dry_run and archived(plan) and not (runs_archive.archive_path(d) / "archive.json").exists():
+                archive_run(plan, task, v, d)  # finished before the archive existed
             continue
         if dry_run:
             if action == "start" and v.set:
@@ -361,6 +394,7 @@ def execute(plan, dry_run):
             print(f"{head}: exit {rc}, see {log_path}", file=sys.stderr)
         else:
             print(f"{head}: {outcome(d)}", file=sys.stderr)
+            archive_run(plan, task, v, d)
     return failed
 
 
@@ -593,6 +627,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     plan = load_plan(args.plan)
     failed = []
+    if not args.dry_run:
+        restore_archived(plan)
     if not args.report_only:
         if not args.dry_run and not BIN.exists():
             raise SystemExit(f"study: {BIN} missing (scripts/study builds it)")
