@@ -396,7 +396,15 @@ impl Settings {
             ..Default::default()
         };
         cfg.overlay(&flags);
-        Self::from_complete(task, cfg)
+        let settings = Self::from_complete(task, cfg)?;
+        let unused = unused_keys(&settings.hdca, user.as_ref(), o);
+        if !unused.is_empty() {
+            tracing::warn!(
+                "chain-confirm builds its candidates from [ars] and does not read {}: they have no effect",
+                unused.join(", ")
+            );
+        }
+        Ok(settings)
     }
 
     /// Build settings from a resolved config (as stored in a run directory).
@@ -543,6 +551,39 @@ impl Settings {
     }
 }
 
+/// The keys a user set (in the `--config` file or by flag) that the resolved method never reads.
+/// chain-confirm builds its one candidate from `[ars]` steps, so `[hdca]`'s candidate settings,
+/// `[geometry]` and the screening rounds go unused. They are named in a warning, not refused:
+/// one file may serve several modes (`--algo`, `hdca.evaluation`), and the task defaults keep
+/// them for the other modes.
+fn unused_keys(hdca: &HdcaConfig, user: Option<&ConfigFile>, o: &Overrides) -> Vec<&'static str> {
+    let mut out = Vec::new();
+    if !hdca.chaining() {
+        return out;
+    }
+    let h = user.and_then(|u| u.hdca.clone()).unwrap_or_default();
+    let g = user.and_then(|u| u.geometry.clone()).unwrap_or_default();
+    let sc = user.and_then(|u| u.screen.clone()).unwrap_or_default();
+    let set = [
+        ("hdca.search-range", h.search_range.is_some()),
+        ("hdca.candidates (--candidates)", h.candidates.is_some() || o.candidates.is_some()),
+        ("hdca.block-size", h.block_size.is_some()),
+        ("screen.rollouts", sc.rollouts.is_some()),
+        ("screen.rounds", sc.rounds.is_some()),
+        ("geometry.radii", g.radii.is_some()),
+        ("geometry.adapt-radius", g.adapt_radius.is_some()),
+        ("geometry.shrink", g.shrink.is_some()),
+        ("geometry.block-per-candidate", g.block_per_candidate.is_some()),
+        ("geometry.momentum", g.momentum.is_some()),
+        ("geometry.antithetic", g.antithetic.is_some()),
+        ("geometry.gradient-candidate", g.gradient_candidate.is_some()),
+        ("geometry.gradient-scales", g.gradient_scales.is_some()),
+        ("geometry.gradient-memory", g.gradient_memory.is_some()),
+    ];
+    out.extend(set.into_iter().filter(|(_, on)| *on).map(|(k, _)| k));
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -599,6 +640,32 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn chain_confirm_names_the_settings_it_does_not_read() {
+        let user = ConfigFile::parse(
+            "[hdca]\nevaluation = \"chain-confirm\"\nsearch-range = 0.3\nalpha = 0.2\n[geometry]\nmomentum = false\n\
+             [screen]\nchain-steps = 4\nrounds = 2\n",
+            "mine.toml",
+        )
+        .unwrap();
+        let o = Overrides { env: Some("Hopper".into()), candidates: Some(16), ..Default::default() };
+        let s = Settings::resolve(&o).unwrap();
+        let mut chained = s.hdca.clone();
+        chained.evaluation = hdca_core::Evaluation::ChainConfirm;
+        assert_eq!(
+            unused_keys(&chained, Some(&user), &o),
+            ["hdca.search-range", "hdca.candidates (--candidates)", "screen.rounds", "geometry.momentum"]
+        );
+        // The task defaults alone (no file, no flag) warn about nothing; nor does another mode.
+        assert!(unused_keys(&chained, None, &Overrides::default()).is_empty());
+        let mut screened = chained.clone();
+        screened.evaluation = hdca_core::Evaluation::ScreenConfirm;
+        assert!(unused_keys(&screened, Some(&user), &o).is_empty());
+        let mut ars = chained;
+        ars.algorithm = Algorithm::Ars;
+        assert!(unused_keys(&ars, Some(&user), &o).is_empty());
     }
 
     #[test]
