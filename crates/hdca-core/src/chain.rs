@@ -16,12 +16,12 @@
 //! with probability at most α. What the test costs is the confirmation's 2 × confirm-rollouts
 //! rollouts per K·2N, and a rejected chain's rollouts.
 
+use crate::confirm;
 use crate::dense::{DenseNoise, dense_noise};
 use crate::draws::{derive, kind};
 use crate::optimizer::{Hdca, Stage};
 use crate::proposal::{EvalRequest, EvalResult, Proposal, shaped};
 use crate::report::IterationReport;
-use crate::welch::{SampleStats, paired_test};
 
 /// An iteration between its rounds.
 #[derive(Clone, Debug)]
@@ -118,14 +118,10 @@ fn step_then_advance(opt: &mut Hdca, mut c: Chain, results: &[EvalResult]) -> It
         // No round had a complete pair: nothing to test.
         return opt.finish_iteration(c.report);
     }
-    let seeds: Vec<u64> =
-        (0..cfg.screen.confirm_rollouts as u64).map(|m| derive(cfg.seed, &[kind::CONFIRM, i, 0, m])).collect();
     let d = c.offset.len() as u32;
-    let evals = vec![
-        EvalRequest { index: 0, deltas: vec![], seeds: seeds.clone(), noise: None, block: vec![] },
-        EvalRequest { index: 1, deltas: c.offset.clone(), seeds, noise: None, block: (0..d).collect() },
-    ];
-    let next = Proposal { iteration: i, block: Vec::new(), evals, confirmation: true };
+    let candidate =
+        EvalRequest { index: 1, deltas: c.offset.clone(), seeds: vec![], noise: None, block: (0..d).collect() };
+    let next = confirm::round(&cfg, i, Vec::new(), candidate);
     c.confirming = true;
     opt.next_round(next, Some(Stage::Chain(Box::new(c))))
 }
@@ -143,12 +139,7 @@ pub(crate) fn next(opt: &mut Hdca, mut c: Chain, results: &[EvalResult]) -> Iter
         c.report.confirmation_failed = true;
         return opt.finish_iteration(c.report);
     }
-    let test = paired_test(&shaped(cand, shift), &shaped(cur, shift), cfg.alpha);
-    c.report.best_margin = test.margin;
-    c.report.best_mean = SampleStats::of(&cand.returns).mean;
-    c.report.accepted = test.margin > 0.0;
-    c.report.confirmation_failed = !c.report.accepted;
-    if c.report.accepted {
+    if confirm::decide(&cfg, &shaped(cur, shift), cand, &mut c.report) {
         let block: Vec<u32> = (0..c.offset.len() as u32).collect();
         opt.accept(&block, &c.offset, 1);
     }

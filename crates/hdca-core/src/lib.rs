@@ -41,6 +41,7 @@ pub mod state;
 // The driver every method runs under, and the methods.
 pub mod ars;
 pub mod chain;
+pub mod confirm;
 pub mod dense;
 pub mod es;
 pub mod gld;

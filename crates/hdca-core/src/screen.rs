@@ -19,11 +19,12 @@
 //! Every test and score uses the shaped return (the training objective); reports use the true one.
 
 use crate::config::HdcaConfig;
+use crate::confirm;
 use crate::draws::{derive, kind};
 use crate::optimizer::{Hdca, Stage};
 use crate::proposal::{EvalRequest, EvalResult, Proposal, shaped};
 use crate::report::IterationReport;
-use crate::welch::{SampleStats, paired_test};
+use crate::welch::SampleStats;
 
 /// Seeds of screening round `round` of iteration `i`, shared by every evaluation of the round.
 pub(crate) fn round_seeds(cfg: &HdcaConfig, i: u64, round: u64) -> Vec<u64> {
@@ -191,13 +192,8 @@ fn advance(opt: &mut Hdca, mut s: Screen) -> IterationReport {
         opt.shrink_radius();
         return opt.finish_iteration(s.report);
     }
-    let seeds: Vec<u64> =
-        (0..cfg.screen.confirm_rollouts as u64).map(|m| derive(cfg.seed, &[kind::CONFIRM, i, 0, m])).collect();
-    let evals = vec![
-        EvalRequest { index: 0, deltas: vec![], seeds: seeds.clone(), noise: None, block: vec![] },
-        EvalRequest { seeds, block: w.block_in(&s.first).to_vec(), ..w.clone() },
-    ];
-    let next = Proposal { iteration: i, block: s.first.block.clone(), evals, confirmation: true };
+    let candidate = EvalRequest { block: w.block_in(&s.first).to_vec(), ..w.clone() };
+    let next = confirm::round(&cfg, i, s.first.block.clone(), candidate);
     s.confirming = Some(winner);
     opt.next_round(next, Some(Stage::Screen(Box::new(s))))
 }
@@ -217,12 +213,7 @@ pub(crate) fn next(opt: &mut Hdca, mut s: Screen, proposal: &Proposal, results: 
             s.report.confirmation_failed = true;
             return opt.finish_iteration(s.report);
         }
-        let test = paired_test(&shaped(w, shift), &current, cfg.alpha);
-        s.report.best_margin = test.margin;
-        s.report.best_mean = SampleStats::of(&w.returns).mean;
-        s.report.accepted = test.margin > 0.0;
-        s.report.confirmation_failed = !s.report.accepted;
-        if s.report.accepted {
+        if confirm::decide(&cfg, &current, w, &mut s.report) {
             let req = &s.first.evals[winner];
             let (block, deltas, index) = (req.block_in(&s.first).to_vec(), req.deltas.clone(), req.index);
             opt.accept(&block, &deltas, index);

@@ -1,0 +1,36 @@
+//! The confirmation round that screen-confirm and chain-confirm both end with, and its test.
+//!
+//! The current policy (request index 0) and the one candidate run on `screen.confirm-rollouts`
+//! seeds that no screening or chain round used, and the candidate replaces θ only if a one-sided
+//! paired t-test at α passes on those data alone. The seeds depend on the iteration only, never
+//! on how the candidate was found: that independence is what bounds false acceptance by α.
+
+use crate::config::HdcaConfig;
+use crate::draws::{derive, kind};
+use crate::proposal::{EvalRequest, EvalResult, Proposal, shaped};
+use crate::report::IterationReport;
+use crate::welch::{SampleStats, paired_test};
+
+/// Iteration `i`'s confirmation round: the current policy and `candidate` (its seeds replaced)
+/// on the fresh CONFIRM seeds.
+pub(crate) fn round(cfg: &HdcaConfig, i: u64, block: Vec<u32>, candidate: EvalRequest) -> Proposal {
+    let seeds: Vec<u64> =
+        (0..cfg.screen.confirm_rollouts as u64).map(|m| derive(cfg.seed, &[kind::CONFIRM, i, 0, m])).collect();
+    let evals = vec![
+        EvalRequest { index: 0, deltas: vec![], seeds: seeds.clone(), noise: None, block: vec![] },
+        EvalRequest { seeds, ..candidate },
+    ];
+    Proposal { iteration: i, block, evals, confirmation: true }
+}
+
+/// The paired test of the candidate's confirmation rollouts against the current policy's
+/// (`current`, shaped), both measured in full; records it in `report` and says whether the
+/// candidate is accepted.
+pub(crate) fn decide(cfg: &HdcaConfig, current: &[f64], candidate: &EvalResult, report: &mut IterationReport) -> bool {
+    let test = paired_test(&shaped(candidate, cfg.objective.shift_per_step), current, cfg.alpha);
+    report.best_margin = test.margin;
+    report.best_mean = SampleStats::of(&candidate.returns).mean;
+    report.accepted = test.margin > 0.0;
+    report.confirmation_failed = !report.accepted;
+    report.accepted
+}
