@@ -12,7 +12,8 @@ in docs/runs/README.md.
     python scripts/runs_archive.py restore PATH...   # PATH: a folder below runs/ (its subtree)
 
 What a run keeps (everything the reports read, nothing they do not):
-- status.json, config.toml, policy.json (the final policy's exact bytes), eval-100.json;
+- status.json, config.toml, policy.json (the final policy's exact bytes), eval-100.json, and
+  reused.json (a study run copied from another plan's);
 - metrics.jsonl cut down to METRIC_KEYS (nulls dropped), one JSON object per iteration;
 - archive.json: when it was saved, from which commit of this repository, and what was dropped.
 Any other file below runs/ (a study's overlay.toml, reproduce's commands/ and overlays/) is
@@ -30,7 +31,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 RUNS = ROOT / "runs"
 ARCHIVE = ROOT / "docs" / "runs"
 FORMAT = 1
-RUN_FILES = ("status.json", "config.toml", "policy.json", "eval-100.json")
+RUN_FILES = ("status.json", "config.toml", "policy.json", "eval-100.json", "reused.json")
 # The metrics.jsonl keys scripts/study.py and scripts/reproduce_report.py read (curves, stop
 # iterations, accept-then-regress), plus the shaped return and the verification record.
 METRIC_KEYS = (

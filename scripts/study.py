@@ -3,8 +3,8 @@ another on the farm, then a Markdown section with tables and learning curves in 
 
     python scripts/study.py PLAN.toml [--report-only] [--dry-run]
 
-Use it through scripts/study, which provisions and builds first. The plan format is described in
-configs/study/hopper-tuning.toml. A run succeeds iff its status.json `verified` is an object
+Use it through scripts/study, which provisions and builds first. The plan format is in the
+README ("Study plan"). A run succeeds iff its status.json `verified` is an object
 (a verified stop); every other finished run is censored at its budget.
 """
 
@@ -16,6 +16,7 @@ import os
 import pathlib
 import re
 import shlex
+import shutil
 import signal
 import statistics
 import subprocess
@@ -160,6 +161,7 @@ class Variant:
     algo: str
     config: str = ""  # path of a --config overlay as written in the plan ("" = task defaults)
     set: dict = field(default_factory=dict)
+    reuse: str = ""  # "PLAN/VARIANT": copy that variant's finished runs when their config is this one's
 
 
 @dataclass
@@ -200,10 +202,13 @@ def load_plan(path):
     try:
         variants = []
         for vname, v in raw["variants"].items():
-            extra = set(v) - {"algo", "config", "set"}
+            extra = set(v) - {"algo", "config", "set", "reuse"}
             if extra or not NAME_RE.match(vname):
                 raise SystemExit(f"study: {path}: variant {vname!r}: bad name or unknown keys {sorted(extra)}")
-            variants.append(Variant(vname, v["algo"], v.get("config", ""), dict(v.get("set", {}))))
+            reuse = v.get("reuse", "")
+            if reuse and not (reuse.count("/") == 1 and all(NAME_RE.match(x) for x in reuse.split("/"))):
+                raise SystemExit(f"study: {path}: variant {vname!r}: reuse must be \"PLAN/VARIANT\", not {reuse!r}")
+            variants.append(Variant(vname, v["algo"], v.get("config", ""), dict(v.get("set", {})), reuse))
         plan = Plan(
             path=path,
             name=raw["name"],
@@ -360,11 +365,52 @@ def restore_archived(plan):
             print(f"study: {n} finished run(s) restored from {runs_archive.archive_path(plan.out)}", file=sys.stderr)
 
 
+def comparable(config_text):
+    """A resolved config.toml without its comment lines (the header names how it was made)."""
+    return [ln for ln in config_text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+
+
+def try_reuse(plan, task, v, seed, d, sources):
+    """Copy the finished run of v.reuse ("PLAN/VARIANT", a plan next to this one) for this task
+    and seed into d when its resolved config.toml is exactly the one this run would train with
+    (`hdca-farm config` with the same flags): the same config and seed give the same bytes, so
+    running it again would only spend env steps. Returns where it came from, or None."""
+    src_name, src_variant = v.reuse.split("/")
+    if src_name not in sources:
+        src_path = plan.path.parent / f"{src_name}.toml"
+        sources[src_name] = load_plan(src_path) if src_path.is_file() else None
+        if sources[src_name] is not None:
+            restore_archived(sources[src_name])
+    src = sources[src_name]
+    if src is None:
+        print(f"study: reuse {v.reuse}: no plan {plan.path.parent / (src_name + '.toml')}; running instead", file=sys.stderr)
+        return None
+    src_dir = src.run_dir(task, src_variant, seed)
+    if not runs_archive.is_finished(src_dir) or not (src_dir / "config.toml").is_file():
+        return None
+    argv = [str(BIN), "config", "--env", task, "--algo", v.algo, "--seed", str(seed), "--max-env-steps", str(plan.budget),
+            "--max-iterations", "100000"]
+    if overlay_path(plan, task, v):
+        argv += ["--config", str(overlay_path(plan, task, v))]
+    res = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True)
+    if res.returncode != 0:
+        print(f"study: reuse {v.reuse}: `{shlex.join(argv)}` failed ({res.stderr.strip()}); running instead", file=sys.stderr)
+        return None
+    if comparable(res.stdout) != comparable((src_dir / "config.toml").read_text()):
+        print(f"study: reuse {v.reuse} seed {seed}: its resolved config differs from this variant's; running instead", file=sys.stderr)
+        return None
+    shutil.copytree(src_dir, d, ignore=shutil.ignore_patterns("checkpoints", "lock"))
+    rel = src_dir.resolve().relative_to(ROOT) if src_dir.resolve().is_relative_to(ROOT) else src_dir
+    (d / "reused.json").write_text(json.dumps({"from": str(rel), "plan": src_name, "variant": src_variant}, indent=2) + "\n")
+    return rel
+
+
 def execute(plan, dry_run):
     if dry_run and archived(plan):
         print(f"# restore the finished runs archived in {runs_archive.archive_path(plan.out)} that {plan.out} lacks")
     runs = plan_runs(plan)
     failed = []
+    sources = {}  # reuse: source plans, loaded (and restored) once
     log_path = plan.out / "log.txt"
     if not dry_run:
         plan.out.mkdir(parents=True, exist_ok=True)
@@ -376,13 +422,19 @@ def execute(plan, dry_run):
                 archive_run(plan, task, v, d)  # finished before the archive existed
             continue
         if dry_run:
+            if action == "start" and v.reuse:
+                print(f"# reuse {v.reuse} seed {seed} if its resolved config matches, else:")
             if action == "start" and v.set:
                 print(f"# write {overlay_path(plan, task, v)} ({v.config or 'task defaults'} + {v.set})")
             print(shlex.join(argv))
             continue
-        print(f"{head} ({action}, budget {fmt_steps(plan.budget)} env steps) ...", file=sys.stderr)
         if action == "start":
             write_overlay(plan, task, v)
+            if v.reuse and (src := try_reuse(plan, task, v, seed, d, sources)) is not None:
+                print(f"{head}: copied from {src} (the same resolved config): {outcome(d)}", file=sys.stderr)
+                archive_run(plan, task, v, d)
+                continue
+        print(f"{head} ({action}, budget {fmt_steps(plan.budget)} env steps) ...", file=sys.stderr)
         with open(log_path, "a") as log:
             log.write(f"\n=== {datetime.datetime.now().isoformat(timespec='seconds')} {head}: {' '.join(argv)}\n")
             log.flush()
@@ -408,6 +460,7 @@ class Run:
     status: dict
     metrics: list
     target: float | None
+    reused: bool = False  # copied from another plan's identical run (reused.json): no new env steps
 
     @property
     def success(self):
@@ -431,7 +484,7 @@ def read_run(d, seed):
     target = None
     if (d / "config.toml").exists():
         target = tomllib.loads((d / "config.toml").read_text()).get("stop", {}).get("target")
-    return Run(seed, status.get("state") == "finished", status, metrics, target)
+    return Run(seed, status.get("state") == "finished", status, metrics, target, (d / "reused.json").is_file())
 
 
 def regress_counts(run):
@@ -480,8 +533,9 @@ def variant_row(v, runs, planned):
         a, b = regress_counts(r)
         n_acc, n_bad = n_acc + a, n_bad + b
     regress = f"{n_bad}/{n_acc} ({n_bad / n_acc:.0%})" if n_acc else "–"
-    spent = sum(r.env_steps for r in runs)
-    cells = [f"`{v.name}`", f"{len(done)} / {planned}", f"{len(succ)} / {len(done)}", to_hit, iters, wall,
+    spent = sum(r.env_steps for r in runs if not r.reused)
+    copied = sum(1 for r in runs if r.reused)
+    cells = [f"`{v.name}`" + (f" ({copied} run{'s' if copied > 1 else ''} copied from `{v.reuse}`)" if copied else ""), f"{len(done)} / {planned}", f"{len(succ)} / {len(done)}", to_hit, iters, wall,
              "; ".join(finals) or "–", regress, fmt_steps(spent)]
     return "| " + " | ".join(cells) + " |", spent
 
@@ -553,7 +607,8 @@ def section(plan, plots=True):
     out += ["", f"Command: `scripts/study {rel}` (resumes; `--report-only` regenerates this section).", "", "Variants:", ""]
     for v in plan.variants:
         extra = ", set " + ", ".join(f"`{k} = {_toml_value(x)}`" for k, x in v.set.items()) if v.set else ""
-        out.append(f"- `{v.name}`: `--algo {v.algo}`, config {f'`{v.config}`' if v.config else 'task defaults'}{extra}")
+        reuse = f"; runs copied from `{v.reuse}` where its resolved config is the same" if v.reuse else ""
+        out.append(f"- `{v.name}`: `--algo {v.algo}`, config {f'`{v.config}`' if v.config else 'task defaults'}{extra}{reuse}")
     total = 0
     for task in plan.tasks:
         by_variant = {}
@@ -600,7 +655,8 @@ def section(plan, plots=True):
                     "the seeds still running there (linear interpolation on a common grid; a run drops out where it "
                     "stopped), band = min–max, dashed = target."]
     out += ["", f"**Total env steps spent by this plan: {total:,} ({fmt_steps(total)})**, over all of its runs and "
-            "variants: the env steps the tuning itself cost."]
+            "variants: the env steps the tuning itself cost"
+            + (" (runs copied from another plan are not counted: they were spent there)." if any(v.reuse for v in plan.variants) else ".")]
     return "\n".join(out)
 
 

@@ -3,6 +3,7 @@
 import importlib.util
 import json
 import math
+import os
 import pathlib
 import tempfile
 import unittest
@@ -180,3 +181,60 @@ set = {{ "geometry.momentum" = false }}
 
 if __name__ == "__main__":
     unittest.main()
+
+
+class Reuse(unittest.TestCase):
+    """A variant with `reuse` copies another plan's finished run only when `hdca-farm config`
+    resolves this run's flags to the same config (comments aside)."""
+
+    CONFIG = 'task = "Hopper"\nalgo = "ars"\nseed = 1\n[stop]\nmax-env-steps = 5000\n'
+
+    def setUp(self):
+        self.tmp = tempfile.TemporaryDirectory()
+        self.dir = pathlib.Path(self.tmp.name)
+        for name, variant in [("old", '[variants.ars]\nalgo = "ars"\n'),
+                              ("new", '[variants.ars]\nalgo = "ars"\nreuse = "old/ars"\n[variants.x]\nalgo = "hdca"\n')]:
+            (self.dir / f"{name}.toml").write_text(
+                f'name = "{name}"\nreport = "{self.dir}/r.md"\nphase = "tuning"\ntasks = ["Hopper"]\nseeds = [1]\n'
+                f'budget = 5000\nbaseline = "ars"\nout = "{self.dir}/runs/{name}"\n' + variant)
+        self.old, self.new = study.load_plan(self.dir / "old.toml"), study.load_plan(self.dir / "new.toml")
+        src = self.old.run_dir("Hopper", "ars", 1)
+        write_run(src, target=100.0, means=[10, 20], status={"state": "finished", "env_steps": 2000, "verified": None})
+        (src / "config.toml").write_text("# Resolved configuration (written by the old run)\n" + self.CONFIG)
+        # A stand-in for hdca-farm: `config` prints what it was told to (FAKE_CONFIG).
+        fake = self.dir / "fake-farm"
+        fake.write_text('#!/bin/sh\n[ "$1" = config ] || exit 9\nprintf "# Resolved\\n%s" "$FAKE_CONFIG"\n')
+        fake.chmod(0o755)
+        self.saved_bin, study.BIN = study.BIN, fake
+
+    def tearDown(self):
+        study.BIN = self.saved_bin
+        os.environ.pop("FAKE_CONFIG", None)
+        self.tmp.cleanup()
+
+    def reuse(self):
+        v = self.new.variants[0]
+        d = self.new.run_dir("Hopper", "ars", 1)
+        return study.try_reuse(self.new, "Hopper", v, 1, d, {}), d
+
+    def test_the_same_resolved_config_is_copied_and_marked(self):
+        os.environ["FAKE_CONFIG"] = self.CONFIG
+        src, d = self.reuse()
+        self.assertIsNotNone(src)
+        self.assertEqual(json.loads((d / "reused.json").read_text())["plan"], "old")
+        run = study.read_run(d, 1)
+        self.assertTrue(run.done and run.reused)
+        row, spent = study.variant_row(self.new.variants[0], [run], 1)
+        self.assertEqual(spent, 0)  # spent in the other plan, not again here
+        self.assertIn("copied from `old/ars`", row)
+
+    def test_a_different_resolved_config_runs_instead(self):
+        os.environ["FAKE_CONFIG"] = self.CONFIG.replace("5000", "6000")
+        src, d = self.reuse()
+        self.assertIsNone(src)
+        self.assertFalse(d.exists())
+
+    def test_a_bad_reuse_is_refused_by_name(self):
+        (self.dir / "bad.toml").write_text((self.dir / "new.toml").read_text().replace('"old/ars"', '"old"'))
+        with self.assertRaisesRegex(SystemExit, "reuse must be"):
+            study.load_plan(self.dir / "bad.toml")

@@ -134,6 +134,9 @@ enum Command {
     },
     /// Train in this process (no farm): the reference loop, handy for small runs and tests.
     Train(RunArgs),
+    /// Print the resolved config that `start` with the same flags would train with (task
+    /// defaults <- --config <- flags), as it would write it to RUN/config.toml, and exit.
+    Config(RunArgs),
     /// Serve a head on another host with this host's workers (`start --listen` on the head).
     HostAgent(remote::AgentArgs),
     /// Continue a stopped or killed run from its newest checkpoint.
@@ -277,6 +280,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Train(args) => {
             summary::print(&session::start(&args.overrides(), args.run_dir.clone(), Shape::default())?);
+            Ok(())
+        }
+        Command::Config(args) => {
+            quiet_broken_pipe();
+            print!("{}", settings::Settings::resolve(&args.overrides())?.resolved_toml());
             Ok(())
         }
         Command::Resume { run_dir, workers, max_iterations, max_env_steps, force_config } => {

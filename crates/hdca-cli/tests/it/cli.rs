@@ -53,6 +53,24 @@ fn same_seed_gives_same_policy_bytes() {
     assert_eq!(std::fs::read(a.join("policy.json")).unwrap(), std::fs::read(b.join("policy.json")).unwrap());
 }
 
+/// `config` prints exactly the config.toml a run with the same flags writes (scripts/study's
+/// `reuse` relies on it), and names a bad config key as `start` does.
+#[test]
+fn config_prints_what_a_run_writes() {
+    let dir = tmp_dir!("config");
+    let flags =
+        ["--env", "Hopper", "--seed", "7", "--max-iterations", "1", "--candidates", "4", "--max-env-steps", "90000"];
+    let o = run(bin().arg("train").args(flags).arg("--run-dir").arg(&dir));
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = run(bin().arg("config").args(flags));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(String::from_utf8(o.stdout).unwrap(), std::fs::read_to_string(dir.join("config.toml")).unwrap());
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "[hdca]\ncandidate = 3\n").unwrap();
+    let o = run(bin().args(["config", "--env", "Hopper", "--config"]).arg(&bad));
+    assert_user_error(&o, &["bad.toml", "candidate"]);
+}
+
 fn assert_user_error(o: &Output, needles: &[&str]) {
     assert_eq!(o.status.code(), Some(2), "expected exit 2, got {:?}: {}", o.status.code(), stderr(o));
     let e = stderr(o);
