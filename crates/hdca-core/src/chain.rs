@@ -46,9 +46,17 @@ pub(crate) fn propose(opt: &Hdca) -> Proposal {
         noise: None,
         block: Vec::new(),
     };
-    let mut p = pairs_round(opt, 0, &vec![0.0; d]);
+    let mut p = pairs_round(opt, 0, &origin(opt, d));
     p.evals.insert(0, current);
     p
+}
+
+/// o_0: θ itself, or (`screen.chain-carry`) where the last rejected chain ended.
+fn origin(opt: &Hdca, d: usize) -> Vec<f64> {
+    match &opt.state.chain_offset {
+        Some(o) if opt.state.config.screen.chain_carry && o.len() == d => o.clone(),
+        _ => vec![0.0; d],
+    }
 }
 
 /// Round k's N pairs θ + o_k ± ν·δ, as block deltas over every coordinate (the wire carries a
@@ -83,7 +91,7 @@ fn pair_noise(opt: &Hdca, k: u64, p: u64) -> Vec<f64> {
 /// The first round has been answered (and the stop rule applied): take the first step.
 pub(crate) fn start(opt: &mut Hdca, results: &[EvalResult], report: IterationReport) -> IterationReport {
     let d = opt.state.params.len();
-    let c = Chain { offset: vec![0.0; d], steps_done: 0, confirming: false, report };
+    let c = Chain { offset: origin(opt, d), steps_done: 0, confirming: false, report };
     step_then_advance(opt, c, &results[1..])
 }
 
@@ -137,11 +145,20 @@ pub(crate) fn next(opt: &mut Hdca, mut c: Chain, results: &[EvalResult]) -> Iter
     let (cur, cand) = (&results[0], &results[1]);
     if cur.failed || cand.failed {
         c.report.confirmation_failed = true;
+        if cand.failed {
+            opt.state.chain_offset = None; // a candidate that cannot be measured is not continued
+        }
         return opt.finish_iteration(c.report);
     }
-    if confirm::decide(&cfg, &shaped(cur, shift), cand, &mut c.report) {
+    let current = shaped(cur, shift);
+    if confirm::decide(&cfg, &current, cand, &mut c.report) {
         let block: Vec<u32> = (0..c.offset.len() as u32).collect();
         opt.accept(&block, &c.offset, 1);
+        opt.state.chain_offset = None;
+    } else if cfg.screen.chain_carry {
+        // Continue the rejected chain unless the same data say it is worse than θ.
+        let worse = confirm::worse(&cfg, &current, cand);
+        opt.state.chain_offset = if worse { None } else { Some(c.offset) };
     }
     opt.finish_iteration(c.report)
 }

@@ -231,11 +231,16 @@ pub struct ScreenConfig {
     pub confirm_rollouts: usize,
     /// `evaluation = chain-confirm`: ARS steps chained into the iteration's candidate.
     pub chain_steps: usize,
+    /// `evaluation = chain-confirm`: a chain the confirmation rejects is not thrown away. The
+    /// next iteration's chain continues from where it ended (θ + o_K), unless the rejected
+    /// candidate was significantly worse than θ (the mirror test at α), or failed; then it starts
+    /// from θ again. θ still changes only when the test says the candidate is better.
+    pub chain_carry: bool,
 }
 
 impl Default for ScreenConfig {
     fn default() -> Self {
-        Self { rollouts: 1, rounds: 3, confirm_rollouts: 4, chain_steps: 8 }
+        Self { rollouts: 1, rounds: 3, confirm_rollouts: 4, chain_steps: 8, chain_carry: false }
     }
 }
 

@@ -34,3 +34,9 @@ pub(crate) fn decide(cfg: &HdcaConfig, current: &[f64], candidate: &EvalResult, 
     report.confirmation_failed = !report.accepted;
     report.accepted
 }
+
+/// The mirror test on the same data: is the candidate significantly worse than the current
+/// policy at α? (`screen.chain-carry` drops a chain that is.)
+pub(crate) fn worse(cfg: &HdcaConfig, current: &[f64], candidate: &EvalResult) -> bool {
+    paired_test(current, &shaped(candidate, cfg.objective.shift_per_step), cfg.alpha).margin > 0.0
+}

@@ -100,6 +100,7 @@ impl Hdca {
                 last_verified: None,
                 verification_env_steps: 0,
                 gradient: None,
+                chain_offset: None,
             },
             pending: None,
             stage: Stage::First,

@@ -65,4 +65,7 @@ pub struct OptimizerState {
     /// The remembered direction G of the gradient candidates (`geometry.gradient-memory` > 0).
     #[serde(default)]
     pub gradient: Option<Vec<f64>>,
+    /// `screen.chain-carry`: where a rejected chain ended, relative to θ (the next chain's o_0).
+    #[serde(default)]
+    pub chain_offset: Option<Vec<f64>>,
 }

@@ -546,6 +546,75 @@ fn chain_confirm_resumes_mid_iteration_and_survives_faults() {
     }
 }
 
+/// chain-confirm with `screen.chain-carry`: a rejected chain is continued by the next iteration.
+fn carried(seed: u64) -> HdcaConfig {
+    let c = chained(seed);
+    HdcaConfig { screen: ScreenConfig { chain_carry: true, ..c.screen }, ..c }
+}
+
+#[test]
+fn chain_carry_continues_a_rejected_chain_and_drops_a_worse_one() {
+    let never = |_, _, _| false;
+    let (_, a) = run_rounds(&mut Hdca::new(carried(3), vec![0.0; 6], None).unwrap(), &never);
+    let (_, b) = run_rounds(&mut Hdca::new(carried(3), vec![0.0; 6], None).unwrap(), &never);
+    assert_eq!(a, b, "same seed, same policies bit for bit");
+    let last: Vec<f64> = a.last().unwrap().iter().map(|&x| f64::from_bits(x)).collect();
+    assert!(objective(&last) > objective(&[0.0; 6]) + 3.0, "f went from 4 to {}", objective(&last));
+    resumes_mid_iteration_to_the_same_bytes(carried(4), 2);
+
+    // By hand: reject a chain whose candidate merely fails to look better (ties with θ), and
+    // the next iteration's first pairs are centred where it ended, not on θ.
+    let mut opt = Hdca::new(carried(8), vec![0.0; 6], None).unwrap();
+    let ended = loop {
+        let p = opt.ask().unwrap();
+        let mut results = evaluate(&opt, &p, 0.3);
+        if p.confirmation {
+            results[1].returns = results[0].returns.clone(); // no better, no worse
+            let r = opt.tell(&results).unwrap();
+            assert!(!r.accepted);
+            break p.evals[1].deltas.clone();
+        }
+        opt.tell(&results).unwrap();
+    };
+    assert_eq!(opt.params(), &[0.0; 6][..], "θ changes only by an accepted test");
+    assert_eq!(opt.state().chain_offset.as_deref(), Some(&ended[..]));
+    let next = opt.ask().unwrap();
+    let (plus, minus) = (&next.evals[1].deltas, &next.evals[2].deltas);
+    for ((p, m), o) in plus.iter().zip(minus).zip(&ended) {
+        assert!(((p + m) / 2.0 - o).abs() < 1e-12, "the pairs are centred on the carried offset");
+    }
+    // A candidate significantly worse than θ ends the carry: the next chain starts from θ.
+    let mut opt = Hdca::new(carried(8), vec![0.0; 6], None).unwrap();
+    loop {
+        let p = opt.ask().unwrap();
+        let mut results = evaluate(&opt, &p, 0.3);
+        if p.confirmation {
+            results[1].returns.iter_mut().enumerate().for_each(|(k, x)| *x -= 50.0 + k as f64);
+            opt.tell(&results).unwrap();
+            break;
+        }
+        opt.tell(&results).unwrap();
+    }
+    assert_eq!(opt.state().chain_offset, None);
+    let next = opt.ask().unwrap();
+    for (p, m) in next.evals[1].deltas.iter().zip(&next.evals[2].deltas) {
+        assert!((p + m).abs() < 1e-12, "the pairs are centred on θ again");
+    }
+    // Off (the default), a rejected chain is forgotten: the next one starts from θ.
+    let mut opt = Hdca::new(chained(8), vec![0.0; 6], None).unwrap();
+    loop {
+        let p = opt.ask().unwrap();
+        let mut results = evaluate(&opt, &p, 0.3);
+        if p.confirmation {
+            results[1].returns = results[0].returns.clone();
+            opt.tell(&results).unwrap();
+            break;
+        }
+        opt.tell(&results).unwrap();
+    }
+    assert_eq!(opt.state().chain_offset, None);
+}
+
 #[test]
 fn verification_runs_on_seeds_no_training_rollout_used() {
     let mut cfg = sequential(6);

@@ -73,6 +73,8 @@ pub struct ScreenSection {
     pub confirm_rollouts: Option<usize>,
     /// chain-confirm: ARS steps chained into the candidate.
     pub chain_steps: Option<usize>,
+    /// chain-confirm: a rejected chain continues in the next iteration.
+    pub chain_carry: Option<bool>,
 }
 
 /// `[geometry]`: where candidates are drawn.
@@ -293,7 +295,7 @@ impl ConfigFile {
         }
         if let Some(x) = &other.screen {
             let mine = self.screen.get_or_insert_with(Default::default);
-            overlay!(mine, x, rollouts, rounds, confirm_rollouts, chain_steps);
+            overlay!(mine, x, rollouts, rounds, confirm_rollouts, chain_steps, chain_carry);
         }
         if let Some(x) = &other.geometry {
             let mine = self.geometry.get_or_insert_with(Default::default);
@@ -444,6 +446,7 @@ impl Settings {
                     rounds: x.rounds.unwrap_or(d.rounds),
                     confirm_rollouts: x.confirm_rollouts.unwrap_or(d.confirm_rollouts),
                     chain_steps: x.chain_steps.unwrap_or(d.chain_steps),
+                    chain_carry: x.chain_carry.unwrap_or(d.chain_carry),
                 }
             },
             geometry: {
