@@ -675,12 +675,21 @@ def write_report(plan, plots=True):
     return plan.report
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description="Run a study plan (see configs/study/) and write its report section.")
     ap.add_argument("plan")
     ap.add_argument("--report-only", action="store_true", help="only regenerate the report from the runs that exist")
     ap.add_argument("--dry-run", action="store_true", help="print the commands it would run")
     args = ap.parse_args(argv)
+    # A study started in the background (`... &`, nohup) inherits an ignored SIGINT; take it back,
+    # and stop on SIGTERM the same way: the running hdca-farm gets SIGINT, checkpoints and stops,
+    # and the next `scripts/study PLAN` resumes it.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, _interrupt)
     plan = load_plan(args.plan)
     failed = []
     if not args.dry_run:
