@@ -1,8 +1,9 @@
 //! Behaviour of the HDCA/ABCA core on a synthetic noisy objective.
 
 use hdca_core::{
-    Algorithm, ArsConfig, CoreError, EvalResult, Evaluation, Geometry, Hdca, HdcaConfig, Objective, Optimizer,
-    OptimizerState, Proposal, ScreenConfig, StopReason, Termination, VerifyConfig, candidate_params, draws::Stream,
+    Algorithm, ArsConfig, CoreError, EvalResult, Evaluation, Geometry, Hdca, HdcaConfig, IterationReport, Objective,
+    Optimizer, OptimizerState, Proposal, ScreenConfig, StopReason, Termination, VerifyConfig, candidate_params,
+    draws::Stream,
 };
 
 fn config(algorithm: Algorithm, seed: u64) -> HdcaConfig {
@@ -320,17 +321,24 @@ fn run_rounds(opt: &mut Hdca, fail: &dyn Fn(u64, u32, usize) -> bool) -> (Vec<Pr
     (proposals, trace)
 }
 
-#[test]
-fn screen_confirm_is_deterministic_and_improves() {
+/// Two runs of `cfg` from θ = 0 give the same rounds and the same policies bit for bit, and f
+/// rises by more than `gain`; returns the rounds and the policies.
+fn same_bytes_and_better(cfg: HdcaConfig, gain: f64) -> (Vec<Proposal>, Vec<Vec<u64>>) {
     let never = |_, _, _| false;
-    let (pa, a) = run_rounds(&mut Hdca::new(sequential(3), vec![0.0; 6], None).unwrap(), &never);
-    let (pb, b) = run_rounds(&mut Hdca::new(sequential(3), vec![0.0; 6], None).unwrap(), &never);
+    let (pa, a) = run_rounds(&mut Hdca::new(cfg.clone(), vec![0.0; 6], None).unwrap(), &never);
+    let (pb, b) = run_rounds(&mut Hdca::new(cfg, vec![0.0; 6], None).unwrap(), &never);
     assert_eq!(a, b, "same seed, same policies bit for bit");
     assert_eq!(pa, pb, "same seed, same rounds");
+    let last: Vec<f64> = a.last().unwrap().iter().map(|&x| f64::from_bits(x)).collect();
+    assert!(objective(&last) > objective(&[0.0; 6]) + gain, "f went from 4 to {}", objective(&last));
+    (pa, a)
+}
+
+#[test]
+fn screen_confirm_is_deterministic_and_improves() {
+    let (pa, a) = same_bytes_and_better(sequential(3), 2.0);
     let rounds_per_iteration = pa.len() as f64 / (a.len() - 1) as f64;
     assert!(rounds_per_iteration > 2.0, "screening should take several rounds, got {rounds_per_iteration}");
-    let last: Vec<f64> = a.last().unwrap().iter().map(|&x| f64::from_bits(x)).collect();
-    assert!(objective(&last) > objective(&[0.0; 6]) + 2.0, "f went from 4 to {}", objective(&last));
 }
 
 #[test]
@@ -484,13 +492,7 @@ fn chained(seed: u64) -> HdcaConfig {
 
 #[test]
 fn chain_confirm_is_deterministic_improves_and_tests_every_chain() {
-    let never = |_, _, _| false;
-    let (pa, a) = run_rounds(&mut Hdca::new(chained(3), vec![0.0; 6], None).unwrap(), &never);
-    let (pb, b) = run_rounds(&mut Hdca::new(chained(3), vec![0.0; 6], None).unwrap(), &never);
-    assert_eq!(a, b, "same seed, same policies bit for bit");
-    assert_eq!(pa, pb, "same seed, same rounds");
-    let last: Vec<f64> = a.last().unwrap().iter().map(|&x| f64::from_bits(x)).collect();
-    assert!(objective(&last) > objective(&[0.0; 6]) + 3.0, "f went from 4 to {}", objective(&last));
+    let (pa, _) = same_bytes_and_better(chained(3), 3.0);
     // Every iteration that ran to its end: 3 rounds of 4 pairs (the first with the current
     // policy), then the confirmation of one candidate against the current policy on fresh seeds.
     let first = &pa[0];
@@ -554,28 +556,15 @@ fn carried(seed: u64) -> HdcaConfig {
 
 #[test]
 fn chain_carry_continues_a_rejected_chain_and_drops_a_worse_one() {
-    let never = |_, _, _| false;
-    let (_, a) = run_rounds(&mut Hdca::new(carried(3), vec![0.0; 6], None).unwrap(), &never);
-    let (_, b) = run_rounds(&mut Hdca::new(carried(3), vec![0.0; 6], None).unwrap(), &never);
-    assert_eq!(a, b, "same seed, same policies bit for bit");
-    let last: Vec<f64> = a.last().unwrap().iter().map(|&x| f64::from_bits(x)).collect();
-    assert!(objective(&last) > objective(&[0.0; 6]) + 3.0, "f went from 4 to {}", objective(&last));
+    same_bytes_and_better(carried(3), 3.0);
     resumes_mid_iteration_to_the_same_bytes(carried(4), 2);
 
     // By hand: reject a chain whose candidate merely fails to look better (ties with θ), and
     // the next iteration's first pairs are centred where it ended, not on θ.
-    let mut opt = Hdca::new(carried(8), vec![0.0; 6], None).unwrap();
-    let ended = loop {
-        let p = opt.ask().unwrap();
-        let mut results = evaluate(&opt, &p, 0.3);
-        if p.confirmation {
-            results[1].returns = results[0].returns.clone(); // no better, no worse
-            let r = opt.tell(&results).unwrap();
-            assert!(!r.accepted);
-            break p.evals[1].deltas.clone();
-        }
-        opt.tell(&results).unwrap();
-    };
+    let tie = |r: &mut [EvalResult]| r[1].returns = r[0].returns.clone();
+    let (mut opt, conf, r) = to_first_confirmation(carried(8), tie);
+    assert!(!r.accepted);
+    let ended = conf.evals[1].deltas.clone();
     assert_eq!(opt.params(), &[0.0; 6][..], "θ changes only by an accepted test");
     assert_eq!(opt.state().chain_offset.as_deref(), Some(&ended[..]));
     let next = opt.ask().unwrap();
@@ -584,35 +573,32 @@ fn chain_carry_continues_a_rejected_chain_and_drops_a_worse_one() {
         assert!(((p + m) / 2.0 - o).abs() < 1e-12, "the pairs are centred on the carried offset");
     }
     // A candidate significantly worse than θ ends the carry: the next chain starts from θ.
-    let mut opt = Hdca::new(carried(8), vec![0.0; 6], None).unwrap();
-    loop {
-        let p = opt.ask().unwrap();
-        let mut results = evaluate(&opt, &p, 0.3);
-        if p.confirmation {
-            results[1].returns.iter_mut().enumerate().for_each(|(k, x)| *x -= 50.0 + k as f64);
-            opt.tell(&results).unwrap();
-            break;
-        }
-        opt.tell(&results).unwrap();
-    }
+    let worse = |r: &mut [EvalResult]| r[1].returns.iter_mut().enumerate().for_each(|(k, x)| *x -= 50.0 + k as f64);
+    let (mut opt, _, _) = to_first_confirmation(carried(8), worse);
     assert_eq!(opt.state().chain_offset, None);
     let next = opt.ask().unwrap();
     for (p, m) in next.evals[1].deltas.iter().zip(&next.evals[2].deltas) {
         assert!((p + m).abs() < 1e-12, "the pairs are centred on θ again");
     }
     // Off (the default), a rejected chain is forgotten: the next one starts from θ.
-    let mut opt = Hdca::new(chained(8), vec![0.0; 6], None).unwrap();
+    let (opt, _, _) = to_first_confirmation(chained(8), tie);
+    assert_eq!(opt.state().chain_offset, None);
+}
+
+/// Run `cfg` up to its first confirmation round, answer it with `tamper` applied to the
+/// results, and return the optimizer, that round and the iteration's report.
+fn to_first_confirmation(cfg: HdcaConfig, tamper: impl Fn(&mut [EvalResult])) -> (Hdca, Proposal, IterationReport) {
+    let mut opt = Hdca::new(cfg, vec![0.0; 6], None).unwrap();
     loop {
         let p = opt.ask().unwrap();
         let mut results = evaluate(&opt, &p, 0.3);
         if p.confirmation {
-            results[1].returns = results[0].returns.clone();
-            opt.tell(&results).unwrap();
-            break;
+            tamper(&mut results);
+            let r = opt.tell(&results).unwrap();
+            return (opt, p, r);
         }
         opt.tell(&results).unwrap();
     }
-    assert_eq!(opt.state().chain_offset, None);
 }
 
 #[test]
