@@ -3,11 +3,14 @@
 //!
 //! One iteration, in ask/tell rounds:
 //! 1. **Chain.** K = `screen.chain-steps` rounds of N = `ars.directions` mirrored pairs around
-//!    θ + o_k (o_0 = 0), one rollout per pair on a seed both halves share, and
+//!    θ + o_k (o_0 = 0, see 3.), one rollout per pair on a seed both halves share, and
 //!    o_{k+1} = o_k + ARS's step from those pairs (top b by max(r⁺, r⁻), scaled by α/(b·σ_R)),
 //!    on the shaped return. The first round also measures the current policy for the stop rule.
 //! 2. **Confirm.** θ + o_K and θ run on `screen.confirm-rollouts` seeds no chain round used. The
 //!    candidate replaces θ only if a one-sided paired t-test at α passes on those data alone.
+//! 3. **Carry** (`screen.chain-carry`, off by default). A rejected chain is not thrown away: the
+//!    next iteration's o_0 is its o_K (kept in the state, so checkpoints carry it), unless the
+//!    mirror test on the same data says the candidate is worse than θ, or it failed to run.
 //!
 //! Why: near Hopper's top a random candidate of any radius is worse, and a single ARS-sized step
 //! improves too little for a few paired rollouts to show it; K steps along ARS's estimates add up
