@@ -386,8 +386,8 @@ def try_reuse(plan, task, v, seed, d, sources):
         print(f"study: reuse {v.reuse}: no plan {plan.path.parent / (src_name + '.toml')}; running instead", file=sys.stderr)
         return None
     src_dir = src.run_dir(task, src_variant, seed)
-    if not runs_archive.is_finished(src_dir) or not (src_dir / "config.toml").is_file():
-        return None
+    if d.exists() or not runs_archive.is_finished(src_dir) or not (src_dir / "config.toml").is_file():
+        return None  # (a folder left by a start that never checkpointed is run again, not mixed)
     argv = [str(BIN), "config", "--env", task, "--algo", v.algo, "--seed", str(seed), "--max-env-steps", str(plan.budget),
             "--max-iterations", "100000"]
     if overlay_path(plan, task, v):
