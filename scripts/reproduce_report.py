@@ -436,6 +436,17 @@ def method_settings(run):
     algo = run.algo
     if algo in ("hdca", "abca"):
         ev = _g(cfg, "hdca", "evaluation", "fixed")
+        if ev == "chain-confirm":
+            # One candidate per iteration, built by ARS steps: n, the block, s and the radii go
+            # unused, so naming them would describe a search that did not run.
+            parts.append(f"chain-confirm evaluation: K = {_g(cfg, 'screen', 'chain-steps')} ARS steps per candidate "
+                         f"(N = {_g(cfg, 'ars', 'directions')} directions, top b = {_g(cfg, 'ars', 'top')}, "
+                         f"step {_g(cfg, 'ars', 'step-size')}, noise {_g(cfg, 'ars', 'noise')}), "
+                         f"{_g(cfg, 'screen', 'confirm-rollouts')} confirmation rollouts, "
+                         f"M = {_g(cfg, 'hdca', 'rollouts')}, α = {_g(cfg, 'hdca', 'alpha')}")
+            if _g(cfg, "screen", "chain-carry", False):
+                parts.append("rejected chains carried on")
+            return finish_settings(cfg, parts)
         parts.append(f"{ev} evaluation, n = {_g(cfg, 'hdca', 'candidates')} candidates, "
                      f"block {_g(cfg, 'hdca', 'block-size')}, s = {_g(cfg, 'hdca', 'search-range')}, "
                      f"M = {_g(cfg, 'hdca', 'rollouts')}, α = {_g(cfg, 'hdca', 'alpha')}")
@@ -454,6 +465,11 @@ def method_settings(run):
     elif algo == "gld":
         parts.append(f"{_g(cfg, 'hdca', 'candidates')} candidates, R = {_g(cfg, 'gld', 'max-radius')}, "
                      f"K = {_g(cfg, 'gld', 'radii')} radii")
+    return finish_settings(cfg, parts)
+
+
+def finish_settings(cfg, parts):
+    """The settings every method shares (shaping, the verified stop, Python workers), joined."""
     shift = _g(cfg, "objective", "shift-per-step", 0.0)
     if shift:
         parts.append(f"training returns shifted by −{shift:g} per step")

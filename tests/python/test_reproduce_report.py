@@ -219,6 +219,22 @@ class Report(Fixture):
                      "training returns shifted by −1 per step", "verified stop over 100 episodes", "Python workers"):
             self.assertIn(part, text)
 
+    def test_chain_settings_name_the_chain_not_the_candidates(self):
+        d = self.out / "Hopper-hdca-paper-seed1"
+        (d / "config.toml").write_text(
+            'task = "HalfCheetah"\nalgo = "hdca"\n[policy]\nkind = "linear"\nnormalize = true\n'
+            '[hdca]\nevaluation = "chain-confirm"\ncandidates = 32\nblock-size = 102\nsearch-range = 0.05\n'
+            'rollouts = 4\nalpha = 0.1\n[screen]\nconfirm-rollouts = 6\nchain-steps = 2\nchain-carry = true\n'
+            '[geometry]\nradii = [0.25, 0.5, 1.0]\n[ars]\nstep-size = 0.02\nnoise = 0.03\ndirections = 32\n'
+            'top = 4\n[verify]\nepisodes = 100\n')
+        text = report.method_settings(report.load_run(d, self.out / "commands"))
+        for part in ("chain-confirm evaluation: K = 2 ARS steps per candidate (N = 32 directions, top b = 4, "
+                     "step 0.02, noise 0.03), 6 confirmation rollouts, M = 4, α = 0.1",
+                     "rejected chains carried on", "verified stop over 100 episodes"):
+            self.assertIn(part, text)
+        for unused in ("candidates", "block", "radii", "s = 0.05"):
+            self.assertNotIn(unused, text)
+
     @unittest.skipUnless(HAVE_MPL, "matplotlib missing")
     def test_files(self):
         self.assertEqual((self.docs / "reproduction.md").read_text(), self.text)
