@@ -202,17 +202,22 @@ class Report(Fixture):
         self.assertIn("- **ARS** (task defaults):", sec)
         self.assertIn("no verified stop", sec)  # GLD seed 2 ran with [verify] episodes = 0
 
-    def test_settings_from_config_and_policy(self):
+    def settings_of(self, config, policy=None):
+        """method_settings of a run whose resolved config.toml (and policy.json) are these."""
         d = self.out / "Hopper-hdca-paper-seed1"
-        (d / "config.toml").write_text(
+        (d / "config.toml").write_text(config)
+        if policy is not None:
+            (d / "policy.json").write_text(json.dumps(policy))
+        return report.method_settings(report.load_run(d, self.out / "commands"))
+
+    def test_settings_from_config_and_policy(self):
+        text = self.settings_of(
             'task = "gym:LunarLanderContinuous-v3"\nalgo = "hdca"\n[policy]\nkind = "mlp"\nhidden = 100\n'
             'normalize = true\n[hdca]\nevaluation = "screen-confirm"\ncandidates = 64\nblock-size = 33\n'
             'search-range = 0.1\nrollouts = 4\nalpha = 0.1\n[screen]\nrounds = 5\nrollouts = 1\n'
-            'confirm-rollouts = 6\n[objective]\nshift-per-step = 1.0\n[verify]\nepisodes = 100\n')
-        (d / "policy.json").write_text(json.dumps({"layers": [{"weight": [[0.0] * 8] * 100, "bias": [0.0] * 100},
-                                                              {"weight": [[0.0] * 100] * 2, "bias": [0.0] * 2}]}))
-        run = report.load_run(d, self.out / "commands")
-        text = report.method_settings(run)
+            'confirm-rollouts = 6\n[objective]\nshift-per-step = 1.0\n[verify]\nepisodes = 100\n',
+            {"layers": [{"weight": [[0.0] * 8] * 100, "bias": [0.0] * 100},
+                        {"weight": [[0.0] * 100] * 2, "bias": [0.0] * 2}]})
         for part in ("MLP 100 policy (1102 parameters), observations normalised",
                      "screen-confirm evaluation, n = 64 candidates, block 33, s = 0.1, M = 4, α = 0.1",
                      "5 screening rounds of 1 rollout(s), 6 confirmation rollouts",
@@ -220,14 +225,12 @@ class Report(Fixture):
             self.assertIn(part, text)
 
     def test_chain_settings_name_the_chain_not_the_candidates(self):
-        d = self.out / "Hopper-hdca-paper-seed1"
-        (d / "config.toml").write_text(
+        text = self.settings_of(
             'task = "HalfCheetah"\nalgo = "hdca"\n[policy]\nkind = "linear"\nnormalize = true\n'
             '[hdca]\nevaluation = "chain-confirm"\ncandidates = 32\nblock-size = 102\nsearch-range = 0.05\n'
             'rollouts = 4\nalpha = 0.1\n[screen]\nconfirm-rollouts = 6\nchain-steps = 2\nchain-carry = true\n'
             '[geometry]\nradii = [0.25, 0.5, 1.0]\n[ars]\nstep-size = 0.02\nnoise = 0.03\ndirections = 32\n'
             'top = 4\n[verify]\nepisodes = 100\n')
-        text = report.method_settings(report.load_run(d, self.out / "commands"))
         for part in ("chain-confirm evaluation: K = 2 ARS steps per candidate (N = 32 directions, top b = 4, "
                      "step 0.02, noise 0.03), 6 confirmation rollouts, M = 4, α = 0.1",
                      "rejected chains carried on", "verified stop over 100 episodes"):
