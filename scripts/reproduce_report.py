@@ -422,6 +422,12 @@ def _g(cfg, section, key, default=None):
     return cfg.get(section, {}).get(key, default)
 
 
+def ars_step(cfg):
+    """ARS's step settings ([ars]), which chain-confirm's chains use too."""
+    return (f"N = {_g(cfg, 'ars', 'directions')} directions, top b = {_g(cfg, 'ars', 'top')}, "
+            f"step {_g(cfg, 'ars', 'step-size')}, noise {_g(cfg, 'ars', 'noise')}")
+
+
 def method_settings(run):
     """What a row's runs were trained with, in words, from the first run's resolved config."""
     cfg = run.cfg
@@ -440,36 +446,28 @@ def method_settings(run):
             # One candidate per iteration, built by ARS steps: n, the block, s and the radii go
             # unused, so naming them would describe a search that did not run.
             parts.append(f"chain-confirm evaluation: K = {_g(cfg, 'screen', 'chain-steps')} ARS steps per candidate "
-                         f"(N = {_g(cfg, 'ars', 'directions')} directions, top b = {_g(cfg, 'ars', 'top')}, "
-                         f"step {_g(cfg, 'ars', 'step-size')}, noise {_g(cfg, 'ars', 'noise')}), "
-                         f"{_g(cfg, 'screen', 'confirm-rollouts')} confirmation rollouts, "
+                         f"({ars_step(cfg)}), {_g(cfg, 'screen', 'confirm-rollouts')} confirmation rollouts, "
                          f"M = {_g(cfg, 'hdca', 'rollouts')}, α = {_g(cfg, 'hdca', 'alpha')}")
             if _g(cfg, "screen", "chain-carry", False):
                 parts.append("rejected chains carried on")
-            return finish_settings(cfg, parts)
-        parts.append(f"{ev} evaluation, n = {_g(cfg, 'hdca', 'candidates')} candidates, "
-                     f"block {_g(cfg, 'hdca', 'block-size')}, s = {_g(cfg, 'hdca', 'search-range')}, "
-                     f"M = {_g(cfg, 'hdca', 'rollouts')}, α = {_g(cfg, 'hdca', 'alpha')}")
-        if ev == "screen-confirm":
-            parts.append(f"{_g(cfg, 'screen', 'rounds')} screening rounds of {_g(cfg, 'screen', 'rollouts')} rollout(s), "
-                         f"{_g(cfg, 'screen', 'confirm-rollouts')} confirmation rollouts")
-        radii = _g(cfg, "geometry", "radii", [1.0])
-        if radii != [1.0]:
-            parts.append("radii " + "/".join(f"{r:g}" for r in radii) + " × s")
+        else:
+            parts.append(f"{ev} evaluation, n = {_g(cfg, 'hdca', 'candidates')} candidates, "
+                         f"block {_g(cfg, 'hdca', 'block-size')}, s = {_g(cfg, 'hdca', 'search-range')}, "
+                         f"M = {_g(cfg, 'hdca', 'rollouts')}, α = {_g(cfg, 'hdca', 'alpha')}")
+            if ev == "screen-confirm":
+                parts.append(f"{_g(cfg, 'screen', 'rounds')} screening rounds of {_g(cfg, 'screen', 'rollouts')} rollout(s), "
+                             f"{_g(cfg, 'screen', 'confirm-rollouts')} confirmation rollouts")
+            radii = _g(cfg, "geometry", "radii", [1.0])
+            if radii != [1.0]:
+                parts.append("radii " + "/".join(f"{r:g}" for r in radii) + " × s")
     elif algo == "ars":
-        parts.append(f"N = {_g(cfg, 'ars', 'directions')} directions, top b = {_g(cfg, 'ars', 'top')}, "
-                     f"step {_g(cfg, 'ars', 'step-size')}, noise {_g(cfg, 'ars', 'noise')}")
+        parts.append(ars_step(cfg))
     elif algo == "es":
         parts.append(f"{_g(cfg, 'es', 'pairs')} antithetic pairs, σ = {_g(cfg, 'es', 'sigma')}, "
                      f"Adam {_g(cfg, 'es', 'learning-rate')}")
     elif algo == "gld":
         parts.append(f"{_g(cfg, 'hdca', 'candidates')} candidates, R = {_g(cfg, 'gld', 'max-radius')}, "
                      f"K = {_g(cfg, 'gld', 'radii')} radii")
-    return finish_settings(cfg, parts)
-
-
-def finish_settings(cfg, parts):
-    """The settings every method shares (shaping, the verified stop, Python workers), joined."""
     shift = _g(cfg, "objective", "shift-per-step", 0.0)
     if shift:
         parts.append(f"training returns shifted by −{shift:g} per step")
