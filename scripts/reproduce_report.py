@@ -405,7 +405,9 @@ SUCCESS_RULE = (
 METHODS_INTRO = (
     "Rows: **HDCA (paper)** is HDCA as in the paper's Algorithm 3 (`configs/paper/<task>.toml`, where the "
     "values the paper does not give are ours) with the verified stop added; **HDCA (ours)** and the baselines "
-    "run with the task defaults (`configs/<task>.toml`). Each task's settings below are read from its runs' "
+    "run with the task defaults (`configs/<task>.toml`), except LunarLander's ARS and ES, whose built-in "
+    "5000 directions would leave about one iteration in the budget: they run with 32 "
+    "(`configs/lunarlander-ars-n32.toml`, `configs/lunarlander-es-n32.toml`). Each task's settings below are read from its runs' "
     "resolved `config.toml` and `policy.json`, so they say what actually ran."
 )
 

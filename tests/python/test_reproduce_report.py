@@ -337,7 +337,13 @@ class DryRun(unittest.TestCase):
             self.assertEqual(la[la.index("--algo") + 1], "ars")
             self.assertEqual(dirs["LunarLander-gld-seed3"][dirs["LunarLander-gld-seed3"].index("--max-env-steps") + 1], "5000000")
             overlays = [c for c in self.commands(stdout) if "--overlay" in c]
-            self.assertEqual(len(overlays), 3)  # once per paper row
+            self.assertEqual(len(overlays), 5)  # once per paper row, and LunarLander's ars and es rows
+            for m in ("ars", "es"):
+                ov = next(c for c in overlays if c[c.index("--overlay") + 1].endswith(f"LunarLander-{m}.toml"))
+                self.assertIn(str(ROOT / f"configs/lunarlander-{m}-n32.toml"), ov)
+                row = dirs[f"LunarLander-{m}-seed2"]
+                self.assertEqual(row[row.index("--config") + 1], str(out / "overlays" / f"LunarLander-{m}.toml"))
+            self.assertNotIn("--config", dirs["LunarLander-gld-seed1"])
             ars_ov = next(c for c in overlays if "LunarLander-ars-paper.toml" in c[c.index("--overlay") + 1])
             self.assertIn(str(ROOT / "configs/lunarlander-linear.toml"), ars_ov)
             self.assertIn("verify.episodes=100", ars_ov)
