@@ -625,6 +625,7 @@ mod tests {
                     "lunarlander-ars-n32.toml",
                     "lunarlander-ars-n5000-scaled.toml",
                     "lunarlander-crn-confirm.toml",
+                    "lunarlander-es-n32.toml",
                     "lunarlander-linear.toml",
                 ],
             ),
