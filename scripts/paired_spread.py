@@ -14,7 +14,9 @@ block is every coordinate.
     python scripts/paired_spread.py RUN/policy.json --env gym:LunarLanderContinuous-v3 \
         --radii 0.01,0.03,0.05 --copies 3 --episodes 100
 
-Needs the provisioned environment (`eval "$(scripts/provision --env)"`) for Python tasks.
+By default it runs `scripts/hdca-farm`, which provisions and builds as needed; `--bin` runs a
+given binary instead (then the provisioned environment, `eval "$(scripts/provision --env)"`,
+must be set).
 """
 
 import argparse
@@ -74,7 +76,7 @@ def main(argv=None):
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=7, help="the episodes' seed (eval --seed)")
     ap.add_argument("--perturb-seed", type=int, default=1, help="seed of the perturbations")
-    ap.add_argument("--bin", default=str(ROOT / "target/release/hdca-farm"), help="the hdca-farm binary")
+    ap.add_argument("--bin", default=str(ROOT / "scripts/hdca-farm"), help="the hdca-farm to run (default: scripts/hdca-farm)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     args = ap.parse_args(argv)
     try:
