@@ -12,6 +12,11 @@
 //!    next iteration's o_0 is its o_K (kept in the state, so checkpoints carry it), unless the
 //!    mirror test on the same data says the candidate is worse than θ, or it failed to run.
 //!
+//! 4. **Statistics** (`screen.chain-merge-stats`, off by default). Each round's observation
+//!    statistics are merged into the run's when the round is answered, as ARS merges after each
+//!    step, so the next round and the confirmation (θ too) run under the newest normalisation.
+//!    Off, the iteration's rounds all run under the statistics it began with.
+//!
 //! Why: near Hopper's top a random candidate of any radius is worse, and a single ARS-sized step
 //! improves too little for a few paired rollouts to show it; K steps along ARS's estimates add up
 //! to an improvement the test can see. As in [`crate::screen`], the confirmation data are
@@ -102,6 +107,9 @@ pub(crate) fn start(opt: &mut Hdca, results: &[EvalResult], report: IterationRep
 /// complete pair does not move the chain), then the next round.
 fn step_then_advance(opt: &mut Hdca, mut c: Chain, results: &[EvalResult]) -> IterationReport {
     let cfg = opt.state.config.clone();
+    if cfg.screen.chain_merge_stats {
+        opt.merge_round_stats();
+    }
     let shift = cfg.objective.shift_per_step;
     let (mut rp, mut rm, mut noise) = (Vec::new(), Vec::new(), Vec::new());
     debug_assert_eq!(results.len(), 2 * cfg.ars.directions);

@@ -236,11 +236,23 @@ pub struct ScreenConfig {
     /// candidate was significantly worse than θ (the mirror test at α), or failed; then it starts
     /// from θ again. θ still changes only when the test says the candidate is better.
     pub chain_carry: bool,
+    /// `evaluation = chain-confirm`: merge each round's observation statistics into the run's
+    /// as soon as the round is answered, as ARS does after each step, so the next chain round and
+    /// the confirmation run under the newest normalisation. Off: an iteration's rounds all run
+    /// under the statistics it began with, merged when it ends.
+    pub chain_merge_stats: bool,
 }
 
 impl Default for ScreenConfig {
     fn default() -> Self {
-        Self { rollouts: 1, rounds: 3, confirm_rollouts: 4, chain_steps: 8, chain_carry: false }
+        Self {
+            rollouts: 1,
+            rounds: 3,
+            confirm_rollouts: 4,
+            chain_steps: 8,
+            chain_carry: false,
+            chain_merge_stats: false,
+        }
     }
 }
 

@@ -60,7 +60,8 @@ pub trait Optimizer {
     fn tell(&mut self, results: &[EvalResult]) -> Result<IterationReport, CoreError>;
     /// Current parameters θ^i.
     fn params(&self) -> &[f64];
-    /// Observation statistics the next proposal's policies use (frozen for the iteration).
+    /// Observation statistics the next proposal's policies use (frozen for the iteration, except
+    /// with `screen.chain-merge-stats`, which merges each chain round's when it is answered).
     fn obs_stats(&self) -> Option<&RunningStats>;
     /// Serialisable snapshot.
     fn state(&self) -> OptimizerState;
@@ -270,23 +271,39 @@ impl Hdca {
         report
     }
 
-    fn fill_spent(&mut self, report: &mut IterationReport) {
-        let spent = std::mem::take(&mut self.spent);
+    /// Merge the statistics of the rounds answered so far into the run's, in round order, now
+    /// rather than when the iteration ends (`screen.chain-merge-stats`): the next round's
+    /// policies, θ's included, then run under the newer normalisation.
+    pub(crate) fn merge_round_stats(&mut self) {
+        let stats = std::mem::take(&mut self.spent.stats);
+        self.apply_stats(&stats);
+    }
+
+    /// Merge rounds' statistics into the run's (unless frozen), re-expressing the first layer
+    /// when `reexpress` asks for it.
+    fn apply_stats(&mut self, stats: &[RunningStats]) {
         let st = &mut self.state;
         let hdca = matches!(st.config.algorithm, Algorithm::Hdca | Algorithm::Abca);
         let frozen = hdca && st.config.normalize_until.is_some_and(|n| st.iteration >= n);
         if let Some(own) = st.obs_stats.as_mut()
             && !frozen
+            && !stats.is_empty()
         {
             let layer = st.config.reexpress.filter(|_| hdca);
             let before = layer.map(|_| (own.mean.clone(), own.std()));
-            for r in &spent.stats {
+            for r in stats {
                 own.merge(r);
             }
             if let (Some(layer), Some((mean, std))) = (layer, before) {
                 reexpress(&mut st.params, layer, (&mean, &std), (&own.mean, &own.std()));
             }
         }
+    }
+
+    fn fill_spent(&mut self, report: &mut IterationReport) {
+        let spent = std::mem::take(&mut self.spent);
+        self.apply_stats(&spent.stats);
+        let st = &mut self.state;
         report.iteration_env_steps = spent.env_steps;
         report.failed_evaluations = spent.failed;
         report.sim_warnings = spent.sim_warnings;

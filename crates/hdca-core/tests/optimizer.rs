@@ -2,8 +2,8 @@
 
 use hdca_core::{
     Algorithm, ArsConfig, CoreError, EvalResult, Evaluation, Geometry, Hdca, HdcaConfig, IterationReport, Objective,
-    Optimizer, OptimizerState, Proposal, ScreenConfig, StopReason, Termination, VerifyConfig, candidate_params,
-    draws::Stream,
+    Optimizer, OptimizerState, Proposal, RunningStats, ScreenConfig, StopReason, Termination, VerifyConfig,
+    candidate_params, draws::Stream,
 };
 
 fn config(algorithm: Algorithm, seed: u64) -> HdcaConfig {
@@ -583,6 +583,72 @@ fn chain_carry_continues_a_rejected_chain_and_drops_a_worse_one() {
     // Off (the default), a rejected chain is forgotten: the next one starts from θ.
     let (opt, _, _) = to_first_confirmation(chained(8), tie);
     assert_eq!(opt.state().chain_offset, None);
+}
+
+#[test]
+fn chain_merge_stats_moves_the_normalisation_between_rounds_only_when_asked() {
+    // Results with observation statistics drawn from each request's first seed.
+    let with_stats = |opt: &Hdca, p: &Proposal| -> Vec<EvalResult> {
+        let mut results = evaluate(opt, p, 0.3);
+        for (r, e) in results.iter_mut().zip(&p.evals) {
+            let x = Stream::from_key(e.seeds[0] ^ 0x5eed).normal();
+            r.obs_stats = Some(RunningStats { count: 10, mean: vec![x, 2.0 * x], m2: vec![1.0 + x * x, 3.0] });
+        }
+        results
+    };
+    // The statistics' count each round runs under, per iteration, and the run's after 3 iterations.
+    let trace = |merge: bool| {
+        let mut cfg = carried(7);
+        cfg.screen.chain_merge_stats = merge;
+        let mut opt = Hdca::new(cfg, vec![0.0; 6], Some(2)).unwrap();
+        let mut seen: Vec<Vec<u64>> = Vec::new();
+        while opt.iteration() < 3 {
+            let p = opt.ask().unwrap();
+            let i = opt.iteration() as usize;
+            seen.resize(i + 1, Vec::new());
+            seen[i].push(opt.obs_stats().unwrap().count);
+            opt.tell(&with_stats(&opt, &p)).unwrap();
+        }
+        (seen, opt.state())
+    };
+    let (off, end_off) = trace(false);
+    let (on, end_on) = trace(true);
+    assert!(
+        off.iter().all(|it| it.len() == 4 && it.iter().all(|&c| c == it[0])),
+        "off: one normalisation per iteration {off:?}"
+    );
+    assert!(
+        on.iter().all(|it| it.len() == 4 && it.windows(2).all(|w| w[1] > w[0])),
+        "on: newer after every round {on:?}"
+    );
+    // Merging early changes when statistics arrive, not what they add up to (the same order).
+    assert_eq!(end_on.obs_stats, end_off.obs_stats);
+    // and the proposals do not depend on the statistics, so the same results give the same θ.
+    assert_eq!(end_on.params, end_off.params);
+
+    // Stopped inside iteration 2 (its first rounds' statistics already merged) and resumed from
+    // the checkpoint of iteration 2's start: the rounds run again and end in the same bytes.
+    let mut cfg = carried(7);
+    cfg.screen.chain_merge_stats = true;
+    let mut opt = Hdca::new(cfg, vec![0.0; 6], Some(2)).unwrap();
+    let mut checkpoint = opt.state();
+    loop {
+        let p = opt.ask().unwrap();
+        let r = opt.tell(&with_stats(&opt, &p)).unwrap();
+        if !r.round_pending {
+            checkpoint = opt.state();
+        } else if checkpoint.iteration == 2 {
+            break;
+        }
+    }
+    assert_ne!(opt.state().obs_stats, checkpoint.obs_stats, "stopped after a merge inside the iteration");
+    let json = serde_json::to_string(&checkpoint).unwrap();
+    let mut resumed = Hdca::restore(serde_json::from_str(&json).unwrap()).unwrap();
+    while resumed.iteration() < 3 {
+        let p = resumed.ask().unwrap();
+        resumed.tell(&with_stats(&resumed, &p)).unwrap();
+    }
+    assert_eq!(resumed.state(), end_on);
 }
 
 /// Run `cfg` up to its first confirmation round, answer it with `tamper` applied to the

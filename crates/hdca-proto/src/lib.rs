@@ -73,7 +73,9 @@ pub struct InHeader {
     pub protocol: u32,
     /// [`MSG_POLICY`], [`MSG_JOB`] or [`MSG_SHUTDOWN`].
     pub kind: u32,
-    /// Policy version the message belongs to (jobs name the version they need).
+    /// Policy version the message belongs to (jobs name the version they need). The supervisor
+    /// starts a new version whenever θ or its normalisation changes, also between the rounds of
+    /// one iteration; workers only compare versions for equality.
     pub version: u64,
     /// Job id (unique within a run).
     pub job_id: u64,

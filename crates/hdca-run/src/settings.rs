@@ -75,6 +75,8 @@ pub struct ScreenSection {
     pub chain_steps: Option<usize>,
     /// chain-confirm: a rejected chain continues in the next iteration.
     pub chain_carry: Option<bool>,
+    /// chain-confirm: each round's observation statistics are merged when it is answered.
+    pub chain_merge_stats: Option<bool>,
 }
 
 /// `[geometry]`: where candidates are drawn.
@@ -295,7 +297,7 @@ impl ConfigFile {
         }
         if let Some(x) = &other.screen {
             let mine = self.screen.get_or_insert_with(Default::default);
-            overlay!(mine, x, rollouts, rounds, confirm_rollouts, chain_steps, chain_carry);
+            overlay!(mine, x, rollouts, rounds, confirm_rollouts, chain_steps, chain_carry, chain_merge_stats);
         }
         if let Some(x) = &other.geometry {
             let mine = self.geometry.get_or_insert_with(Default::default);
@@ -447,6 +449,7 @@ impl Settings {
                     confirm_rollouts: x.confirm_rollouts.unwrap_or(d.confirm_rollouts),
                     chain_steps: x.chain_steps.unwrap_or(d.chain_steps),
                     chain_carry: x.chain_carry.unwrap_or(d.chain_carry),
+                    chain_merge_stats: x.chain_merge_stats.unwrap_or(d.chain_merge_stats),
                 }
             },
             geometry: {

@@ -191,3 +191,45 @@ fn dense_baseline_jobs_give_identical_bytes_on_the_farm() {
         assert!(out[0] == out[1], "{algo}: farm and in-process policies differ");
     }
 }
+
+#[test]
+fn chain_rounds_with_merged_statistics_reach_every_worker() {
+    // `screen.chain-merge-stats` changes the normalisation between rounds of one iteration: the
+    // farm must send the new policy (θ with the newer statistics) before a round's jobs, or its
+    // workers would run the round with the statistics of the round before and differ from the
+    // in-process trainer.
+    let cfg_dir = tmp!("merge-cfg");
+    std::fs::create_dir_all(&cfg_dir).unwrap();
+    let overlay = |merge: bool| {
+        let path = cfg_dir.join(format!("merge-{merge}.toml"));
+        std::fs::write(
+            &path,
+            format!(
+                "[hdca]\nevaluation = \"chain-confirm\"\n[screen]\nchain-steps = 3\nchain-carry = true\n\
+                 confirm-rollouts = 2\nchain-merge-stats = {merge}\n[ars]\ndirections = 4\ntop = 2\n"
+            ),
+        )
+        .unwrap();
+        path
+    };
+    let run = |cmd: &[&str], merge: bool, name: &str| -> Vec<u8> {
+        let dir = tmp!(name);
+        let o = bin()
+            .args(["--log-level", "warn"])
+            .args(cmd)
+            .args(["--env", "Hopper", "--max-iterations", "3", "--config"])
+            .arg(overlay(merge))
+            .arg("--run-dir")
+            .arg(&dir)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{name}: {}", String::from_utf8_lossy(&o.stderr));
+        assert_eq!(metrics(&dir).iter().map(|m| m["rounds"].as_u64().unwrap()).min(), Some(4), "{name}");
+        std::fs::read(dir.join("policy.json")).unwrap()
+    };
+    let farm = run(&["start", "--workers", "2"], true, "merge-w2");
+    let inproc = run(&["train"], true, "merge-inproc");
+    assert!(farm == inproc, "the farm's policy differs from the in-process trainer's");
+    let unmerged = run(&["train"], false, "merge-off");
+    assert!(unmerged != inproc, "merging the statistics per round changed nothing");
+}

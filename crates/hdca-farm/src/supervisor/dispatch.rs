@@ -52,7 +52,14 @@ impl Expect {
 }
 
 /// The job message for request `req` of `proposal`.
-fn job_message(proposal: &Proposal, req: usize, job_id: u64, n_params: usize, normalize: bool) -> (InHeader, Vec<u64>) {
+fn job_message(
+    proposal: &Proposal,
+    req: usize,
+    job: (u64, u64),
+    n_params: usize,
+    normalize: bool,
+) -> (InHeader, Vec<u64>) {
+    let (job_id, version) = job;
     let e = &proposal.evals[req];
     let block: &[u32] = e.block_in(proposal);
     let (dense, words) = match &e.noise {
@@ -62,7 +69,7 @@ fn job_message(proposal: &Proposal, req: usize, job_id: u64, n_params: usize, no
     let h = InHeader {
         protocol: PROTOCOL_VERSION,
         kind: MSG_JOB,
-        version: proposal.iteration,
+        version,
         job_id,
         iteration: proposal.iteration,
         n_params: n_params as u32,
@@ -76,6 +83,20 @@ fn job_message(proposal: &Proposal, req: usize, job_id: u64, n_params: usize, no
 }
 
 impl Farm {
+    /// The version workers know the policy of a round by (θ and its normalisation): a new one
+    /// whenever the iteration, θ or the normalisation changes, so a worker never evaluates a
+    /// round's jobs with an earlier round's policy. The rounds of an iteration usually share
+    /// both; with `screen.chain-merge-stats` the statistics move between them.
+    fn policy_version(&mut self, iteration: u64, params: &[f64], norm: Option<&Normalizer>) -> u64 {
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<u64>>();
+        let key = (iteration, bits(params), norm.map(|n| (bits(&n.mean), bits(&n.std))));
+        if self.policy_key.as_ref() != Some(&key) {
+            self.policy_key = Some(key);
+            self.policy_version += 1;
+        }
+        self.policy_version
+    }
+
     /// Evaluate every request of `proposal` on the farm; results come back in request order.
     pub fn evaluate(
         &mut self,
@@ -83,7 +104,7 @@ impl Farm {
         params: &[f64],
         norm: Option<&Normalizer>,
     ) -> Result<Vec<EvalResult>, FarmError> {
-        let version = proposal.iteration;
+        let version = self.policy_version(proposal.iteration, params, norm);
         // Encoded only if some worker or host lacks this version (once per version, not per job).
         let mut policy_words: Option<Vec<u64>> = None;
         let policy_header = InHeader {
@@ -145,7 +166,7 @@ impl Farm {
                     }
                     let job_id = self.next_job;
                     self.next_job += 1;
-                    let (h, words) = job_message(proposal, req, job_id, params.len(), normalize);
+                    let (h, words) = job_message(proposal, req, (job_id, version), params.len(), normalize);
                     if let Err(e) = send_words(&slot.publisher, h, &words) {
                         queue.push_front(req);
                         unreachable.push((si, e.to_string()));
@@ -195,7 +216,7 @@ impl Farm {
                         }
                         let job_id = self.next_job;
                         self.next_job += 1;
-                        batch.push(job_message(proposal, req, job_id, params.len(), normalize));
+                        batch.push(job_message(proposal, req, (job_id, version), params.len(), normalize));
                         placed.push(InFlight { job: job_id, request: req });
                     }
                     if batch.is_empty() {

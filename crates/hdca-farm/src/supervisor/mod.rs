@@ -103,9 +103,17 @@ pub struct Farm {
     attempts: Vec<u32>,
     /// Lost hosts per request of the current proposal (see [`MAX_HOST_LOSSES`]).
     host_losses: Vec<u32>,
+    /// The policy the workers were last sent jobs for: iteration, θ's and the normalisation's
+    /// bits ([`Farm::policy_version`]).
+    policy_key: Option<PolicyKey>,
+    /// Its version, counted from 1 (a worker's `None` matches no version).
+    policy_version: u64,
     /// Called with (results in, requests) as an iteration's results arrive.
     pub progress: Option<Box<dyn FnMut(usize, usize)>>,
 }
+
+/// What identifies a round's policy: iteration, θ's bits, the normalisation's bits.
+type PolicyKey = (u64, Vec<u64>, Option<(Vec<u64>, Vec<u64>)>);
 
 /// A session's worker events (metrics.jsonl `workers`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
@@ -163,6 +171,8 @@ impl Farm {
             next_job: 0,
             jobs_sent: 0,
             policies_sent: 0,
+            policy_key: None,
+            policy_version: 0,
             failed_evaluations: 0,
             attached_results: 0,
             attempts: Vec::new(),
