@@ -17,6 +17,10 @@
 //!    step, so the next round and the confirmation (θ too) run under the newest normalisation.
 //!    Off, the iteration's rounds all run under the statistics it began with.
 //!
+//! 5. **Step size** (`screen.chain-shrink` < 1, off by default). A chain the confirmation finds
+//!    significantly worse than θ shortens the next chains' ARS steps by that factor; an
+//!    acceptance lengthens them again, up to `ars.step-size`.
+//!
 //! Why: near Hopper's top a random candidate of any radius is worse, and a single ARS-sized step
 //! improves too little for a few paired rollouts to show it; K steps along ARS's estimates add up
 //! to an improvement the test can see. As in [`crate::screen`], the confirmation data are
@@ -124,7 +128,8 @@ fn step_then_advance(opt: &mut Hdca, mut c: Chain, results: &[EvalResult]) -> It
         noise.push(pair_noise(opt, c.steps_done as u64, p as u64));
     }
     if !rp.is_empty() {
-        let step = crate::ars::step(&cfg.ars, &rp, &rm, &noise);
+        let ars = crate::ars::ArsConfig { step_size: cfg.ars.step_size * scale(opt), ..cfg.ars.clone() };
+        let step = crate::ars::step(&ars, &rp, &rm, &noise);
         c.offset.iter_mut().zip(&step).for_each(|(o, s)| *o += s);
     }
     c.steps_done += 1;
@@ -162,14 +167,32 @@ pub(crate) fn next(opt: &mut Hdca, mut c: Chain, results: &[EvalResult]) -> Iter
         return opt.finish_iteration(c.report);
     }
     let current = shaped(cur, shift);
+    let shrink = cfg.screen.chain_shrink;
     if confirm::decide(&cfg, &current, cand, &mut c.report) {
         let block: Vec<u32> = (0..c.offset.len() as u32).collect();
         opt.accept(&block, &c.offset, 1);
         opt.state.chain_offset = None;
-    } else if cfg.screen.chain_carry {
-        // Continue the rejected chain unless the same data say it is worse than θ.
+        if shrink < 1.0 {
+            opt.state.chain_scale = Some((scale(opt) / shrink).min(1.0));
+        }
+    } else if cfg.screen.chain_carry || shrink < 1.0 {
+        // Continue the rejected chain unless the same data say it is worse than θ; a worse one
+        // also shortens the next chains' steps.
         let worse = confirm::worse(&cfg, &current, cand);
-        opt.state.chain_offset = if worse { None } else { Some(c.offset) };
+        if cfg.screen.chain_carry {
+            opt.state.chain_offset = if worse { None } else { Some(c.offset) };
+        }
+        if worse && shrink < 1.0 {
+            opt.state.chain_scale = Some((scale(opt) * shrink).max(MIN_SCALE));
+        }
     }
     opt.finish_iteration(c.report)
+}
+
+/// The smallest step-size multiple `screen.chain-shrink` goes down to.
+const MIN_SCALE: f64 = 0.05;
+
+/// The current chains' ARS step size as a multiple of `ars.step-size`.
+fn scale(opt: &Hdca) -> f64 {
+    opt.state.chain_scale.unwrap_or(1.0)
 }

@@ -241,6 +241,12 @@ pub struct ScreenConfig {
     /// the confirmation run under the newest normalisation. Off: an iteration's rounds all run
     /// under the statistics it began with, merged when it ends.
     pub chain_merge_stats: bool,
+    /// `evaluation = chain-confirm`: after a chain the confirmation finds significantly worse
+    /// than θ (the mirror test at α), the next chains' ARS step size is multiplied by this; after
+    /// an acceptance it is divided by it again, never above `ars.step-size`, never below 1/20 of
+    /// it. 1 (the default) keeps the step size fixed. The test's verdict is the trust signal
+    /// ARS itself lacks: a step that made things worse was too long for where θ is.
+    pub chain_shrink: f64,
 }
 
 impl Default for ScreenConfig {
@@ -252,6 +258,7 @@ impl Default for ScreenConfig {
             chain_steps: 8,
             chain_carry: false,
             chain_merge_stats: false,
+            chain_shrink: 1.0,
         }
     }
 }
@@ -428,6 +435,10 @@ impl HdcaConfig {
             }
             if !self.reevaluate_current {
                 return bad("evaluation", "chain-confirm needs reevaluate-current = true".into());
+            }
+            let shrink = self.screen.chain_shrink;
+            if !(shrink > 0.0 && shrink <= 1.0) {
+                return bad("screen.chain-shrink", format!("must be in (0, 1], got {shrink}"));
             }
         }
         let g = &self.geometry;

@@ -102,6 +102,7 @@ impl Hdca {
                 verification_env_steps: 0,
                 gradient: None,
                 chain_offset: None,
+                chain_scale: None,
             },
             pending: None,
             stage: Stage::First,

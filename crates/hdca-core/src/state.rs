@@ -68,4 +68,8 @@ pub struct OptimizerState {
     /// `screen.chain-carry`: where a rejected chain ended, relative to θ (the next chain's o_0).
     #[serde(default)]
     pub chain_offset: Option<Vec<f64>>,
+    /// `screen.chain-shrink`: the next chain's ARS step size as a multiple of `ars.step-size`
+    /// (None: 1).
+    #[serde(default)]
+    pub chain_scale: Option<f64>,
 }

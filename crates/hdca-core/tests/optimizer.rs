@@ -651,6 +651,77 @@ fn chain_merge_stats_moves_the_normalisation_between_rounds_only_when_asked() {
     assert_eq!(resumed.state(), end_on);
 }
 
+#[test]
+fn chain_shrink_shortens_steps_after_a_worse_chain_and_lengthens_them_after_an_acceptance() {
+    let shrinking = |seed: u64, f: f64| {
+        let c = carried(seed);
+        HdcaConfig { screen: ScreenConfig { chain_shrink: f, ..c.screen }, ..c }
+    };
+    same_bytes_and_better(shrinking(3, 0.5), 3.0);
+    resumes_mid_iteration_to_the_same_bytes(shrinking(4, 0.5), 2);
+
+    // A worse chain halves the next chains' steps; a tie leaves them; off, nothing is kept.
+    let worse = |r: &mut [EvalResult]| r[1].returns.iter_mut().enumerate().for_each(|(k, x)| *x -= 50.0 + k as f64);
+    let tie = |r: &mut [EvalResult]| r[1].returns = r[0].returns.clone();
+    let (opt, _, _) = to_first_confirmation(shrinking(8, 0.5), worse);
+    assert_eq!(opt.state().chain_scale, Some(0.5));
+    let (opt, _, _) = to_first_confirmation(shrinking(8, 0.5), tie);
+    assert_eq!(opt.state().chain_scale, None);
+    let (opt, _, _) = to_first_confirmation(carried(8), worse);
+    assert_eq!(opt.state().chain_scale, None, "chain-shrink = 1 keeps the step fixed");
+    // An acceptance doubles it back, never above the configured step; the floor is 1/20.
+    let better = |r: &mut [EvalResult]| r[1].returns.iter_mut().enumerate().for_each(|(k, x)| *x += 50.0 + k as f64);
+    let accept_from = |scale: f64| {
+        let mut opt = Hdca::new(shrinking(8, 0.5), vec![0.0; 6], None).unwrap();
+        let mut st = opt.state();
+        st.chain_scale = Some(scale);
+        opt = Hdca::restore(st).unwrap();
+        loop {
+            let p = opt.ask().unwrap();
+            let mut results = evaluate(&opt, &p, 0.3);
+            if p.confirmation {
+                better(&mut results);
+                assert!(opt.tell(&results).unwrap().accepted);
+                return opt.state().chain_scale;
+            }
+            opt.tell(&results).unwrap();
+        }
+    };
+    assert_eq!(accept_from(0.25), Some(0.5));
+    assert_eq!(accept_from(0.75), Some(1.0));
+
+    // The chain's offset is the ARS step at that size: with one chain step, half the scale gives
+    // half the candidate on the same data.
+    let one_step = |scale: Option<f64>| {
+        let c = shrinking(9, 0.5);
+        let cfg = HdcaConfig { screen: ScreenConfig { chain_steps: 1, ..c.screen }, ..c };
+        let mut st = Hdca::new(cfg, vec![0.0; 6], None).unwrap().state();
+        st.chain_scale = scale;
+        let (_, conf, _) = {
+            let mut opt = Hdca::restore(st).unwrap();
+            loop {
+                let p = opt.ask().unwrap();
+                let results = evaluate(&opt, &p, 0.3);
+                let r = opt.tell(&results).unwrap();
+                if p.confirmation {
+                    break (opt, p, r);
+                }
+            }
+        };
+        conf.evals[1].deltas.clone()
+    };
+    let (full, half) = (one_step(None), one_step(Some(0.5)));
+    assert!(full.iter().any(|x| *x != 0.0));
+    for (f, h) in full.iter().zip(&half) {
+        assert!((f / 2.0 - h).abs() <= 1e-12 * f.abs().max(1e-300), "{f} vs {h}");
+    }
+
+    for bad in [0.0, 1.5, f64::NAN] {
+        let err = Hdca::new(shrinking(1, bad), vec![0.0; 6], None).unwrap_err().to_string();
+        assert!(err.contains("screen.chain-shrink"), "{err}");
+    }
+}
+
 /// Run `cfg` up to its first confirmation round, answer it with `tamper` applied to the
 /// results, and return the optimizer, that round and the iteration's report.
 fn to_first_confirmation(cfg: HdcaConfig, tamper: impl Fn(&mut [EvalResult])) -> (Hdca, Proposal, IterationReport) {

@@ -77,6 +77,8 @@ pub struct ScreenSection {
     pub chain_carry: Option<bool>,
     /// chain-confirm: each round's observation statistics are merged when it is answered.
     pub chain_merge_stats: Option<bool>,
+    /// chain-confirm: step-size factor after a chain that tested worse (1 = fixed).
+    pub chain_shrink: Option<f64>,
 }
 
 /// `[geometry]`: where candidates are drawn.
@@ -297,7 +299,17 @@ impl ConfigFile {
         }
         if let Some(x) = &other.screen {
             let mine = self.screen.get_or_insert_with(Default::default);
-            overlay!(mine, x, rollouts, rounds, confirm_rollouts, chain_steps, chain_carry, chain_merge_stats);
+            overlay!(
+                mine,
+                x,
+                rollouts,
+                rounds,
+                confirm_rollouts,
+                chain_steps,
+                chain_carry,
+                chain_merge_stats,
+                chain_shrink
+            );
         }
         if let Some(x) = &other.geometry {
             let mine = self.geometry.get_or_insert_with(Default::default);
@@ -450,6 +462,7 @@ impl Settings {
                     chain_steps: x.chain_steps.unwrap_or(d.chain_steps),
                     chain_carry: x.chain_carry.unwrap_or(d.chain_carry),
                     chain_merge_stats: x.chain_merge_stats.unwrap_or(d.chain_merge_stats),
+                    chain_shrink: x.chain_shrink.unwrap_or(d.chain_shrink),
                 }
             },
             geometry: {
