@@ -205,31 +205,42 @@ fn common_random_numbers_find_real_improvements_more_often() {
 #[test]
 fn chain_carry_keeps_false_acceptance_at_or_below_alpha_across_iterations() {
     // With `screen.chain-carry` a rejected chain goes on in the next iteration, so a candidate
-    // is built from earlier iterations' data too. Each confirmation's seeds are still fresh, so
-    // every decision taken at the optimum (until the first acceptance moves θ off it) accepts a
-    // worse candidate with probability at most α.
+    // is built from earlier iterations' data too (and with `screen.chain-shrink`, its step size
+    // as well). Each confirmation's seeds are still fresh, so every decision taken at the
+    // optimum (until the first acceptance moves θ off it) accepts a worse candidate with
+    // probability at most α.
     let task = NoisyQuadratic { optimum: vec![0.5; 6], noise: 1.0, shared: 0.7 };
-    let (mut decisions, mut false_accepts, mut carried) = (0u64, 0u64, 0u64);
-    for seed in 0..1000 {
-        let mut cfg = chain_config(seed, 1e-3);
-        cfg.screen.chain_carry = true;
-        cfg.termination.max_iterations = Some(3);
-        let mut opt = Hdca::new(cfg, task.optimum.clone(), None).unwrap();
-        while let Ok(p) = opt.ask() {
-            let decided = p.confirmation;
-            carried += (decided && opt.state().chain_offset.is_some()) as u64;
-            let r = opt.tell(&task.evaluate(opt.params(), &p)).unwrap();
-            if decided {
-                decisions += 1;
-                if r.accepted {
-                    false_accepts += (task.value(opt.params()) < task.value(&task.optimum)) as u64;
-                    break; // θ has left the optimum: later candidates may really be better
+    for shrink in [1.0, 0.7] {
+        let (mut decisions, mut false_accepts, mut carried, mut shrunk) = (0u64, 0u64, 0u64, 0u64);
+        for seed in 0..1000 {
+            let mut cfg = chain_config(seed, 1e-3);
+            cfg.screen.chain_carry = true;
+            cfg.screen.chain_shrink = shrink;
+            cfg.termination.max_iterations = Some(3);
+            let mut opt = Hdca::new(cfg, task.optimum.clone(), None).unwrap();
+            while let Ok(p) = opt.ask() {
+                let decided = p.confirmation;
+                carried += (decided && opt.state().chain_offset.is_some()) as u64;
+                shrunk += (decided && opt.state().chain_scale.is_some_and(|s| s < 1.0)) as u64;
+                let r = opt.tell(&task.evaluate(opt.params(), &p)).unwrap();
+                if decided {
+                    decisions += 1;
+                    if r.accepted {
+                        false_accepts += (task.value(opt.params()) < task.value(&task.optimum)) as u64;
+                        break; // θ has left the optimum: later candidates may really be better
+                    }
                 }
             }
         }
+        let rate = false_accepts as f64 / decisions as f64;
+        eprintln!(
+            "chain-carry, shrink {shrink}: false-acceptance rate {rate:.4} over {decisions} decisions \
+             ({carried} on carried chains, {shrunk} with a shortened step)"
+        );
+        assert!(carried > decisions / 3, "the test should exercise carried chains: {carried} of {decisions}");
+        if shrink < 1.0 {
+            assert!(shrunk > decisions / 50, "the test should exercise shortened steps: {shrunk} of {decisions}");
+        }
+        assert!(rate <= bound_for(decisions), "shrink {shrink}: rate {rate} > {}", bound_for(decisions));
     }
-    let rate = false_accepts as f64 / decisions as f64;
-    eprintln!("chain-carry: false-acceptance rate {rate:.4} over {decisions} decisions ({carried} on carried chains)");
-    assert!(carried > decisions / 3, "the test should exercise carried chains: {carried} of {decisions}");
-    assert!(rate <= bound_for(decisions), "rate {rate} > {}", bound_for(decisions));
 }
