@@ -672,20 +672,11 @@ fn chain_shrink_shortens_steps_after_a_worse_chain_and_lengthens_them_after_an_a
     // An acceptance doubles it back, never above the configured step; the floor is 1/20.
     let better = |r: &mut [EvalResult]| r[1].returns.iter_mut().enumerate().for_each(|(k, x)| *x += 50.0 + k as f64);
     let accept_from = |scale: f64| {
-        let mut opt = Hdca::new(shrinking(8, 0.5), vec![0.0; 6], None).unwrap();
-        let mut st = opt.state();
+        let mut st = Hdca::new(shrinking(8, 0.5), vec![0.0; 6], None).unwrap().state();
         st.chain_scale = Some(scale);
-        opt = Hdca::restore(st).unwrap();
-        loop {
-            let p = opt.ask().unwrap();
-            let mut results = evaluate(&opt, &p, 0.3);
-            if p.confirmation {
-                better(&mut results);
-                assert!(opt.tell(&results).unwrap().accepted);
-                return opt.state().chain_scale;
-            }
-            opt.tell(&results).unwrap();
-        }
+        let (opt, _, r) = confirm_from(Hdca::restore(st).unwrap(), better);
+        assert!(r.accepted);
+        opt.state().chain_scale
     };
     assert_eq!(accept_from(0.25), Some(0.5));
     assert_eq!(accept_from(0.75), Some(1.0));
@@ -697,17 +688,7 @@ fn chain_shrink_shortens_steps_after_a_worse_chain_and_lengthens_them_after_an_a
         let cfg = HdcaConfig { screen: ScreenConfig { chain_steps: 1, ..c.screen }, ..c };
         let mut st = Hdca::new(cfg, vec![0.0; 6], None).unwrap().state();
         st.chain_scale = scale;
-        let (_, conf, _) = {
-            let mut opt = Hdca::restore(st).unwrap();
-            loop {
-                let p = opt.ask().unwrap();
-                let results = evaluate(&opt, &p, 0.3);
-                let r = opt.tell(&results).unwrap();
-                if p.confirmation {
-                    break (opt, p, r);
-                }
-            }
-        };
+        let (_, conf, _) = confirm_from(Hdca::restore(st).unwrap(), |_| {});
         conf.evals[1].deltas.clone()
     };
     let (full, half) = (one_step(None), one_step(Some(0.5)));
@@ -725,7 +706,11 @@ fn chain_shrink_shortens_steps_after_a_worse_chain_and_lengthens_them_after_an_a
 /// Run `cfg` up to its first confirmation round, answer it with `tamper` applied to the
 /// results, and return the optimizer, that round and the iteration's report.
 fn to_first_confirmation(cfg: HdcaConfig, tamper: impl Fn(&mut [EvalResult])) -> (Hdca, Proposal, IterationReport) {
-    let mut opt = Hdca::new(cfg, vec![0.0; 6], None).unwrap();
+    confirm_from(Hdca::new(cfg, vec![0.0; 6], None).unwrap(), tamper)
+}
+
+/// As [`to_first_confirmation`], from an optimizer already made.
+fn confirm_from(mut opt: Hdca, tamper: impl Fn(&mut [EvalResult])) -> (Hdca, Proposal, IterationReport) {
     loop {
         let p = opt.ask().unwrap();
         let mut results = evaluate(&opt, &p, 0.3);
