@@ -16,21 +16,24 @@ measurement of it.
 """
 
 import argparse
-import glob
 import itertools
-import json
-import os
+import pathlib
+import sys
+
+from study import read_run  # the study's own reader of a run folder (metrics, status, success)
 
 
 def load(variant_dir):
+    """(name, metrics rows, env steps of the verified stop or None) of each finished run; an
+    unfinished run is left out, as the study's report leaves it out of its success counts."""
+    root = pathlib.Path(variant_dir)
     runs = []
-    for d in sorted(glob.glob(os.path.join(variant_dir, "seed*"))):
-        with open(os.path.join(d, "metrics.jsonl")) as f:
-            rows = [json.loads(line) for line in f if line.strip()]
-        with open(os.path.join(d, "status.json")) as f:
-            st = json.load(f)
-        verified_at = st["env_steps"] if st.get("verified") else None
-        runs.append((os.path.basename(d), rows, verified_at))
+    for d in sorted(root.glob("seed*")):
+        run = read_run(d, d.name)
+        if run is not None and run.done:
+            runs.append((d.name, run.metrics, run.env_steps if run.success else None))
+    if not runs:
+        sys.exit(f"population_reading: {variant_dir} holds no finished run folder (seedS/ with status.json)")
     return runs
 
 
@@ -55,13 +58,11 @@ def success(order, share, budget):
         if verified:
             return spent + cost <= budget
         spent += cost
-        scored.append((score, run))
-    best = max(scored, key=lambda x: x[0])[1]
+        scored.append((score, cost, run))
+    _, own, best = max(scored, key=lambda x: x[0])
     verified_at = best[2]
-    if verified_at is None:
-        return False
-    own = member(best, share)[0]
-    return spent - own + verified_at <= budget
+    # The kept member goes on from its share to its verified stop: its own share is not spent twice.
+    return verified_at is not None and spent - own + verified_at <= budget
 
 
 def main():

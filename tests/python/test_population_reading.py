@@ -19,7 +19,7 @@ def run_dir(root, name, means, verified_at=None):
     with open(os.path.join(d, "metrics.jsonl"), "w") as f:
         for i, m in enumerate(means):
             f.write(json.dumps({"iteration": i, "env_steps": (i + 1) * M // 4, "mean": m}) + "\n")
-    status = {"env_steps": verified_at or len(means) * M // 4}
+    status = {"state": "finished", "env_steps": verified_at or len(means) * M // 4}
     if verified_at:
         status["verified"] = {"episodes": 100, "mean": 3500.0}
     with open(os.path.join(d, "status.json"), "w") as f:
