@@ -12,10 +12,11 @@ share, and continues that one alone; it succeeds if some member verifies within 
 B. A run's trajectory depends on its own seed only, so P distinct archived runs of one variant
 are P independent members, and their metrics.jsonl say exactly what each member would have done:
 when it verified (`status.json`), and what its current policy measured at the selection point
-(the last iteration that ended within S, `mean`). Every ordered choice of P of the variant's runs
-is one population; the script prints the fraction that succeed for each P and S. The runs are
-reused across choices, so the fractions are correlated: a screen for what to build, not a
-measurement of it.
+(the last iteration that ended within S, `mean`). A run counts as verified by the study's own rule
+(study.verified_within_budget) with B as its budget: a verified stop after B is no verified stop.
+Every ordered choice of P of the variant's runs is one population; the script prints the fraction
+that succeed for each P and S. The runs are reused across choices, so the fractions are
+correlated: a screen for what to build, not a measurement of it.
 """
 
 import argparse
@@ -24,7 +25,7 @@ import pathlib
 import sys
 
 from . import runs_archive
-from .study import read_run  # the study's own reader of a run folder (metrics, status, success)
+from .study import read_run  # the study's own reader of a run folder (metrics, status, success within a budget)
 
 
 def restore(variant_dir):
@@ -35,13 +36,14 @@ def restore(variant_dir):
         pass  # not below runs/: read the folder as it is
 
 
-def load(variant_dir):
+def load(variant_dir, budget=None):
     """(name, metrics rows, env steps of the verified stop or None) of each finished run; an
-    unfinished run is left out, as the study's report leaves it out of its success counts."""
+    unfinished run is left out, as the study's report leaves it out of its success counts. A
+    verified stop after `budget` (the population's total budget B) is None: a failure."""
     root = pathlib.Path(variant_dir)
     runs = []
     for d in sorted(root.glob("seed*")):
-        run = read_run(d, d.name)
+        run = read_run(d, d.name, budget)
         if run is not None and run.done:
             runs.append((d.name, run.metrics, run.env_steps if run.success else None))
     if not runs:
@@ -86,8 +88,8 @@ def main():
     args = ap.parse_args()
     for vd in args.variant_dir:
         restore(vd)
-        runs = load(vd)
-        single = sum(r[2] is not None and r[2] <= args.budget for r in runs)
+        runs = load(vd, args.budget)
+        single = sum(r[2] is not None for r in runs)
         print(f"{vd}: {len(runs)} runs, {single} verified alone within {args.budget / 1e6:g}M")
         print("| members P | " + " | ".join(f"share {s / 1e6:g}M" for s in args.shares) + " |")
         print("|---" * (len(args.shares) + 1) + "|")

@@ -6,11 +6,13 @@ and write the merged --config overlays scripts/reproduce passes to its "paper" r
 
 Runs are the folders RUNS_DIR/<Task>-<method>-seed<S> (method: hdca-paper, hdca, ars-paper, ars,
 es, gld, or a variant name starting with the algorithm, e.g. ars-n32). A run SUCCEEDS iff its
-status.json `verified` is an object: a verified stop (the current policy's mean - std over its M
-rollouts reached the target and V fresh episodes then averaged >= the target). Its env steps
-(verification included) and the iteration of its stopping line are the cost of the success (the
-iteration counts the updates made before it, the paper's count). Every other run is a failure
-shown with the 100-episode evaluation of its final policy (RUN/eval-100.json) when there is one.
+status.json `verified` is an object, a verified stop (the current policy's mean - std over its M
+rollouts reached the target and V fresh episodes then averaged >= the target), within its budget
+(config.toml [stop] max-env-steps): study.verified_within_budget, the study's own rule. Its env
+steps (verification included) and the iteration of its stopping line are the cost of the success
+(the iteration counts the updates made before it, the paper's count). Every other run is a failure
+shown with the 100-episode evaluation of its final policy (RUN/eval-100.json) when there is one,
+or with its verification when it verified after its budget.
 Runs from older layouts (no `verified` anywhere) get their own rows, never counted as verified.
 
 The overlay mode needs only the standard library (no matplotlib).
@@ -29,7 +31,7 @@ from dataclasses import dataclass, field
 
 import tomllib
 
-from . import study  # toml_dumps, apply_set, quantile, median_curve, fmt_secs, read_json, read_metrics
+from . import study  # toml_dumps, apply_set, quantile, median_curve, fmt_secs, read_json/metrics, the success rule
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
@@ -143,13 +145,17 @@ class Run:
 
     @property
     def success(self):
-        return self.finished and self.verified is not None
+        return study.verified_within_budget(self, self.budget)
+
+    @property
+    def after_budget(self):
+        """A verified stop that came after the run's budget: a failure."""
+        return study.verified_stop(self) and not self.success
 
     @property
     def env_steps(self):
-        if self.status.get("env_steps") is not None:
-            return self.status["env_steps"]
-        return self.metrics[-1].get("env_steps", 0) if self.metrics else 0
+        steps = study.stop_env_steps(self)
+        return 0 if steps is None else steps
 
     @property
     def elapsed(self):
@@ -170,10 +176,11 @@ class Run:
 
     @property
     def final(self):
-        """(mean, std, episodes, verified?) of the final policy on fresh episodes, or None."""
-        if self.success:
+        """(mean, std, episodes, a success?) of the final policy on fresh episodes, or None. A run
+        that verified after its budget is shown with its verification, not as a success."""
+        if self.finished and self.verified is not None:
             v = self.verified
-            return v["mean"], v["std"], v.get("episodes"), True
+            return v["mean"], v["std"], v.get("episodes"), self.success
         if self.eval and self.eval.get("mean") is not None:
             return self.eval["mean"], self.eval.get("std", 0.0), self.eval.get("episodes", 100), False
         return None
@@ -271,7 +278,8 @@ def final_cell(rs):
         mean, std, episodes, ok = f
         means.append(mean)
         extra = f" ({episodes} ep.)" if episodes not in (None, 100) else ""
-        parts.append(f"s{r.seed}: {mean:.1f} ± {std:.1f}{extra}{' ✓' if ok else ''}")
+        late = f" (verified at {r.env_steps:,} env steps: after the budget)" if r.after_budget else ""
+        parts.append(f"s{r.seed}: {mean:.1f} ± {std:.1f}{extra}{' ✓' if ok else ''}{late}")
     head = f"median of means {statistics.median(means):.1f}; " if len(means) > 1 else ""
     return head + ", ".join(parts)
 
@@ -397,12 +405,18 @@ SUCCESS_RULE = (
     "seeds no training rollout used, and the run stops only if their mean is ≥ the target — the paper's "
     "\"averaged over 100 trials\" and the way ARS (Mania et al. 2018) counts a run as having reached a "
     "threshold. Every method below, \"HDCA (paper)\" included, stops by this rule; a run without a verified "
-    "stop ends at its env-step budget and counts as a failure. Unverified runs (budget spent, or older runs "
+    "stop ends at its env-step budget and counts as a failure. The budget is strict, for every method: "
+    "hdca-farm checks it when an iteration ends, so the iteration that crosses it still runs and may verify, "
+    "and a verified stop with more env steps than the budget (verification included) is a failure too, "
+    "shown with its verification but without ✓. Unverified runs (budget spent, or older runs "
     "recorded before verification existed) are shown with the 100-episode evaluation of their final policy "
     "(`hdca-farm eval RUN --episodes 100 --seed 7 --json > RUN/eval-100.json`); for a verified run the "
     "verification itself is that evaluation (marked ✓). Env steps include the verification episodes; "
     "iterations count the updates made before the stopping iteration (the paper's count)."
 )
+
+STRICT_BUDGET = ("Strict budget: a verified stop after the run's env-step budget (in the iteration that crossed it; "
+                 "env steps at the stop, verification included) counts as a failure, for every method alike.")
 
 METHODS_INTRO = (
     "Rows: **HDCA (paper)** is HDCA as in the paper's Algorithm 3 (`configs/paper/<task>.toml`, where the "
@@ -579,6 +593,7 @@ def main(runs_dir, docs_dir):
             cells, no_verify = row_cells(task, method, legacy, rs, present)
             footnote |= no_verify
             out.append("| " + " | ".join(cells) + " |")
+        out += ["", STRICT_BUDGET]
         if footnote:
             out += ["", "† These runs had no verified stop configured (`[verify] episodes = 0` in their config.toml): "
                     "they could not succeed by the rule above."]

@@ -4,9 +4,10 @@ another on the farm, then a Markdown section with tables and learning curves in 
     python -m hdca_research.study PLAN.toml [--report-only] [--dry-run]   # research/ on PYTHONPATH
 
 Use it through scripts/study, which provisions and builds first. The plans are in
-research/plans/, their format in docs/formats.md ("Study plan"). A run succeeds iff its
-status.json `verified` is an object (a verified stop); every other finished run is censored at
-its budget.
+research/plans/, their format in docs/formats.md ("Study plan"). A run succeeds iff it stopped
+verified within the plan's budget (verified_within_budget: status.json `verified` is an object and
+its `env_steps`, verification included, are at most the budget); every other finished run, a
+verified stop after the budget included, is censored at its budget.
 """
 
 import argparse
@@ -91,6 +92,49 @@ def median_curve(curves, grid):
         if vals:
             out.append((x, statistics.median(vals), min(vals), max(vals)))
     return out
+
+
+# --- the success rule -------------------------------------------------------------------------
+
+
+def stop_env_steps(run):
+    """The env steps a run had spent when it stopped: status.json `env_steps` (the run's total,
+    the verification episodes included; hdca-farm writes the same number on the stopping metrics
+    line), else the last metrics line's; None when neither says. `run`: anything with `status` (a
+    dict) and `metrics` (a list of dicts), a study or a reproduction run."""
+    steps = run.status.get("env_steps")
+    if steps is None and run.metrics:
+        steps = run.metrics[-1].get("env_steps")
+    return steps
+
+
+def verified_stop(run):
+    """Whether a run finished on a verified stop (status.json `verified` is an object), within its
+    budget or not."""
+    return run.status.get("state") == "finished" and isinstance(run.status.get("verified"), dict)
+
+
+def verified_within_budget(run, budget):
+    """The success rule of every report, for every method alike (strict budgets, issue 30): a run
+    succeeds iff it finished on a verified stop and had spent at most `budget` env steps when it
+    stopped (stop_env_steps: the run's total, verification included).
+
+    hdca-farm checks `--max-env-steps` only when an iteration ends, so the iteration that crosses
+    the budget still runs, and its verification may pass: such a stop comes after the budget and
+    is a failure (+inf in a rank test). A stop exactly at the budget is a success. A verified run
+    whose env steps at the stop are unknown is a failure; budget None (no env-step budget) holds
+    no run back."""
+    if not verified_stop(run):
+        return False
+    steps = stop_env_steps(run)
+    return steps is not None and (budget is None or steps <= budget)
+
+
+STRICT_BUDGET = ("Strict budget: a verified stop after the budget is a failure. A run counts as verified only if its "
+                 "env steps at the stop (the verification episodes included) are at most the plan's {budget:,}; "
+                 "hdca-farm ends a run at the end of the iteration that crosses the budget, and a verified stop in that "
+                 "iteration is shown as \"after the budget\" and counted as a failure (+∞ in the rank test), for every "
+                 "variant alike.")
 
 
 # --- TOML overlays ----------------------------------------------------------------------------
@@ -311,15 +355,17 @@ def plan_runs(plan):
     return out
 
 
-def outcome(d):
+def outcome(d, budget=None):
     status = read_json(d / "status.json") or {}
     ver = status.get("verified")
     steps = status.get("env_steps")
+    run = read_run(d, None, budget)
     tail = f"iteration {status.get('iteration', '?')} | "
     tail += f"{fmt_steps(steps)} env steps" if steps is not None else "env steps unknown"
     tail += f" | {fmt_secs(status.get('elapsed_s'))}"
     if isinstance(ver, dict):
-        return f"verified {ver['mean']:.1f} ± {ver['std']:.1f} ({ver['episodes']} episodes) | {tail}"
+        late = "" if run is None or verified_within_budget(run, budget) else ", after the budget (a failure: strict budget)"
+        return f"verified {ver['mean']:.1f} ± {ver['std']:.1f} ({ver['episodes']} episodes){late} | {tail}"
     return f"{status.get('state', 'no status')}, not verified ({status.get('stop') or status.get('error') or 'no stop'}) | {tail}"
 
 
@@ -508,7 +554,7 @@ def execute(plan, dry_run):
             if v.reuse and (src := try_reuse(plan, task, v, seed, d, sources)) is not None:
                 if not (read_json(d / "reused.json") or {}).get("extend"):
                     print(f"{head}: copied from {src} (the same run: the same resolved config, or a run that verified "
-                          f"within a smaller budget): {outcome(d)}", file=sys.stderr)
+                          f"within a smaller budget): {outcome(d, plan.budget)}", file=sys.stderr)
                     archive_run(plan, task, v, d)
                     continue
                 print(f"{head}: copied from {src} at its budget, to be extended", file=sys.stderr)
@@ -525,7 +571,7 @@ def execute(plan, dry_run):
             failed.append(head)
             print(f"{head}: exit {rc}, see {log_path}", file=sys.stderr)
         else:
-            print(f"{head}: {outcome(d)}", file=sys.stderr)
+            print(f"{head}: {outcome(d, plan.budget)}", file=sys.stderr)
             archive_run(plan, task, v, d)
     return failed
 
@@ -542,20 +588,27 @@ class Run:
     target: float | None
     reused: bool = False  # copied from another plan's identical run (reused.json): no new env steps
     prior_steps: int = 0  # extended from another plan's run: the env steps spent there, not here
+    budget: int | None = None  # the plan's env-step budget, which a success must stop within
 
     @property
     def success(self):
-        return self.done and isinstance(self.status.get("verified"), dict)
+        return verified_within_budget(self, self.budget)
+
+    @property
+    def after_budget(self):
+        """A verified stop that came after the budget: a failure."""
+        return verified_stop(self) and not self.success
 
     @property
     def env_steps(self):
-        if self.status.get("env_steps") is not None:
-            return self.status["env_steps"]
-        return self.metrics[-1].get("env_steps", 0) if self.metrics else 0
+        steps = stop_env_steps(self)
+        return 0 if steps is None else steps
 
 
-def read_run(d, seed):
-    """The run in folder d, or None when it never got going."""
+def read_run(d, seed, budget=None):
+    """The run in folder d, or None when it never got going. budget: the env-step budget its
+    success is judged by (the plan's; its own config.toml may name a smaller one, from the plan it
+    was copied or extended from)."""
     if not d.is_dir():
         return None
     metrics = read_metrics(d)
@@ -567,8 +620,9 @@ def read_run(d, seed):
         target = tomllib.loads((d / "config.toml").read_text()).get("stop", {}).get("target")
     reused = read_json(d / "reused.json") if (d / "reused.json").is_file() else None
     if reused is not None and reused.get("extend"):
-        return Run(seed, status.get("state") == "finished", status, metrics, target, False, int(reused.get("env_steps", 0)))
-    return Run(seed, status.get("state") == "finished", status, metrics, target, reused is not None)
+        return Run(seed, status.get("state") == "finished", status, metrics, target, False, int(reused.get("env_steps", 0)),
+                   budget)
+    return Run(seed, status.get("state") == "finished", status, metrics, target, reused is not None, 0, budget)
 
 
 def regress_counts(run):
@@ -609,6 +663,9 @@ def variant_row(v, runs, planned):
         if r.success:
             ver = r.status["verified"]
             finals.append(f"s{r.seed}: {ver['mean']:.1f} ± {ver['std']:.1f} ✓")
+        elif r.after_budget:
+            ver = r.status["verified"]
+            finals.append(f"s{r.seed}: {ver['mean']:.1f} ± {ver['std']:.1f}, verified at {r.env_steps:,} env steps: after the budget")
         else:
             mms = [m["mean_minus_std"] for m in r.metrics if m.get("mean_minus_std") is not None]
             finals.append(f"s{r.seed}: best {max(mms):.1f}" if mms else f"s{r.seed}: –")
@@ -631,7 +688,8 @@ def reuse_names(v):
 
 
 def steps_to_success(runs):
-    """Env steps to a verified stop of each finished run; +inf for those that did not succeed."""
+    """Env steps to a verified stop of each finished run; +inf for those that did not succeed (a
+    verified stop after the budget included)."""
     return [r.env_steps if r.success else math.inf for r in runs if r.done]
 
 
@@ -680,10 +738,13 @@ markers, which each run of the study replaces (write outside them).
 
 Protocol: settings are first compared in an ablation on tuning seeds (phase "tuning"); the
 setting chosen there is then confirmed on fresh seeds against ARS V2-t run in the same study
-(phase "confirmation"). A run succeeds only on a verified stop: the current policy's mean true
-return over 100 fresh episodes reached the task's target; a run without one is censored at its
-env-step budget. Every env step spent on tuning is counted: each section ends with the env steps
-its plan cost, over all of its runs and variants.
+(phase "confirmation"). A run succeeds only on a verified stop within its env-step budget: the
+current policy's mean true return over 100 fresh episodes reached the task's target, with the
+run's env steps at that stop (verification included) at most the budget; a run without one is
+censored at its budget. The budget is strict, for every method: hdca-farm ends a run at the end
+of the iteration that crosses it, and a verified stop in that iteration is a failure. Every env
+step spent on tuning is counted: each section ends with the env steps its plan cost, over all of
+its runs and variants.
 """
 
 
@@ -704,7 +765,7 @@ def section(plan, plots=True):
     for task in plan.tasks:
         by_variant = {}
         for v in plan.variants:
-            runs = [read_run(plan.run_dir(task, v.name, s), s) for s in plan.seeds]
+            runs = [read_run(plan.run_dir(task, v.name, s), s, plan.budget) for s in plan.seeds]
             by_variant[v.name] = [r for r in runs if r is not None]
         target = next((r.target for rs in by_variant.values() for r in rs if r.target is not None), None)
         out += ["", f"### {task} (target {target:g})" if target is not None else f"### {task}", ""]
@@ -718,7 +779,8 @@ def section(plan, plots=True):
             total += spent
         out += ["", "Medians, IQR (25–75%), iterations and wall time are over the verified runs. Accept-then-regress: "
                 "of the iterations that accepted a candidate (with a recorded `best_mean`), the fraction whose next "
-                "iteration measured the new policy below that `best_mean` − 10% of |target|."]
+                "iteration measured the new policy below that `best_mean` − 10% of |target|.", "",
+                STRICT_BUDGET.format(budget=plan.budget)]
         base = steps_to_success(by_variant[plan.baseline])
         tests = []
         for name in vnames:
@@ -735,7 +797,7 @@ def section(plan, plots=True):
             out += ["", f"Rank test against `{plan.baseline}`: a one-sided Mann–Whitney U test (normal approximation with "
                     "tie and continuity corrections, implemented in research/hdca_research/study.py) of H1 \"the variant's env steps to "
                     "a verified stop are stochastically smaller than the baseline's\", over the finished runs; a run "
-                    "without a verified stop counts as +∞ (worse than any success, tied with other failures). U counts "
+                    "without a verified stop within the budget counts as +∞ (worse than any success, tied with other failures). U counts "
                     "the (variant run, baseline run) pairs the variant wins, ties ½ (E[U] = n₁n₂/2 under H0). With this "
                     "few seeds the approximation is rough and the power small: read p as a screen, not a proof.", "",
                     "| variant | n | n baseline | U | z | p (one-sided) |", "|---|---|---|---|---|---|", *tests]

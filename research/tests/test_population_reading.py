@@ -55,6 +55,19 @@ class PopulationReading(unittest.TestCase):
         self.assertFalse(population_reading.success([self.lose, self.win], 2 * M, 3.9 * M))
         self.assertTrue(population_reading.success([self.win, self.lose], 2 * M, 2 * M))
 
+    def test_a_member_that_verified_after_the_budget_did_not_verify(self):
+        # A run that verified in the iteration that crossed B (5.25M > 5M) is no verified stop
+        # under B, as in the study's report (study.verified_within_budget); one at B is.
+        with tempfile.TemporaryDirectory() as root:
+            run_dir(root, "seed1", [100.0] * 21, verified_at=21 * M // 4)
+            run_dir(root, "seed2", [100.0] * 20, verified_at=5 * M)
+            late, at_budget = population_reading.load(root, 5 * M)
+            self.assertIsNone(late[2])
+            self.assertEqual(at_budget[2], 5 * M)
+            self.assertEqual(population_reading.load(root)[0][2], 21 * M // 4)  # no budget given
+            self.assertFalse(population_reading.success([late], 5.25 * M, 5 * M))
+            self.assertTrue(population_reading.success([at_budget], 5 * M, 5 * M))
+
 
 if __name__ == "__main__":
     unittest.main()

@@ -407,5 +407,52 @@ class ReportOnly(Fixture):
         self.assertFalse((self.out / "Hopper-ars-seed1" / "eval-100.json").exists())
 
 
+class StrictBudget(unittest.TestCase):
+    """A verified stop after the run's budget (in the iteration that crossed it) is a failure, for
+    every method: the count, the steps to success, the summary and the final-policy cell."""
+
+    def setUp(self):
+        self.tmp = tempfile.TemporaryDirectory()
+        base = pathlib.Path(self.tmp.name)
+        out = base / "runs"
+        hc = dict(task="HalfCheetah", target=3430.0, budget=5_000_000, steps_per_iter=100_000)
+        # HDCA: seed 1 verified in the 51st iteration, which crossed the 5M budget (5.1M); seed 2
+        # exactly at the budget (5.0M); seed 3 spent its budget.
+        write_run(out, "HalfCheetah-hdca-seed1", algo="hdca", means=[1000.0] * 50 + [3500.0], verified=ver(3450.0), **hc)
+        write_run(out, "HalfCheetah-hdca-seed2", algo="hdca", means=[1000.0] * 49 + [3500.0], verified=ver(3460.0), **hc)
+        write_run(out, "HalfCheetah-hdca-seed3", algo="hdca", means=[1000.0] * 51, eval100=(2000.0, 50.0), **hc)
+        # ARS: seed 1 verified after the budget too, seed 2 well within it.
+        write_run(out, "HalfCheetah-ars-seed1", algo="ars", means=[1000.0] * 52 + [3600.0], verified=ver(3440.0), **hc)
+        write_run(out, "HalfCheetah-ars-seed2", algo="ars", means=[1000.0] * 9 + [3600.0], verified=ver(3470.0), **hc)
+        self.text = report.main(out, base / "docs")
+        self.runs = report.load_runs(out)["HalfCheetah"]
+
+    def tearDown(self):
+        self.tmp.cleanup()
+
+    def test_a_verified_stop_after_the_budget_is_not_a_success(self):
+        late = self.runs[("hdca", False)][0]
+        self.assertEqual((late.seed, late.env_steps, late.budget), (1, 5_100_000, 5_000_000))
+        self.assertIsNotNone(late.verified)
+        self.assertFalse(late.success)
+        self.assertTrue(late.after_budget)
+        at_budget = self.runs[("hdca", False)][1]
+        self.assertEqual(at_budget.env_steps, 5_000_000)
+        self.assertTrue(at_budget.success)
+        rows, sec = table_rows(self.text, "HalfCheetah-v5")
+        hdca, ars = rows["HDCA (ours)"], rows["ARS"]
+        self.assertEqual(hdca[1], "1 / 3")
+        self.assertEqual(hdca[2], "5.00 M (one run)")  # seed 2 only
+        self.assertIn("s1: 3450.0 ± 20.0 (verified at 5,100,000 env steps: after the budget)", hdca[6])
+        self.assertIn("s2: 3460.0 ± 20.0 ✓", hdca[6])
+        self.assertIn("s3: 2000.0 ± 50.0", hdca[6])
+        self.assertEqual(ars[1], "1 / 2")
+        self.assertEqual(ars[2], "1.00 M (one run)")
+        self.assertIn("s1: 3440.0 ± 20.0 (verified at 5,300,000 env steps: after the budget)", ars[6])
+        self.assertIn("Verified: HDCA (ours) 1/3, ARS 1/2.", sec)
+        self.assertIn("Strict budget: a verified stop after the run's env-step budget", sec)
+        self.assertIn("The budget is strict, for every method", self.text)
+
+
 if __name__ == "__main__":
     unittest.main()

@@ -314,3 +314,103 @@ class Reuse(unittest.TestCase):
         (self.dir / "bad.toml").write_text((self.dir / "new.toml").read_text().replace('"old/ars"', '"old"'))
         with self.assertRaisesRegex(SystemExit, "reuse must be"):
             study.load_plan(self.dir / "bad.toml")
+
+
+class StrictBudget(unittest.TestCase):
+    """Issue 30, "strict budgets": hdca-farm checks --max-env-steps only when an iteration ends,
+    so the iteration that crosses the budget still runs and its verification may pass. Such a
+    verified stop comes after the budget: a failure, for every method (study.verified_within_budget)."""
+
+    VER = {"episodes": 100, "mean": 105.0, "std": 3.0, "mean_minus_std": 102.0}
+
+    @classmethod
+    def run_of(cls, env_steps, *, verified=True, state="finished", stop="target reached, verified", metrics=()):
+        status = {"state": state, "iteration": 5, "stop": stop, "verified": cls.VER if verified else None}
+        if env_steps is not None:
+            status["env_steps"] = env_steps
+        return study.Run(1, state == "finished", status, list(metrics), 100.0, budget=5000)
+
+    def test_a_verified_stop_in_the_iteration_that_crossed_the_budget_is_not_a_success(self):
+        late = self.run_of(5400)
+        self.assertFalse(study.verified_within_budget(late, 5000))
+        self.assertFalse(late.success)
+        self.assertTrue(late.after_budget)
+        self.assertEqual(study.steps_to_success([late]), [INF])
+
+    def test_a_verified_stop_exactly_at_the_budget_or_before_it_is_a_success(self):
+        for steps in (5000, 4999, 1):
+            with self.subTest(steps=steps):
+                run = self.run_of(steps)
+                self.assertTrue(study.verified_within_budget(run, 5000))
+                self.assertTrue(run.success and not run.after_budget)
+                self.assertEqual(study.steps_to_success([run]), [steps])
+
+    def test_unverified_target_stops_budget_stops_and_unfinished_runs_are_failures(self):
+        unverified_target = self.run_of(3000, verified=False, stop="target reached (mean - std 101.0)")
+        budget_stop = self.run_of(5040, verified=False, stop="environment-step budget spent")
+        interrupted = self.run_of(3000, state="interrupted")
+        for run in (unverified_target, budget_stop, interrupted):
+            with self.subTest(stop=run.status["stop"], state=run.status["state"]):
+                self.assertFalse(study.verified_within_budget(run, 5000))
+                self.assertFalse(run.success or run.after_budget)
+        self.assertEqual(study.steps_to_success([unverified_target, budget_stop, interrupted]), [INF, INF])
+
+    def test_the_env_steps_at_the_stop(self):
+        # status.json's env_steps first, then the last metrics line's; unknown is a failure.
+        lines = [{"iteration": 0, "env_steps": 2000}, {"iteration": 1, "env_steps": 5400, "verified": self.VER}]
+        self.assertEqual(study.stop_env_steps(self.run_of(4800, metrics=lines)), 4800)
+        self.assertEqual(study.stop_env_steps(self.run_of(None, metrics=lines)), 5400)
+        self.assertFalse(study.verified_within_budget(self.run_of(None, metrics=lines), 5000))
+        self.assertTrue(study.verified_within_budget(self.run_of(None, metrics=lines[:1]), 5000))
+        self.assertFalse(study.verified_within_budget(self.run_of(None), 5000))
+        # No env-step budget (an iteration limit only): nothing to come after.
+        self.assertTrue(study.verified_within_budget(self.run_of(5400), None))
+
+    def test_the_report_counts_it_as_a_failure(self):
+        with tempfile.TemporaryDirectory() as tmp:
+            tmp = pathlib.Path(tmp)
+            (tmp / "strict.toml").write_text(
+                f'name = "strict"\nreport = "{tmp}/report.md"\nphase = "confirmation"\ntasks = ["Hopper"]\n'
+                f'seeds = [1, 2, 3]\nbudget = 5000\nbaseline = "ars"\nout = "{tmp}/runs"\n'
+                '[variants.ars]\nalgo = "ars"\n[variants.new]\nalgo = "hdca"\n')
+            plan = study.load_plan(tmp / "strict.toml")
+            runs = tmp / "runs" / "Hopper"
+
+            def finished(variant, seed, steps, verified, stop):
+                # Iterations of 1000 env steps; the last one ends at `steps`.
+                n = -(-steps // 1000)
+                write_run(runs / variant / f"seed{seed}", target=100.0, means=[10.0] * (n - 1) + [104.0],
+                          status={"state": "finished", "iteration": n, "stop": stop, "verified": verified,
+                                  "env_steps": steps, "verification_env_steps": 100, "elapsed_s": float(n)})
+
+            ver = self.VER
+            # new: s1 verified in the iteration that crossed the budget (5400 > 5000), s2 exactly at
+            # the budget, s3 an unverified target stop.
+            finished("new", 1, 5400, ver, "target reached, verified")
+            finished("new", 2, 5000, ver, "target reached, verified")
+            finished("new", 3, 3000, None, "target reached (mean - std 101.0)")
+            # ars: s1 spent its budget, s2 verified at 2000, s3 verified at 5001 (after the budget).
+            finished("ars", 1, 5040, None, "environment-step budget spent")
+            finished("ars", 2, 2000, ver, "target reached, verified")
+            finished("ars", 3, 5001, ver, "target reached, verified")
+            by = {v: [study.read_run(plan.run_dir("Hopper", v, s), s, plan.budget) for s in plan.seeds] for v in ("new", "ars")}
+            self.assertEqual(study.steps_to_success(by["new"]), [INF, 5000, INF])
+            self.assertEqual(study.steps_to_success(by["ars"]), [INF, 2000, INF])
+            # Read without a budget, the late stops would be successes: the budget is what decides.
+            self.assertTrue(study.read_run(plan.run_dir("Hopper", "new", 1), 1).success)
+
+            text = study.write_report(plan, plots=False).read_text()
+            rows = {}
+            for line in text.splitlines():
+                if line.startswith("| `"):
+                    rows.setdefault(line.split(" | ")[0], line)
+            new, ars = rows["| `new`"], rows["| `ars`"]
+            self.assertIn("| 3 / 3 | 1 / 3 | 5.0k [5.0k–5.0k] | 5 |", new)
+            self.assertIn("s1: 105.0 ± 3.0, verified at 5,400 env steps: after the budget; s2: 105.0 ± 3.0 ✓; s3: best", new)
+            self.assertIn("| 3 / 3 | 1 / 3 | 2.0k [2.0k–2.0k] | 2 |", ars)
+            self.assertIn("s3: 105.0 ± 3.0, verified at 5,001 env steps: after the budget", ars)
+            # The rank test: new [inf, 5000, inf] against ars [inf, 2000, inf].
+            u, z, p = study.mann_whitney_u([INF, 5000, INF], [INF, 2000, INF])
+            self.assertIn(f"| `new` | 3 | 3 | {u:g} | {z:.3f} | {p:.4f} |", text)
+            self.assertIn("Strict budget: a verified stop after the budget is a failure.", text)
+            self.assertIn("at most the plan's 5,000", text)
