@@ -1,5 +1,9 @@
 //! The test-only fault injector's grammar (`HDCA_FARM_FAULT`), one for Rust and Python workers.
 //!
+//! Rust workers carry faults out only in a build with the `fault-injection` feature (scripts/test
+//! turns it on); any other build refuses a run with `HDCA_FARM_FAULT` set, by name, rather than
+//! ignoring it.
+//!
 //! Comma-separated `KIND@SELECTOR` rules. Selectors:
 //! - `job=N`: the run's job N (once: a re-queued job gets a new id);
 //! - `nth=K`: the K-th job this worker process gets, counted from 0;
@@ -82,6 +86,12 @@ pub fn parse(spec: &str) -> Result<Vec<FaultRule>, String> {
 /// error for a rule that does not parse or that this worker cannot carry out.
 pub fn from_env(kinds: &[&str], who: &str) -> Result<Vec<FaultRule>, String> {
     let Ok(spec) = std::env::var("HDCA_FARM_FAULT") else { return Ok(Vec::new()) };
+    if !cfg!(feature = "fault-injection") {
+        return Err(format!(
+            "HDCA_FARM_FAULT is set ({spec:?}), but this build has no fault injector: it is a test-only \
+             feature (`cargo build -p hdca-cli --features fault-injection`); unset HDCA_FARM_FAULT"
+        ));
+    }
     let rules = parse(&spec)?;
     if let Some(r) = rules.iter().find(|r| !kinds.contains(&r.kind.as_str())) {
         return Err(format!(

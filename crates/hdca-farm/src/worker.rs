@@ -75,6 +75,14 @@ pub fn parse_arch(s: &str) -> Result<Architecture, String> {
     }
 }
 
+/// Carry out a crash, abort, kill, hang or exit rule (the other kinds alter the result instead).
+/// Without the `fault-injection` feature no rule ever reaches it ([`crate::faults::from_env`]
+/// refuses them), and it does nothing.
+#[cfg(not(feature = "fault-injection"))]
+fn inject(_kind: &str) {}
+
+/// Carry out a crash, abort, kill, hang or exit rule (the other kinds alter the result instead).
+#[cfg(feature = "fault-injection")]
 fn inject(kind: &str) {
     tracing::warn!(kind, "fault injector firing");
     match kind {

@@ -3,8 +3,9 @@
 //! task, built with the same arguments, replays them from the same initial qpos/qvel and must
 //! agree on every observation and reward within 1e-9 and terminate and truncate on the same
 //! step. Every task runs 20 episodes with Gymnasium's defaults and 20 with a non-default
-//! argument set (Ant's also with a modified model file). The maximum errors are printed (run
-//! with --nocapture to see them).
+//! argument set (Ant's also with a modified model file); the three tasks whose episodes never end
+//! early run 5 of 1,000 steps each ([`episodes`]). The maximum errors are printed (run with
+//! --nocapture to see them).
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -13,7 +14,16 @@ use hdca_tasks::{TaskId, TaskOptions, models_dir};
 use serde_json::Value;
 
 const TOL: f64 = 1e-9;
-const EPISODES: usize = 20;
+
+/// Episodes per check: 20, except for the tasks no episode of which ends before its 1,000 steps
+/// (Swimmer, HalfCheetah, HumanoidStandup): 5 there, still every action scale the recorder
+/// cycles through and 5,000 steps, at a quarter of the time (HumanoidStandup's 20 took 32 s).
+fn episodes(task: TaskId) -> usize {
+    match task {
+        TaskId::Swimmer | TaskId::HalfCheetah | TaskId::HumanoidStandup => 5,
+        _ => 20,
+    }
+}
 
 fn python() -> PathBuf {
     let p = std::env::var_os("HDCA_FARM_PYTHON")
@@ -24,11 +34,11 @@ fn python() -> PathBuf {
 }
 
 /// Gymnasium's episodes: the JSON description and the numbers (see gym_trajectories.py).
-fn record(gym_id: &str, kwargs: &Value, tag: &str) -> (Value, Vec<f64>) {
+fn record(gym_id: &str, kwargs: &Value, tag: &str, episodes: usize) -> (Value, Vec<f64>) {
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/python/tools/gym_trajectories.py");
     let out = std::env::temp_dir().join(format!("hdca-parity-{gym_id}-{tag}-{}.json", std::process::id()));
     let status = Command::new(python())
-        .args([script, "--task", gym_id, "--episodes", &EPISODES.to_string(), "--seed", "7"])
+        .args([script, "--task", gym_id, "--episodes", &episodes.to_string(), "--seed", "7"])
         .args(["--kwargs", &kwargs.to_string()])
         .arg("--out")
         .arg(&out)
@@ -55,7 +65,7 @@ fn floats(v: &Value) -> Vec<f64> {
 fn check(task: TaskId, kwargs: Value, tag: &str) {
     let name = format!("{task} {tag}");
     let options = TaskOptions::from_json(task, &kwargs).expect("arguments");
-    let (doc, numbers) = record(task.info().gym_id, &kwargs, tag);
+    let (doc, numbers) = record(task.info().gym_id, &kwargs, tag, episodes(task));
     let mut sim = task.load_with(&models_dir(), &options).expect("load task");
     let mut next = {
         let mut at = 0;
@@ -98,9 +108,11 @@ fn check(task: TaskId, kwargs: Value, tag: &str) {
         steps_total += steps;
         lengths.push(steps);
     }
+    assert_eq!(lengths.len(), episodes(task), "{name}: Gymnasium recorded another number of episodes");
     println!(
-        "parity {name}: {EPISODES} episodes ({ended} terminated; lengths {lengths:?}), {steps_total} steps, \
-         max |obs err| = {max_obs:.3e}, max |reward err| = {max_rew:.3e}"
+        "parity {name}: {} episodes ({ended} terminated; lengths {lengths:?}), {steps_total} steps, \
+         max |obs err| = {max_obs:.3e}, max |reward err| = {max_rew:.3e}",
+        lengths.len()
     );
 }
 
