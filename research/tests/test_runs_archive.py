@@ -187,3 +187,12 @@ class Archive(unittest.TestCase):
 
 if __name__ == "__main__":
     unittest.main()
+
+
+class MetricKeys(unittest.TestCase):
+    def test_the_archived_keys_are_keys_hdca_farm_writes(self):
+        # tests/data/metrics_keys.json is written from the Rust struct of a metrics.jsonl line.
+        root = pathlib.Path(__file__).resolve().parents[2]
+        written = json.loads((root / "tests/data/metrics_keys.json").read_text())["keys"]
+        self.assertEqual([k for k in runs_archive.METRIC_KEYS if k not in written], [])
+

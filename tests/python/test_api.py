@@ -107,3 +107,16 @@ class Api(unittest.TestCase):
 
 if __name__ == "__main__":
     unittest.main()
+
+
+class MetricsKeys(unittest.TestCase):
+    """tests/data/metrics_keys.json is written from the Rust struct of a metrics.jsonl line
+    (crates/hdca-run/src/metrics.rs); docs/formats.md must document every one of its keys."""
+
+    def test_every_key_rust_writes_is_documented(self):
+        root = pathlib.Path(__file__).resolve().parents[2]
+        keys = json.loads((root / "tests/data/metrics_keys.json").read_text())["keys"]
+        doc = (root / "docs/formats.md").read_text()
+        table = doc[doc.index("## metrics.jsonl") :].split("\n## ")[0]
+        missing = [k for k in keys if f"`{k}`" not in table]
+        self.assertEqual(missing, [], "keys of metrics.jsonl that docs/formats.md does not document")

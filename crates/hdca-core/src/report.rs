@@ -109,7 +109,8 @@ pub struct IterationReport {
 }
 
 impl IterationReport {
-    pub(crate) fn empty(iteration: u64, radius: f64) -> Self {
+    /// A report of iteration `iteration` in which nothing was measured yet (statistics NaN).
+    pub fn empty(iteration: u64, radius: f64) -> Self {
         let nan = SampleStats { n: 0, mean: f64::NAN, var: f64::NAN };
         Self {
             iteration,

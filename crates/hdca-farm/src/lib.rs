@@ -13,16 +13,15 @@
 //! do not depend on the number of workers or on scheduling.
 
 pub mod faults;
+pub mod options;
 pub mod pool;
 pub mod stop;
 pub mod supervisor;
 pub mod worker;
 
+pub use options::{FarmOptions, MAX_ATTEMPTS, MAX_EARLY_DEATHS};
 pub use pool::{Held, InFlight, LocalPool, PoolStats, sweep_stale_namespaces};
-pub use supervisor::{
-    Farm, FarmOptions, HostId, MAX_ATTEMPTS, MAX_EARLY_DEATHS, MAX_HOST_LOSSES, Remote, RemoteEvent, SendError,
-    WorkerEvents,
-};
+pub use supervisor::{Farm, HostId, MAX_HOST_LOSSES, Remote, RemoteEvent, SendError, WorkerEvents};
 pub use worker::WorkerArgs;
 
 use iceoryx2::prelude::*;

@@ -20,6 +20,7 @@ use hdca_tasks::{MujocoTask, Runner};
 use serde_json::json;
 
 use crate::checkpoint::{self, Checkpoint};
+use crate::metrics::MetricsLine;
 use crate::settings::Settings;
 use crate::{RunDir, write_atomic};
 
@@ -392,35 +393,17 @@ pub fn run(
         PolicyFile::from_params(&task_name, spec, s.opt.params(), norm_after.as_ref().map(|n| (n, count_after)))
             .write(&RunDir::at(run_dir).policy())?;
         let (restarts, requeued) = fault_counters(evaluator);
-        let line = json!({
-            "iteration": report.iteration,
-            "mean": report.current.mean,
-            "std": report.current.std(),
-            "mean_minus_std": score,
-            "shaped_mean": finite_or_null(report.current_shaped.mean),
-            "shaped_std": finite_or_null(report.current_shaped.std()),
-            "radius": report.radius,
-            "rounds": report.rounds,
-            "verification": report.verification,
-            "accepted": report.accepted,
-            "best_candidate": report.best_candidate,
-            "best_mean": finite_or_null(report.best_mean),
-            "best_margin": finite_or_null(report.best_margin),
-            "iteration_env_steps": report.iteration_env_steps,
-            "env_steps": report.env_steps,
-            "rollouts": report.rollouts,
-            "elapsed_s": total_elapsed,
-            "rollouts_per_s": rollouts_this / eval_secs.max(1e-9),
-            "env_steps_per_s": report.iteration_env_steps as f64 / eval_secs.max(1e-9),
-            "worker_restarts": s.restarts_before + restarts,
-            "jobs_requeued": s.requeued_before + requeued,
-            "failed_evaluations": report.failed_evaluations,
-            "workers": evaluator.farm().map(hdca_farm::Farm::events),
-            "sim_warnings": report.sim_warnings,
-            "confirmation_failed": report.confirmation_failed,
-            "stop": report.stop.as_ref().map(|r| r.to_string()),
-            "verified": verified_json(report.stop.as_ref()),
-        });
+        let line = MetricsLine {
+            rollouts_per_s: rollouts_this / eval_secs.max(1e-9),
+            env_steps_per_s: report.iteration_env_steps as f64 / eval_secs.max(1e-9),
+            worker_restarts: s.restarts_before + restarts,
+            jobs_requeued: s.requeued_before + requeued,
+            workers: evaluator.farm().map(hdca_farm::Farm::events),
+            ..MetricsLine::of(&report, total_elapsed)
+        };
+        // Through a JSON value: its keys come out sorted, as every earlier line's did, and the
+        // TensorBoard writer reads the same value.
+        let line = serde_json::to_value(&line).context("encoding a metrics.jsonl line")?;
         writeln!(metrics, "{line}")
             .and_then(|_| metrics.flush())
             .with_context(|| format!("appending to {}", metrics_path.display()))?;
@@ -610,10 +593,6 @@ pub fn verified_json(stop: Option<&hdca_core::StopReason>) -> serde_json::Value 
         Some(hdca_core::StopReason::TargetReached { verified: None, .. }) => json!(false),
         _ => serde_json::Value::Null,
     }
-}
-
-fn finite_or_null(x: f64) -> serde_json::Value {
-    if x.is_finite() { json!(x) } else { serde_json::Value::Null }
 }
 
 /// `HH:MM:SS`.

@@ -30,7 +30,7 @@ use namespace::{Namespace, new_run_id};
 pub use namespace::{reset_doc, sweep_stale_namespaces};
 
 use crate::ipc;
-use crate::supervisor::{FarmOptions, MAX_EARLY_DEATHS};
+use crate::options::{FarmOptions, MAX_EARLY_DEATHS};
 use crate::{FarmError, WorkerArgs, send_words};
 
 /// A job a worker holds: the job's id (unique in the run) and the request it evaluates.

@@ -10,8 +10,9 @@ use hdca_policy::Normalizer;
 use hdca_proto::*;
 use hdca_tasks::Runner;
 
+use super::Farm;
 use super::remote::{HostId, MAX_HOST_LOSSES, REMOTE_DEPTH, RemoteEvent, RemoteHost, remote_job_deadline};
-use super::{Farm, MAX_ATTEMPTS};
+use crate::options::MAX_ATTEMPTS;
 use crate::pool::{Fault, Held, InFlight};
 use crate::{FarmError, ipc, send_words};
 
