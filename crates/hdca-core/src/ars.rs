@@ -6,47 +6,46 @@
 //! with the policy's observation normalisation, whose statistics come from training rollouts
 //! only. Returns are shaped by the run's objective and then by ARS's own per-step shift.
 
-use serde::{Deserialize, Serialize};
-
-use crate::dense::{Pairs, antithetic_proposal, complete_pairs, dense_noise, mean};
+use crate::baseline::{Pairs, antithetic_proposal, baseline_round, complete_pairs, mean};
+pub use crate::config::ArsConfig;
+use crate::config::HdcaConfig;
+use crate::dense::dense_noise;
+use crate::method::{Ctx, FirstRound, Method, Next};
 use crate::proposal::{EvalResult, Proposal};
 use crate::report::IterationReport;
-use crate::state::OptimizerState;
 
-/// `[ars]`: ARS hyperparameters.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct ArsConfig {
-    /// Step size α.
-    pub step_size: f64,
-    /// Exploration noise ν.
-    pub noise: f64,
-    /// Directions per iteration N.
-    pub directions: usize,
-    /// Top directions b (b = N is V1/V2 without "-t").
-    pub top: usize,
-    /// Reward shift per step (1 for Hopper in the paper, removing the survival bonus).
-    pub reward_shift: f64,
+/// ARS under the driver: its `[ars]` settings, and nothing carried between iterations.
+#[derive(Clone, Debug)]
+pub(crate) struct Ars {
+    cfg: ArsConfig,
+    /// Rollouts of the current policy's measurement (reports and the stop rule only).
+    rollouts: usize,
 }
 
-impl Default for ArsConfig {
-    fn default() -> Self {
-        Self { step_size: 0.02, noise: 0.03, directions: 8, top: 4, reward_shift: 0.0 }
+impl Ars {
+    pub(crate) fn new(cfg: &HdcaConfig) -> Self {
+        Self { cfg: cfg.ars.clone(), rollouts: cfg.rollouts }
     }
 }
 
-pub(crate) fn propose(st: &OptimizerState) -> Proposal {
-    antithetic_proposal(st, st.config.ars.directions, st.config.ars.noise)
+impl Method for Ars {
+    type State = ();
+
+    fn propose(&self, ctx: &Ctx) -> Proposal {
+        antithetic_proposal(ctx, self.rollouts, self.cfg.directions, self.cfg.noise)
+    }
+
+    fn first_round(&mut self, ctx: &mut Ctx, first: FirstRound) -> Next {
+        Next::Done(baseline_round(ctx, first, |ctx, proposal, results, report| {
+            update(&self.cfg, ctx, proposal, results, report)
+        }))
+    }
+
+    fn state(&self) {}
 }
 
-pub(crate) fn update(
-    st: &mut OptimizerState,
-    proposal: &Proposal,
-    results: &[EvalResult],
-    report: &mut IterationReport,
-) {
-    let a = st.config.ars.clone();
-    let d = st.params.len();
+fn update(a: &ArsConfig, ctx: &mut Ctx, proposal: &Proposal, results: &[EvalResult], report: &mut IterationReport) {
+    let d = ctx.dim();
     let Pairs { ok, plus: rp, minus: rm } = complete_pairs(results, a.reward_shift);
     if ok.is_empty() {
         return;
@@ -55,10 +54,9 @@ pub(crate) fn update(
         .iter()
         .map(|&k| dense_noise(&proposal.evals[1 + 2 * k].noise.expect("ARS requests carry noise"), d))
         .collect();
-    let step = step(&a, &rp, &rm, &noise);
-    st.params.iter_mut().zip(&step).for_each(|(p, s)| *p += s);
+    let step = step(a, &rp, &rm, &noise);
+    ctx.accept_dense(&step);
     report.accepted = true;
-    st.accepted += 1;
 }
 
 /// ARS's update from complete pairs: returns r⁺, r⁻ and the ν-scaled directions ν·δ_k of each

@@ -30,16 +30,226 @@
 //! with probability at most α. What the test costs is the confirmation's 2 × confirm-rollouts
 //! rollouts per K·2N, and a rejected chain's rollouts.
 
+use serde::{Deserialize, Serialize};
+
+use crate::ars::ArsConfig;
+use crate::config::{HdcaConfig, ScreenConfig};
 use crate::confirm;
 use crate::dense::{DenseNoise, dense_noise};
 use crate::draws::{derive, kind};
-use crate::optimizer::{Hdca, Stage};
+use crate::hdca::Search;
+use crate::method::{Ctx, FirstRound, Method, Next};
 use crate::proposal::{EvalRequest, EvalResult, Proposal, shaped};
 use crate::report::IterationReport;
 
+/// What chain-confirm carries between iterations.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ChainState {
+    /// `screen.chain-carry`: where a rejected chain ended, relative to θ (the next chain's o_0).
+    #[serde(default, with = "crate::nonfinite::option_vec")]
+    pub offset: Option<Vec<f64>>,
+    /// `screen.chain-shrink`: the next chain's ARS step size as a multiple of `ars.step-size`
+    /// (None: 1).
+    #[serde(default, with = "crate::nonfinite::option")]
+    pub scale: Option<f64>,
+    /// The base search radius of the reports. Only `geometry.adapt-radius` moves it, on an
+    /// acceptance, as for a fixed-evaluation candidate 1; no chain reads it.
+    #[serde(default, with = "crate::nonfinite::option")]
+    pub radius: Option<f64>,
+}
+
+/// HDCA with `evaluation = "chain-confirm"`.
+#[derive(Clone, Debug)]
+pub(crate) struct ChainConfirm {
+    ars: ArsConfig,
+    screen: ScreenConfig,
+    alpha: f64,
+    /// The current policy's rollouts in the first round (the stop rule's).
+    rollouts: usize,
+    /// The radius rule of the reports ([`ChainState::radius`]).
+    search: Search,
+    state: ChainState,
+    /// The chain under way.
+    chain: Option<Chain>,
+}
+
+impl ChainConfirm {
+    pub(crate) fn new(cfg: &HdcaConfig, state: ChainState) -> Self {
+        Self {
+            ars: cfg.ars.clone(),
+            screen: cfg.screen.clone(),
+            alpha: cfg.alpha,
+            rollouts: cfg.rollouts,
+            search: Search::new(cfg),
+            state,
+            chain: None,
+        }
+    }
+
+    /// o_0: θ itself, or (`screen.chain-carry`) where the last rejected chain ended.
+    fn origin(&self, d: usize) -> Vec<f64> {
+        match &self.state.offset {
+            Some(o) if self.screen.chain_carry && o.len() == d => o.clone(),
+            _ => vec![0.0; d],
+        }
+    }
+
+    /// Round k's N pairs θ + o_k ± ν·δ, as block deltas over every coordinate (the wire carries
+    /// a block or a dense seed, not both). Indices 1..=2N in pair order.
+    fn pairs_round(&self, ctx: &Ctx, k: u64, offset: &[f64]) -> Proposal {
+        let (i, d) = (ctx.iteration, offset.len());
+        let mut evals = Vec::with_capacity(2 * self.ars.directions + 1);
+        for p in 0..self.ars.directions as u64 {
+            let delta = self.pair_noise(ctx, k, p);
+            let seeds = vec![derive(ctx.seed, &[kind::SCREEN, i, k, p])];
+            for (j, sign) in [(1, 1.0), (2, -1.0)] {
+                evals.push(EvalRequest {
+                    index: (2 * p + j) as u32,
+                    deltas: offset.iter().zip(&delta).map(|(o, x)| o + sign * x).collect(),
+                    seeds: seeds.clone(),
+                    noise: None,
+                    block: (0..d as u32).collect(),
+                });
+            }
+        }
+        Proposal { iteration: i, block: Vec::new(), evals, confirmation: false }
+    }
+
+    /// ν·δ of pair p in chain round k.
+    fn pair_noise(&self, ctx: &Ctx, k: u64, p: u64) -> Vec<f64> {
+        let key = derive(ctx.seed, &[kind::PERTURB, ctx.iteration, k, p]);
+        dense_noise(&DenseNoise { seed: key, scale: self.ars.noise, ball: false }, ctx.dim())
+    }
+
+    /// The current chains' ARS step size as a multiple of `ars.step-size`.
+    fn scale(&self) -> f64 {
+        self.state.scale.unwrap_or(1.0)
+    }
+
+    /// ARS's step from a round's pairs (a pair with a failed half is dropped; a round without a
+    /// complete pair does not move the chain), then the next round.
+    fn step_then_advance(&mut self, ctx: &Ctx, mut c: Chain, results: &[EvalResult]) -> Next {
+        let shift = ctx.shift;
+        let (mut rp, mut rm, mut noise) = (Vec::new(), Vec::new(), Vec::new());
+        debug_assert_eq!(results.len(), 2 * self.ars.directions);
+        for (p, res) in results.chunks(2).enumerate() {
+            if res[0].failed || res[1].failed {
+                continue;
+            }
+            let ret = |r: &EvalResult| shaped(r, shift)[0] - self.ars.reward_shift * r.steps[0] as f64;
+            rp.push(ret(&res[0]));
+            rm.push(ret(&res[1]));
+            // Regenerated, not taken as deltas − o_k, which would round.
+            noise.push(self.pair_noise(ctx, c.steps_done as u64, p as u64));
+        }
+        if !rp.is_empty() {
+            let ars = ArsConfig { step_size: self.ars.step_size * self.scale(), ..self.ars.clone() };
+            let step = crate::ars::step(&ars, &rp, &rm, &noise);
+            c.offset.iter_mut().zip(&step).for_each(|(o, s)| *o += s);
+        }
+        c.steps_done += 1;
+        let i = c.report.iteration;
+        if c.steps_done < self.screen.chain_steps {
+            let next = self.pairs_round(ctx, c.steps_done as u64, &c.offset);
+            self.chain = Some(c);
+            return Next::Round(next);
+        }
+        if c.offset.iter().all(|&o| o == 0.0) {
+            // No round had a complete pair: nothing to test.
+            return Next::Done(c.report);
+        }
+        let d = c.offset.len() as u32;
+        let candidate =
+            EvalRequest { index: 1, deltas: c.offset.clone(), seeds: vec![], noise: None, block: (0..d).collect() };
+        let next = confirm::round(ctx.seed, i, self.screen.confirm_rollouts, Vec::new(), candidate);
+        c.confirming = true;
+        self.chain = Some(c);
+        Next::Round(next)
+    }
+
+    /// The confirmation round has been answered.
+    fn after_confirmation(&mut self, ctx: &mut Ctx, mut c: Chain, results: &[EvalResult]) -> Next {
+        let shift = ctx.shift;
+        c.report.best_candidate = Some(1);
+        let (cur, cand) = (&results[0], &results[1]);
+        if cur.failed || cand.failed {
+            c.report.confirmation_failed = true;
+            if cand.failed {
+                self.state.offset = None; // a candidate that cannot be measured is not continued
+            }
+            return Next::Done(c.report);
+        }
+        let current = shaped(cur, shift);
+        let shrink = self.screen.chain_shrink;
+        if confirm::decide(self.alpha, shift, &current, cand, &mut c.report) {
+            let block: Vec<u32> = (0..c.offset.len() as u32).collect();
+            ctx.accept_sparse(&block, &c.offset);
+            self.search.adapt_radius(&mut self.state.radius, 1);
+            self.state.offset = None;
+            if shrink < 1.0 {
+                self.state.scale = Some((self.scale() / shrink).min(1.0));
+            }
+        } else if self.screen.chain_carry || shrink < 1.0 {
+            // Continue the rejected chain unless the same data say it is worse than θ; a worse
+            // one also shortens the next chains' steps.
+            let worse = confirm::worse(self.alpha, shift, &current, cand);
+            if self.screen.chain_carry {
+                let keep = !worse || self.screen.chain_carry_worse;
+                self.state.offset = if keep { Some(c.offset) } else { None };
+            }
+            if worse && shrink < 1.0 {
+                self.state.scale = Some((self.scale() * shrink).max(MIN_SCALE));
+            }
+        }
+        Next::Done(c.report)
+    }
+}
+
+impl Method for ChainConfirm {
+    type State = ChainState;
+
+    /// The first round: the current policy's M rollouts, then the first round of pairs around θ.
+    fn propose(&self, ctx: &Ctx) -> Proposal {
+        let current = EvalRequest {
+            index: 0,
+            deltas: Vec::new(),
+            seeds: ctx.rollout_seeds(0, 0..self.rollouts as u64),
+            noise: None,
+            block: Vec::new(),
+        };
+        let mut p = self.pairs_round(ctx, 0, &self.origin(ctx.dim()));
+        p.evals.insert(0, current);
+        p
+    }
+
+    /// The first round has been answered (and the stop rule applied): take the first step.
+    fn first_round(&mut self, ctx: &mut Ctx, first: FirstRound) -> Next {
+        let c = Chain { offset: self.origin(ctx.dim()), steps_done: 0, confirming: false, report: first.report };
+        self.step_then_advance(ctx, c, &first.results[1..])
+    }
+
+    /// A chain or confirmation round has been answered.
+    fn next_round(&mut self, ctx: &mut Ctx, _: &Proposal, results: &[EvalResult]) -> Next {
+        let c = self.chain.take().expect("a chain round is outstanding");
+        if c.confirming { self.after_confirmation(ctx, c, results) } else { self.step_then_advance(ctx, c, results) }
+    }
+
+    fn radius(&self) -> Option<f64> {
+        self.state.radius
+    }
+
+    fn merges_round_stats(&self) -> bool {
+        self.screen.chain_merge_stats
+    }
+
+    fn state(&self) -> ChainState {
+        self.state.clone()
+    }
+}
+
 /// An iteration between its rounds.
 #[derive(Clone, Debug)]
-pub(crate) struct Chain {
+struct Chain {
     /// o_k: where the chain has got to, relative to θ (all coordinates).
     offset: Vec<f64>,
     /// Chain rounds answered so far.
@@ -50,152 +260,5 @@ pub(crate) struct Chain {
     report: IterationReport,
 }
 
-/// The first round: the current policy's M rollouts, then the first round of pairs around θ.
-pub(crate) fn propose(opt: &Hdca) -> Proposal {
-    let d = opt.state.params.len();
-    let current = EvalRequest {
-        index: 0,
-        deltas: Vec::new(),
-        seeds: opt.rollout_seeds(0, 0..opt.state.config.rollouts as u64),
-        noise: None,
-        block: Vec::new(),
-    };
-    let mut p = pairs_round(opt, 0, &origin(opt, d));
-    p.evals.insert(0, current);
-    p
-}
-
-/// o_0: θ itself, or (`screen.chain-carry`) where the last rejected chain ended.
-fn origin(opt: &Hdca, d: usize) -> Vec<f64> {
-    match &opt.state.chain_offset {
-        Some(o) if opt.state.config.screen.chain_carry && o.len() == d => o.clone(),
-        _ => vec![0.0; d],
-    }
-}
-
-/// Round k's N pairs θ + o_k ± ν·δ, as block deltas over every coordinate (the wire carries a
-/// block or a dense seed, not both). Indices 1..=2N in pair order.
-fn pairs_round(opt: &Hdca, k: u64, offset: &[f64]) -> Proposal {
-    let cfg = &opt.state.config;
-    let (i, d) = (opt.state.iteration, offset.len());
-    let mut evals = Vec::with_capacity(2 * cfg.ars.directions + 1);
-    for p in 0..cfg.ars.directions as u64 {
-        let delta = pair_noise(opt, k, p);
-        let seeds = vec![derive(cfg.seed, &[kind::SCREEN, i, k, p])];
-        for (j, sign) in [(1, 1.0), (2, -1.0)] {
-            evals.push(EvalRequest {
-                index: (2 * p + j) as u32,
-                deltas: offset.iter().zip(&delta).map(|(o, x)| o + sign * x).collect(),
-                seeds: seeds.clone(),
-                noise: None,
-                block: (0..d as u32).collect(),
-            });
-        }
-    }
-    Proposal { iteration: i, block: Vec::new(), evals, confirmation: false }
-}
-
-/// ν·δ of pair p in chain round k.
-fn pair_noise(opt: &Hdca, k: u64, p: u64) -> Vec<f64> {
-    let cfg = &opt.state.config;
-    let key = derive(cfg.seed, &[kind::PERTURB, opt.state.iteration, k, p]);
-    dense_noise(&DenseNoise { seed: key, scale: cfg.ars.noise, ball: false }, opt.state.params.len())
-}
-
-/// The first round has been answered (and the stop rule applied): take the first step.
-pub(crate) fn start(opt: &mut Hdca, results: &[EvalResult], report: IterationReport) -> IterationReport {
-    let d = opt.state.params.len();
-    let c = Chain { offset: origin(opt, d), steps_done: 0, confirming: false, report };
-    step_then_advance(opt, c, &results[1..])
-}
-
-/// ARS's step from a round's pairs (a pair with a failed half is dropped; a round without a
-/// complete pair does not move the chain), then the next round.
-fn step_then_advance(opt: &mut Hdca, mut c: Chain, results: &[EvalResult]) -> IterationReport {
-    let cfg = opt.state.config.clone();
-    if cfg.screen.chain_merge_stats {
-        opt.merge_round_stats();
-    }
-    let shift = cfg.objective.shift_per_step;
-    let (mut rp, mut rm, mut noise) = (Vec::new(), Vec::new(), Vec::new());
-    debug_assert_eq!(results.len(), 2 * cfg.ars.directions);
-    for (p, res) in results.chunks(2).enumerate() {
-        if res[0].failed || res[1].failed {
-            continue;
-        }
-        let ret = |r: &EvalResult| shaped(r, shift)[0] - cfg.ars.reward_shift * r.steps[0] as f64;
-        rp.push(ret(&res[0]));
-        rm.push(ret(&res[1]));
-        // Regenerated, not taken as deltas − o_k, which would round.
-        noise.push(pair_noise(opt, c.steps_done as u64, p as u64));
-    }
-    if !rp.is_empty() {
-        let ars = crate::ars::ArsConfig { step_size: cfg.ars.step_size * scale(opt), ..cfg.ars.clone() };
-        let step = crate::ars::step(&ars, &rp, &rm, &noise);
-        c.offset.iter_mut().zip(&step).for_each(|(o, s)| *o += s);
-    }
-    c.steps_done += 1;
-    let i = c.report.iteration;
-    if c.steps_done < cfg.screen.chain_steps {
-        let next = pairs_round(opt, c.steps_done as u64, &c.offset);
-        return opt.next_round(next, Some(Stage::Chain(Box::new(c))));
-    }
-    if c.offset.iter().all(|&o| o == 0.0) {
-        // No round had a complete pair: nothing to test.
-        return opt.finish_iteration(c.report);
-    }
-    let d = c.offset.len() as u32;
-    let candidate =
-        EvalRequest { index: 1, deltas: c.offset.clone(), seeds: vec![], noise: None, block: (0..d).collect() };
-    let next = confirm::round(&cfg, i, Vec::new(), candidate);
-    c.confirming = true;
-    opt.next_round(next, Some(Stage::Chain(Box::new(c))))
-}
-
-/// A chain or confirmation round has been answered.
-pub(crate) fn next(opt: &mut Hdca, mut c: Chain, results: &[EvalResult]) -> IterationReport {
-    let cfg = opt.state.config.clone();
-    if !c.confirming {
-        return step_then_advance(opt, c, results);
-    }
-    let shift = cfg.objective.shift_per_step;
-    c.report.best_candidate = Some(1);
-    let (cur, cand) = (&results[0], &results[1]);
-    if cur.failed || cand.failed {
-        c.report.confirmation_failed = true;
-        if cand.failed {
-            opt.state.chain_offset = None; // a candidate that cannot be measured is not continued
-        }
-        return opt.finish_iteration(c.report);
-    }
-    let current = shaped(cur, shift);
-    let shrink = cfg.screen.chain_shrink;
-    if confirm::decide(&cfg, &current, cand, &mut c.report) {
-        let block: Vec<u32> = (0..c.offset.len() as u32).collect();
-        opt.accept(&block, &c.offset, 1);
-        opt.state.chain_offset = None;
-        if shrink < 1.0 {
-            opt.state.chain_scale = Some((scale(opt) / shrink).min(1.0));
-        }
-    } else if cfg.screen.chain_carry || shrink < 1.0 {
-        // Continue the rejected chain unless the same data say it is worse than θ; a worse one
-        // also shortens the next chains' steps.
-        let worse = confirm::worse(&cfg, &current, cand);
-        if cfg.screen.chain_carry {
-            let keep = !worse || cfg.screen.chain_carry_worse;
-            opt.state.chain_offset = if keep { Some(c.offset) } else { None };
-        }
-        if worse && shrink < 1.0 {
-            opt.state.chain_scale = Some((scale(opt) * shrink).max(MIN_SCALE));
-        }
-    }
-    opt.finish_iteration(c.report)
-}
-
 /// The smallest step-size multiple `screen.chain-shrink` goes down to.
 const MIN_SCALE: f64 = 0.05;
-
-/// The current chains' ARS step size as a multiple of `ars.step-size`.
-fn scale(opt: &Hdca) -> f64 {
-    opt.state.chain_scale.unwrap_or(1.0)
-}

@@ -3,10 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::ars::ArsConfig;
 use crate::error::CoreError;
-use crate::es::EsConfig;
-use crate::gld::GldConfig;
 
 /// The update rule.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -330,6 +327,66 @@ impl Default for Geometry {
             gradient_scales: vec![1.0],
             gradient_memory: 0.0,
         }
+    }
+}
+
+/// `[ars]`: ARS hyperparameters.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ArsConfig {
+    /// Step size α.
+    pub step_size: f64,
+    /// Exploration noise ν.
+    pub noise: f64,
+    /// Directions per iteration N.
+    pub directions: usize,
+    /// Top directions b (b = N is V1/V2 without "-t").
+    pub top: usize,
+    /// Reward shift per step (1 for Hopper in the paper, removing the survival bonus).
+    pub reward_shift: f64,
+}
+
+impl Default for ArsConfig {
+    fn default() -> Self {
+        Self { step_size: 0.02, noise: 0.03, directions: 8, top: 4, reward_shift: 0.0 }
+    }
+}
+
+/// `[es]`: ES hyperparameters.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct EsConfig {
+    /// Noise σ.
+    pub sigma: f64,
+    /// Antithetic pairs per iteration P.
+    pub pairs: usize,
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// L2 weight decay coefficient.
+    pub weight_decay: f64,
+    /// Reward shift per step before ranking (earlier versions took ARS's `reward-shift`).
+    pub reward_shift: f64,
+}
+
+impl Default for EsConfig {
+    fn default() -> Self {
+        Self { sigma: 0.02, pairs: 16, learning_rate: 0.01, weight_decay: 0.005, reward_shift: 0.0 }
+    }
+}
+
+/// `[gld]`: GLD hyperparameters (the candidates and rollouts are `[hdca]`'s).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct GldConfig {
+    /// Largest ball radius R.
+    pub max_radius: f64,
+    /// Number of radii K (R, R/2, ..., R/2^(K−1)).
+    pub radii: usize,
+}
+
+impl Default for GldConfig {
+    fn default() -> Self {
+        Self { max_radius: 1.0, radii: 5 }
     }
 }
 

@@ -5,17 +5,15 @@
 //! paired t-test at α passes on those data alone. The seeds depend on the iteration only, never
 //! on how the candidate was found: that independence is what bounds false acceptance by α.
 
-use crate::config::HdcaConfig;
 use crate::draws::{derive, kind};
 use crate::proposal::{EvalRequest, EvalResult, Proposal, shaped};
 use crate::report::IterationReport;
 use crate::welch::{SampleStats, paired_test};
 
 /// Iteration `i`'s confirmation round: the current policy and `candidate` (its seeds replaced)
-/// on the fresh CONFIRM seeds.
-pub(crate) fn round(cfg: &HdcaConfig, i: u64, block: Vec<u32>, candidate: EvalRequest) -> Proposal {
-    let seeds: Vec<u64> =
-        (0..cfg.screen.confirm_rollouts as u64).map(|m| derive(cfg.seed, &[kind::CONFIRM, i, 0, m])).collect();
+/// on `rollouts` fresh CONFIRM seeds of the run's `seed`.
+pub(crate) fn round(seed: u64, i: u64, rollouts: usize, block: Vec<u32>, candidate: EvalRequest) -> Proposal {
+    let seeds: Vec<u64> = (0..rollouts as u64).map(|m| derive(seed, &[kind::CONFIRM, i, 0, m])).collect();
     let evals = vec![
         EvalRequest { index: 0, deltas: vec![], seeds: seeds.clone(), noise: None, block: vec![] },
         EvalRequest { seeds, ..candidate },
@@ -23,11 +21,17 @@ pub(crate) fn round(cfg: &HdcaConfig, i: u64, block: Vec<u32>, candidate: EvalRe
     Proposal { iteration: i, block, evals, confirmation: true }
 }
 
-/// The paired test of the candidate's confirmation rollouts against the current policy's
-/// (`current`, shaped), both measured in full; records it in `report` and says whether the
-/// candidate is accepted.
-pub(crate) fn decide(cfg: &HdcaConfig, current: &[f64], candidate: &EvalResult, report: &mut IterationReport) -> bool {
-    let test = paired_test(&shaped(candidate, cfg.objective.shift_per_step), current, cfg.alpha);
+/// The paired test at `alpha` of the candidate's confirmation rollouts (shaped by `shift`)
+/// against the current policy's (`current`, shaped), both measured in full; records it in
+/// `report` and says whether the candidate is accepted.
+pub(crate) fn decide(
+    alpha: f64,
+    shift: f64,
+    current: &[f64],
+    candidate: &EvalResult,
+    report: &mut IterationReport,
+) -> bool {
+    let test = paired_test(&shaped(candidate, shift), current, alpha);
     report.best_margin = test.margin;
     report.best_mean = SampleStats::of(&candidate.returns).mean;
     report.accepted = test.margin > 0.0;
@@ -37,6 +41,6 @@ pub(crate) fn decide(cfg: &HdcaConfig, current: &[f64], candidate: &EvalResult, 
 
 /// The mirror test on the same data: is the candidate significantly worse than the current
 /// policy at α? (`screen.chain-carry` drops a chain that is.)
-pub(crate) fn worse(cfg: &HdcaConfig, current: &[f64], candidate: &EvalResult) -> bool {
-    paired_test(current, &shaped(candidate, cfg.objective.shift_per_step), cfg.alpha).margin > 0.0
+pub(crate) fn worse(alpha: f64, shift: f64, current: &[f64], candidate: &EvalResult) -> bool {
+    paired_test(current, &shaped(candidate, shift), alpha).margin > 0.0
 }

@@ -5,30 +5,53 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::dense::{Pairs, antithetic_proposal, complete_pairs, dense_noise};
+use crate::baseline::{Pairs, antithetic_proposal, baseline_round, complete_pairs};
+pub use crate::config::EsConfig;
+use crate::config::HdcaConfig;
+use crate::dense::dense_noise;
+use crate::method::{Ctx, FirstRound, Method, Next};
 use crate::proposal::{EvalResult, Proposal};
 use crate::report::IterationReport;
-use crate::state::OptimizerState;
 
-/// `[es]`: ES hyperparameters.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct EsConfig {
-    /// Noise σ.
-    pub sigma: f64,
-    /// Antithetic pairs per iteration P.
-    pub pairs: usize,
-    /// Adam learning rate.
-    pub learning_rate: f64,
-    /// L2 weight decay coefficient.
-    pub weight_decay: f64,
-    /// Reward shift per step before ranking (earlier versions took ARS's `reward-shift`).
-    pub reward_shift: f64,
+/// ES under the driver: its `[es]` settings and its Adam moments.
+#[derive(Clone, Debug)]
+pub(crate) struct Es {
+    cfg: EsConfig,
+    /// Rollouts of the current policy's measurement (reports and the stop rule only).
+    rollouts: usize,
+    state: EsState,
 }
 
-impl Default for EsConfig {
-    fn default() -> Self {
-        Self { sigma: 0.02, pairs: 16, learning_rate: 0.01, weight_decay: 0.005, reward_shift: 0.0 }
+/// What ES carries between iterations.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct EsState {
+    /// Adam's moments (None before the first step).
+    #[serde(default)]
+    pub adam: Option<AdamState>,
+}
+
+impl Es {
+    pub(crate) fn new(cfg: &HdcaConfig, state: EsState) -> Self {
+        Self { cfg: cfg.es.clone(), rollouts: cfg.rollouts, state }
+    }
+}
+
+impl Method for Es {
+    type State = EsState;
+
+    fn propose(&self, ctx: &Ctx) -> Proposal {
+        antithetic_proposal(ctx, self.rollouts, self.cfg.pairs, self.cfg.sigma)
+    }
+
+    fn first_round(&mut self, ctx: &mut Ctx, first: FirstRound) -> Next {
+        let (cfg, adam) = (&self.cfg, &mut self.state.adam);
+        Next::Done(baseline_round(ctx, first, |ctx, proposal, results, report| {
+            update(cfg, adam, ctx, proposal, results, report)
+        }))
+    }
+
+    fn state(&self) -> EsState {
+        self.state.clone()
     }
 }
 
@@ -45,18 +68,15 @@ pub struct AdamState {
     pub t: u64,
 }
 
-pub(crate) fn propose(st: &OptimizerState) -> Proposal {
-    antithetic_proposal(st, st.config.es.pairs, st.config.es.sigma)
-}
-
-pub(crate) fn update(
-    st: &mut OptimizerState,
+fn update(
+    e: &EsConfig,
+    adam: &mut Option<AdamState>,
+    ctx: &mut Ctx,
     proposal: &Proposal,
     results: &[EvalResult],
     report: &mut IterationReport,
 ) {
-    let e = st.config.es.clone();
-    let d = st.params.len();
+    let d = ctx.dim();
     let Pairs { ok, plus: rp, minus: rm } = complete_pairs(results, e.reward_shift);
     if ok.is_empty() {
         return;
@@ -78,16 +98,16 @@ pub(crate) fn update(
         let w = (rank[x] - rank[n + x]) / e.sigma; // eps carries sigma: unit ε = eps / σ
         step.iter_mut().zip(&eps).for_each(|(s, ev)| *s += w * ev / e.sigma);
     }
-    let g: Vec<f64> = step.iter().zip(&st.params).map(|(s, p)| s / n as f64 - e.weight_decay * p).collect();
-    let adam = st.adam.get_or_insert_with(|| AdamState { m: vec![0.0; d], v: vec![0.0; d], t: 0 });
+    let g: Vec<f64> = step.iter().zip(ctx.params.iter()).map(|(s, p)| s / n as f64 - e.weight_decay * p).collect();
+    let adam = adam.get_or_insert_with(|| AdamState { m: vec![0.0; d], v: vec![0.0; d], t: 0 });
     let (b1, b2) = (0.9f64, 0.999f64);
     adam.t += 1;
     let lr = e.learning_rate * (1.0 - b2.powi(adam.t as i32)).sqrt() / (1.0 - b1.powi(adam.t as i32));
-    for (((p, m), v), gk) in st.params.iter_mut().zip(&mut adam.m).zip(&mut adam.v).zip(&g) {
+    for (((p, m), v), gk) in ctx.params.iter_mut().zip(&mut adam.m).zip(&mut adam.v).zip(&g) {
         *m = b1 * *m + (1.0 - b1) * gk;
         *v = b2 * *v + (1.0 - b2) * gk * gk;
         *p += lr * *m / (v.sqrt() + 1e-8);
     }
     report.accepted = true;
-    st.accepted += 1;
+    *ctx.accepted += 1;
 }

@@ -3,50 +3,57 @@
 //! Candidate j is a uniform point in the ball of radius R·2^−((j−1) mod K) around θ; θ moves to
 //! the best candidate if its mean (shaped) return beats the current policy's.
 
-use serde::{Deserialize, Serialize};
-
-use crate::dense::{DenseNoise, current_request, dense_noise, mean, push};
+use crate::baseline::{baseline_round, current_request, mean, push};
+pub use crate::config::GldConfig;
+use crate::config::HdcaConfig;
+use crate::dense::{DenseNoise, dense_noise};
 use crate::draws::{derive, kind};
+use crate::method::{Ctx, FirstRound, Method, Next};
 use crate::proposal::{EvalResult, Proposal};
 use crate::report::IterationReport;
-use crate::state::OptimizerState;
 
-/// `[gld]`: GLD hyperparameters (the candidates and rollouts are `[hdca]`'s).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct GldConfig {
-    /// Largest ball radius R.
-    pub max_radius: f64,
-    /// Number of radii K (R, R/2, ..., R/2^(K−1)).
-    pub radii: usize,
+/// GLD under the driver: its `[gld]` settings and `[hdca]`'s candidates and rollouts; nothing
+/// carried between iterations.
+#[derive(Clone, Debug)]
+pub(crate) struct Gld {
+    cfg: GldConfig,
+    candidates: usize,
+    rollouts: usize,
 }
 
-impl Default for GldConfig {
-    fn default() -> Self {
-        Self { max_radius: 1.0, radii: 5 }
+impl Gld {
+    pub(crate) fn new(cfg: &HdcaConfig) -> Self {
+        Self { cfg: cfg.gld.clone(), candidates: cfg.candidates, rollouts: cfg.rollouts }
     }
 }
 
-pub(crate) fn propose(st: &OptimizerState) -> Proposal {
-    let (cfg, i) = (&st.config, st.iteration);
-    let g = &cfg.gld;
-    let mut evals = vec![current_request(st)];
-    for j in 1..=cfg.candidates as u64 {
-        let radius = g.max_radius * 0.5f64.powi(((j - 1) % g.radii.max(1) as u64) as i32);
-        let key = derive(cfg.seed, &[kind::PERTURB, i, j]);
-        let seeds = (0..cfg.rollouts as u64).map(|m| derive(cfg.seed, &[kind::ROLLOUT, i, j, m])).collect();
-        push(&mut evals, DenseNoise { seed: key, scale: radius, ball: true }, seeds);
+impl Method for Gld {
+    type State = ();
+
+    fn propose(&self, ctx: &Ctx) -> Proposal {
+        let (g, i) = (&self.cfg, ctx.iteration);
+        let mut evals = vec![current_request(ctx, self.rollouts)];
+        for j in 1..=self.candidates as u64 {
+            let radius = g.max_radius * 0.5f64.powi(((j - 1) % g.radii.max(1) as u64) as i32);
+            let key = derive(ctx.seed, &[kind::PERTURB, i, j]);
+            push(
+                &mut evals,
+                DenseNoise { seed: key, scale: radius, ball: true },
+                ctx.rollout_seeds(j, 0..self.rollouts as u64),
+            );
+        }
+        Proposal { iteration: i, block: vec![], evals, confirmation: false }
     }
-    Proposal { iteration: i, block: vec![], evals, confirmation: false }
+
+    fn first_round(&mut self, ctx: &mut Ctx, first: FirstRound) -> Next {
+        Next::Done(baseline_round(ctx, first, update))
+    }
+
+    fn state(&self) {}
 }
 
-pub(crate) fn update(
-    st: &mut OptimizerState,
-    proposal: &Proposal,
-    results: &[EvalResult],
-    report: &mut IterationReport,
-) {
-    let d = st.params.len();
+fn update(ctx: &mut Ctx, proposal: &Proposal, results: &[EvalResult], report: &mut IterationReport) {
+    let d = ctx.dim();
     let best = (1..results.len()).filter(|&k| !results[k].failed).map(|k| (k, mean(&results[k].returns))).fold(
         None::<(usize, f64)>,
         |acc, (k, m)| match acc {
@@ -61,9 +68,8 @@ pub(crate) fn update(
         report.best_margin = m - current;
         if m > current {
             let delta = dense_noise(&proposal.evals[k].noise.expect("GLD requests carry noise"), d);
-            st.params.iter_mut().zip(&delta).for_each(|(p, dv)| *p += dv);
+            ctx.accept_dense(&delta);
             report.accepted = true;
-            st.accepted += 1;
         }
     }
 }

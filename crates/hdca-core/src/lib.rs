@@ -31,43 +31,50 @@
 //! }
 //! ```
 
-// Shared types: what is asked and told, reported, configured and checkpointed.
+// The modules form layers; each imports only from layers below it.
+// 1. Shared types and numerics: what is configured, asked and told, and reported; seeding,
+//    statistics, tests and dense perturbations.
 pub mod config;
+pub mod dense;
+pub mod draws;
 pub mod error;
+pub mod nonfinite;
 pub mod proposal;
 pub mod report;
-pub mod state;
-
-// The driver every method runs under, and the methods.
-pub mod ars;
-pub mod chain;
-pub mod confirm;
-pub mod dense;
-pub mod es;
-pub mod gld;
-pub mod hdca;
-pub mod optimizer;
-pub mod screen;
-
-// Numerics.
-pub mod draws;
-pub mod nonfinite;
 pub mod running;
 pub mod synthetic;
 pub mod welch;
 
-pub use ars::ArsConfig;
+// 2. The seam: what a method is asked to do, and the view of the run it gets.
+mod method;
+
+// 3. The methods, each with its settings and its state, and what groups of them share.
+pub mod ars;
+mod baseline;
+pub mod chain;
+pub mod confirm;
+pub mod es;
+pub mod gld;
+pub mod hdca;
+pub mod screen;
+
+// 4. What a checkpoint holds (the methods' states, tagged), and the driver over all of it.
+pub mod optimizer;
+pub mod state;
+
+pub use chain::ChainState;
 pub use config::{
-    Algorithm, Correction, Evaluation, FirstLayer, Geometry, HdcaConfig, Objective, ScreenConfig, Termination,
-    VerifyConfig,
+    Algorithm, ArsConfig, Correction, EsConfig, Evaluation, FirstLayer, Geometry, GldConfig, HdcaConfig, Objective,
+    ScreenConfig, Termination, VerifyConfig,
 };
 pub use dense::{DenseNoise, dense_noise};
 pub use error::CoreError;
-pub use es::EsConfig;
-pub use gld::GldConfig;
+pub use es::{AdamState, EsState};
+pub use hdca::FixedState;
 pub use optimizer::{Hdca, Optimizer};
 pub use proposal::{EvalRequest, EvalResult, Proposal, candidate_params};
 pub use report::{IterationReport, StopReason, Verification};
 pub use running::RunningStats;
-pub use state::{OptimizerState, STATE_VERSION, Step};
+pub use screen::ScreenState;
+pub use state::{MethodState, OptimizerState, STATE_VERSION, Step};
 pub use welch::{SampleStats, WelchOutcome, paired_test, t_quantile, welch_df, welch_test};

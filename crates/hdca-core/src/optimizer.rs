@@ -7,36 +7,127 @@
 //! however it likes (in process, or on a farm of processes), and [`Optimizer::tell`] takes their
 //! returns in the same order. An iteration is one round for the paper's methods, and several for
 //! a confirmation, a screen-confirm race or a verification ([`IterationReport::round_pending`]).
-//! The methods' own proposals and updates are in [`crate::hdca`], [`crate::screen`],
-//! [`crate::ars`], [`crate::es`] and [`crate::gld`].
+//! The methods' own proposals, updates and state are behind [`crate::method::Method`], in
+//! [`crate::hdca`], [`crate::screen`], [`crate::chain`], [`crate::ars`], [`crate::es`] and
+//! [`crate::gld`]; the driver knows them only by that trait and builds them from the config.
 //!
 //! Everything random is drawn from counter-based streams ([`crate::draws`]) keyed by the seed and
 //! the iteration, so the proposal of iteration i is a pure function of (config, seed, θ^i), and a
 //! serialised [`OptimizerState`] restores an optimizer that continues bit for bit.
 
+use crate::ars::Ars;
+use crate::chain::ChainConfirm;
 use crate::config::{Algorithm, HdcaConfig, Termination};
 use crate::draws::{derive, kind};
 use crate::error::CoreError;
+use crate::es::Es;
+use crate::gld::Gld;
+use crate::hdca::Fixed;
+use crate::method::{Ctx, FirstRound, Method, Next};
 use crate::proposal::{EvalRequest, EvalResult, Proposal, shaped};
 use crate::report::{IterationReport, StopReason, Verification};
 use crate::running::RunningStats;
-use crate::state::{OptimizerState, STATE_VERSION, Step};
+use crate::screen::ScreenConfirm;
+use crate::state::{MethodState, OptimizerState, STATE_VERSION};
 use crate::welch::SampleStats;
 
 /// Where an iteration is between its rounds.
 #[derive(Clone, Debug, Default)]
-pub(crate) enum Stage {
+enum Stage {
     /// The next tell answers the iteration's first round.
     #[default]
     First,
     /// A verification of the current policy runs; the first round's data wait for its verdict.
     Verify { round1: Proposal, results: Vec<EvalResult> },
-    /// The fixed-evaluation winner's confirmation round.
-    Confirm(Box<crate::hdca::PendingConfirmation>),
-    /// A screening or confirmation round of screen-confirm.
-    Screen(Box<crate::screen::Screen>),
-    /// A chain or confirmation round of chain-confirm.
-    Chain(Box<crate::chain::Chain>),
+    /// A round the method asked for.
+    Method,
+}
+
+/// The method a config runs, one variant per kind of [`MethodState`].
+#[derive(Clone, Debug)]
+enum AnyMethod {
+    Fixed(Fixed),
+    ScreenConfirm(ScreenConfirm),
+    ChainConfirm(ChainConfirm),
+    Ars(Ars),
+    Es(Es),
+    Gld(Gld),
+}
+
+/// `$body` with `$m` bound to the method, whichever it is.
+macro_rules! each {
+    ($any:expr, $m:ident => $body:expr) => {
+        match $any {
+            AnyMethod::Fixed($m) => $body,
+            AnyMethod::ScreenConfirm($m) => $body,
+            AnyMethod::ChainConfirm($m) => $body,
+            AnyMethod::Ars($m) => $body,
+            AnyMethod::Es($m) => $body,
+            AnyMethod::Gld($m) => $body,
+        }
+    };
+}
+
+impl AnyMethod {
+    /// The method of `config`, continuing from `state` (which must be of its kind).
+    fn new(config: &HdcaConfig, state: MethodState) -> Result<Self, CoreError> {
+        Ok(match state {
+            MethodState::Fixed(s) if MethodState::kind_of(config) == "fixed" => AnyMethod::Fixed(Fixed::new(config, s)),
+            MethodState::ScreenConfirm(s) if config.screening() => {
+                AnyMethod::ScreenConfirm(ScreenConfirm::new(config, s))
+            }
+            MethodState::ChainConfirm(s) if config.chaining() => AnyMethod::ChainConfirm(ChainConfirm::new(config, s)),
+            MethodState::Ars if config.algorithm == Algorithm::Ars => AnyMethod::Ars(Ars::new(config)),
+            MethodState::Es(s) if config.algorithm == Algorithm::Es => AnyMethod::Es(Es::new(config, s)),
+            MethodState::Gld if config.algorithm == Algorithm::Gld => AnyMethod::Gld(Gld::new(config)),
+            other => {
+                return Err(CoreError::State(format!(
+                    "the state holds a {} method's state, and its config runs {}",
+                    other.kind(),
+                    MethodState::kind_of(config)
+                )));
+            }
+        })
+    }
+
+    fn state(&self) -> MethodState {
+        match self {
+            AnyMethod::Fixed(m) => MethodState::Fixed(m.state()),
+            AnyMethod::ScreenConfirm(m) => MethodState::ScreenConfirm(m.state()),
+            AnyMethod::ChainConfirm(m) => MethodState::ChainConfirm(m.state()),
+            AnyMethod::Ars(_) => MethodState::Ars,
+            AnyMethod::Es(m) => MethodState::Es(m.state()),
+            AnyMethod::Gld(_) => MethodState::Gld,
+        }
+    }
+}
+
+/// What every method shares of the run's state (all of [`OptimizerState`] but the method's).
+#[derive(Clone, Debug)]
+struct Run {
+    config: HdcaConfig,
+    params: Vec<f64>,
+    iteration: u64,
+    env_steps: u64,
+    rollouts: u64,
+    accepted: u64,
+    obs_stats: Option<RunningStats>,
+    stopped: Option<StopReason>,
+    last_verified: Option<u64>,
+    verification_env_steps: u64,
+}
+
+impl Run {
+    /// The view of the run a method gets.
+    fn ctx(&mut self) -> Ctx<'_> {
+        Ctx {
+            seed: self.config.seed,
+            iteration: self.iteration,
+            shift: self.config.objective.shift_per_step,
+            params: &mut self.params,
+            accepted: &mut self.accepted,
+        }
+    }
 }
 
 /// What an iteration has spent so far, over all of its rounds.
@@ -67,12 +158,14 @@ pub trait Optimizer {
     fn state(&self) -> OptimizerState;
 }
 
-/// HDCA / ABCA optimizer (and the driver of the baselines' updates).
+/// The driver of every method (HDCA and ABCA in their evaluation modes, and the baselines),
+/// named after the first.
 #[derive(Clone, Debug)]
 pub struct Hdca {
-    pub(crate) state: OptimizerState,
+    state: Run,
+    method: AnyMethod,
     pending: Option<Proposal>,
-    pub(crate) stage: Stage,
+    stage: Stage,
     spent: Spent,
 }
 
@@ -83,9 +176,9 @@ impl Hdca {
         if let Some(bad) = params.iter().find(|p| !p.is_finite()) {
             return Err(CoreError::State(format!("initial parameters contain {bad}")));
         }
+        let method = AnyMethod::new(&config, MethodState::fresh(&config))?;
         Ok(Self {
-            state: OptimizerState {
-                version: STATE_VERSION,
+            state: Run {
                 config,
                 params,
                 iteration: 0,
@@ -93,17 +186,11 @@ impl Hdca {
                 rollouts: 0,
                 accepted: 0,
                 obs_stats: obs_dim.map(RunningStats::new),
-                carried_returns: None,
                 stopped: None,
-                adam: None,
-                radius: None,
-                last_step: None,
                 last_verified: None,
                 verification_env_steps: 0,
-                gradient: None,
-                chain_offset: None,
-                chain_scale: None,
             },
+            method,
             pending: None,
             stage: Stage::First,
             spent: Spent::default(),
@@ -119,7 +206,20 @@ impl Hdca {
             )));
         }
         state.config.validate(state.params.len())?;
-        Ok(Self { state, pending: None, stage: Stage::First, spent: Spent::default() })
+        let method = AnyMethod::new(&state.config, state.method)?;
+        let state = Run {
+            config: state.config,
+            params: state.params,
+            iteration: state.iteration,
+            env_steps: state.env_steps,
+            rollouts: state.rollouts,
+            accepted: state.accepted,
+            obs_stats: state.obs_stats,
+            stopped: state.stopped,
+            last_verified: state.last_verified,
+            verification_env_steps: state.verification_env_steps,
+        };
+        Ok(Self { state, method, pending: None, stage: Stage::First, spent: Spent::default() })
     }
 
     /// Replace the stopping rule (e.g. `resume --max-iterations K`). A stop caused by a limit the
@@ -163,7 +263,7 @@ impl Hdca {
 
     /// The base search radius of the next iteration.
     pub fn radius(&self) -> f64 {
-        self.state.radius.unwrap_or(self.state.config.search_range)
+        each!(&self.method, m => m.radius()).unwrap_or(self.state.config.search_range)
     }
 
     /// Env steps spent on verifications so far.
@@ -171,21 +271,9 @@ impl Hdca {
         self.state.verification_env_steps
     }
 
-    /// Seeds of the current policy's first-round rollouts (and, with common random numbers or
-    /// screen-confirm, the candidates' too).
-    pub(crate) fn rollout_seeds(&self, j: u64, m: std::ops::Range<u64>) -> Vec<u64> {
-        let (seed, i) = (self.state.config.seed, self.state.iteration);
-        m.map(|m| derive(seed, &[kind::ROLLOUT, i, j, m])).collect()
-    }
-
-    fn propose(&self) -> Proposal {
-        match self.state.config.algorithm {
-            Algorithm::Hdca if self.state.config.chaining() => crate::chain::propose(self),
-            Algorithm::Hdca | Algorithm::Abca => crate::hdca::propose(self),
-            Algorithm::Ars => crate::ars::propose(&self.state),
-            Algorithm::Es => crate::es::propose(&self.state),
-            Algorithm::Gld => crate::gld::propose(&self.state),
-        }
+    fn propose(&mut self) -> Proposal {
+        let ctx = self.state.ctx();
+        each!(&self.method, m => m.propose(&ctx))
     }
 
     /// The verification round: V episodes of the current policy on seeds of their own, in
@@ -203,49 +291,30 @@ impl Hdca {
     }
 
     /// Ask for another round of the same iteration.
-    pub(crate) fn next_round(&mut self, proposal: Proposal, stage: Option<Stage>) -> IterationReport {
+    fn next_round(&mut self, proposal: Proposal, stage: Stage) -> IterationReport {
         self.pending = Some(proposal);
-        if let Some(s) = stage {
-            self.stage = s;
-        }
+        self.stage = stage;
         let mut r = IterationReport::empty(self.state.iteration, self.radius());
         r.round_pending = true;
         r
     }
 
-    /// Move θ by an accepted step; adapt the radius toward the winner's.
-    pub(crate) fn accept(&mut self, block: &[u32], deltas: &[f64], candidate: u32) {
-        let st = &mut self.state;
-        for (&b, &d) in block.iter().zip(deltas) {
-            st.params[b as usize] += d;
-        }
-        st.accepted += 1;
-        let g = &st.config.geometry;
-        if g.momentum {
-            st.last_step = Some(Step { block: block.to_vec(), deltas: deltas.to_vec() });
-        }
-        let j = candidate as usize;
-        if g.adapt_radius && (1..=st.config.candidates).contains(&j) {
-            let draw = if g.antithetic { j.div_ceil(2) } else { j };
-            let mult = g.radii[(draw - 1) % g.radii.len()];
-            let r = st.radius.unwrap_or(st.config.search_range) * mult.sqrt();
-            st.radius = Some(clamp_radius(r, st.config.search_range));
-        }
-    }
-
-    /// After an iteration that found nothing better: shrink the adaptive radius.
-    pub(crate) fn shrink_radius(&mut self) {
-        let st = &mut self.state;
-        let g = &st.config.geometry;
-        if g.adapt_radius && g.shrink < 1.0 {
-            let r = st.radius.unwrap_or(st.config.search_range) * g.shrink;
-            st.radius = Some(clamp_radius(r, st.config.search_range));
+    /// What the method answered a round with: ask for its next round, or end the iteration.
+    fn method_answered(&mut self, next: Next) -> IterationReport {
+        match next {
+            Next::Round(proposal) => {
+                if each!(&self.method, m => m.merges_round_stats()) {
+                    self.merge_round_stats();
+                }
+                self.next_round(proposal, Stage::Method)
+            }
+            Next::Done(report) => self.finish_iteration(report),
         }
     }
 
     /// End the iteration: fill in what every round spent, apply the statistics, count the
     /// iteration and apply the iteration and step limits.
-    pub(crate) fn finish_iteration(&mut self, mut report: IterationReport) -> IterationReport {
+    fn finish_iteration(&mut self, mut report: IterationReport) -> IterationReport {
         self.fill_spent(&mut report);
         let st = &mut self.state;
         st.iteration += 1;
@@ -275,7 +344,7 @@ impl Hdca {
     /// Merge the statistics of the rounds answered so far into the run's, in round order, now
     /// rather than when the iteration ends (`screen.chain-merge-stats`): the next round's
     /// policies, θ's included, then run under the newer normalisation.
-    pub(crate) fn merge_round_stats(&mut self) {
+    fn merge_round_stats(&mut self) {
         let stats = std::mem::take(&mut self.spent.stats);
         self.apply_stats(&stats);
     }
@@ -312,7 +381,7 @@ impl Hdca {
         report.verification = spent.verification;
         report.env_steps = st.env_steps;
         report.rollouts = st.rollouts;
-        report.radius = st.radius.unwrap_or(st.config.search_range);
+        report.radius = each!(&self.method, m => m.radius()).unwrap_or(st.config.search_range);
         report.round_pending = false;
     }
 
@@ -365,7 +434,9 @@ impl Hdca {
         let (current_returns, current_shaped, cand_offset) = if measured {
             (results[0].returns.clone(), shaped(&results[0], shift), 1)
         } else {
-            let carried = self.state.carried_returns.clone().expect("carried returns exist when not re-evaluating");
+            let carried = each!(&self.method, m => m.carried_current())
+                .expect("carried returns exist when not re-evaluating")
+                .to_vec();
             (carried.clone(), carried, 0)
         };
         let mut report = IterationReport::empty(proposal.iteration, self.radius());
@@ -383,8 +454,7 @@ impl Hdca {
                 let i = self.state.iteration;
                 if self.state.last_verified.is_none_or(|l| i >= l + cfg.verify.interval) {
                     let next = self.propose_verification();
-                    self.stage = Stage::Verify { round1: proposal, results };
-                    return self.next_round(next, None);
+                    return self.next_round(next, Stage::Verify { round1: proposal, results });
                 }
             }
         }
@@ -393,34 +463,9 @@ impl Hdca {
             return self.finish_iteration(report);
         }
 
-        match cfg.algorithm {
-            Algorithm::Ars | Algorithm::Es | Algorithm::Gld => {
-                let shaped_results: Vec<EvalResult>;
-                let used = if shift == 0.0 {
-                    &results
-                } else {
-                    shaped_results =
-                        results.iter().map(|r| EvalResult { returns: shaped(r, shift), ..r.clone() }).collect();
-                    &shaped_results
-                };
-                match cfg.algorithm {
-                    Algorithm::Ars => crate::ars::update(&mut self.state, &proposal, used, &mut report),
-                    Algorithm::Es => crate::es::update(&mut self.state, &proposal, used, &mut report),
-                    _ => crate::gld::update(&mut self.state, &proposal, used, &mut report),
-                }
-                if let Some(j) = report.best_candidate {
-                    // Reports carry true returns.
-                    report.best_mean = SampleStats::of(&results[j as usize].returns).mean;
-                }
-                self.finish_iteration(report)
-            }
-            Algorithm::Hdca if cfg.screening() => crate::screen::start(self, proposal, &results, report),
-            Algorithm::Hdca if cfg.chaining() => crate::chain::start(self, &results, report),
-            Algorithm::Hdca | Algorithm::Abca => crate::hdca::update(
-                self,
-                crate::hdca::FirstRound { proposal, results, report, current_returns, current_shaped, cand_offset },
-            ),
-        }
+        let first = FirstRound { proposal, results, report, current_returns, current_shaped, cand_offset };
+        let next = each!(&mut self.method, m => m.first_round(&mut self.state.ctx(), first));
+        self.method_answered(next)
     }
 
     fn after_verification(
@@ -467,11 +512,6 @@ fn reexpress(params: &mut [f64], layer: crate::config::FirstLayer, old: (&[f64],
         }
         b[r] += shift;
     }
-}
-
-/// Keep an adapted radius within a factor 20 of the configured search range.
-pub(crate) fn clamp_radius(r: f64, base: f64) -> f64 {
-    r.clamp(base / 20.0, base * 20.0)
 }
 
 /// Verification episodes per request: small enough to spread over a farm's workers.
@@ -527,9 +567,10 @@ impl Optimizer for Hdca {
         Ok(match std::mem::take(&mut self.stage) {
             Stage::First => self.first_round(proposal, results.to_vec(), false),
             Stage::Verify { round1, results: first } => self.after_verification(round1, first, results),
-            Stage::Confirm(conf) => self.after_confirmation(*conf, results),
-            Stage::Screen(screen) => crate::screen::next(self, *screen, &proposal, results),
-            Stage::Chain(chain) => crate::chain::next(self, *chain, results),
+            Stage::Method => {
+                let next = each!(&mut self.method, m => m.next_round(&mut self.state.ctx(), &proposal, results));
+                self.method_answered(next)
+            }
         })
     }
 
@@ -542,7 +583,21 @@ impl Optimizer for Hdca {
     }
 
     fn state(&self) -> OptimizerState {
-        self.state.clone()
+        let st = self.state.clone();
+        OptimizerState {
+            version: STATE_VERSION,
+            config: st.config,
+            params: st.params,
+            iteration: st.iteration,
+            env_steps: st.env_steps,
+            rollouts: st.rollouts,
+            accepted: st.accepted,
+            obs_stats: st.obs_stats,
+            stopped: st.stopped,
+            last_verified: st.last_verified,
+            verification_env_steps: st.verification_env_steps,
+            method: self.method.state(),
+        }
     }
 }
 

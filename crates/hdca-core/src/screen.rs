@@ -18,22 +18,90 @@
 //!
 //! Every test and score uses the shaped return (the training objective); reports use the true one.
 
-use crate::config::HdcaConfig;
+use serde::{Deserialize, Serialize};
+
+use crate::config::{HdcaConfig, ScreenConfig};
 use crate::confirm;
 use crate::draws::{derive, kind};
-use crate::optimizer::{Hdca, Stage};
+use crate::hdca::{Search, SearchState, Step};
+use crate::method::{Ctx, FirstRound, Method, Next};
 use crate::proposal::{EvalRequest, EvalResult, Proposal, shaped};
 use crate::report::IterationReport;
 use crate::welch::SampleStats;
 
-/// Seeds of screening round `round` of iteration `i`, shared by every evaluation of the round.
-pub(crate) fn round_seeds(cfg: &HdcaConfig, i: u64, round: u64) -> Vec<u64> {
-    (0..cfg.screen.rollouts as u64).map(|m| derive(cfg.seed, &[kind::SCREEN, i, round, m])).collect()
+/// What screen-confirm carries between iterations.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ScreenState {
+    /// Base search radius (None: `search_range`; it moves only with `geometry.adapt-radius`).
+    #[serde(default, with = "crate::nonfinite::option")]
+    pub radius: Option<f64>,
+    /// The last accepted step (kept for `geometry.momentum`).
+    #[serde(default)]
+    pub last_step: Option<Step>,
+    /// The remembered direction G of the gradient candidates (`geometry.gradient-memory` > 0).
+    #[serde(default, with = "crate::nonfinite::option_vec")]
+    pub gradient: Option<Vec<f64>>,
+}
+
+/// HDCA with `evaluation = "screen-confirm"`.
+#[derive(Clone, Debug)]
+pub(crate) struct ScreenConfirm {
+    search: Search,
+    screen: ScreenConfig,
+    alpha: f64,
+    geo: SearchState,
+    gradient: Option<Vec<f64>>,
+    /// The race under way.
+    race: Option<Screen>,
+}
+
+impl ScreenConfirm {
+    pub(crate) fn new(cfg: &HdcaConfig, state: ScreenState) -> Self {
+        Self {
+            search: Search::new(cfg),
+            screen: cfg.screen.clone(),
+            alpha: cfg.alpha,
+            geo: SearchState { radius: state.radius, last_step: state.last_step },
+            gradient: state.gradient,
+            race: None,
+        }
+    }
+
+    /// Seeds of screening round `round` of the iteration, shared by every evaluation of the round.
+    fn round_seeds(&self, ctx: &Ctx, round: u64) -> Vec<u64> {
+        (0..self.screen.rollouts as u64).map(|m| derive(ctx.seed, &[kind::SCREEN, ctx.iteration, round, m])).collect()
+    }
+}
+
+impl Method for ScreenConfirm {
+    type State = ScreenState;
+
+    fn propose(&self, ctx: &Ctx) -> Proposal {
+        // reevaluate-current is required: the current policy is always measured.
+        self.search.propose_candidates(ctx, &self.geo, false, Some(&self.round_seeds(ctx, 0)))
+    }
+
+    fn first_round(&mut self, ctx: &mut Ctx, first: FirstRound) -> Next {
+        start(self, ctx, first.proposal, &first.results, first.report)
+    }
+
+    fn next_round(&mut self, ctx: &mut Ctx, proposal: &Proposal, results: &[EvalResult]) -> Next {
+        let race = self.race.take().expect("a screening round is outstanding");
+        next(self, ctx, race, proposal, results)
+    }
+
+    fn radius(&self) -> Option<f64> {
+        self.geo.radius
+    }
+
+    fn state(&self) -> ScreenState {
+        ScreenState { radius: self.geo.radius, last_step: self.geo.last_step.clone(), gradient: self.gradient.clone() }
+    }
 }
 
 /// An iteration between its rounds.
 #[derive(Clone, Debug)]
-pub(crate) struct Screen {
+struct Screen {
     /// The first round: every candidate's request (index, deltas, own block).
     first: Proposal,
     /// Positions in `first.evals` of the candidates still in the race.
@@ -56,14 +124,15 @@ fn score(d: &[f64]) -> f64 {
 }
 
 /// The first round has been answered (and the stop rule applied): start the race.
-pub(crate) fn start(
-    opt: &mut Hdca,
+fn start(
+    opt: &mut ScreenConfirm,
+    ctx: &mut Ctx,
     first: Proposal,
     results: &[EvalResult],
     report: IterationReport,
-) -> IterationReport {
-    let shift = opt.state.config.objective.shift_per_step;
-    let m0 = opt.state.config.screen.rollouts;
+) -> Next {
+    let shift = ctx.shift;
+    let m0 = opt.screen.rollouts;
     let current = shaped(&results[0], shift);
     let mut diffs = vec![Vec::new(); first.evals.len()];
     let mut alive = Vec::new();
@@ -74,14 +143,14 @@ pub(crate) fn start(
         }
     }
     let mut s = Screen { first, alive, diffs, rounds_done: 1, confirming: None, report, newcomers: Vec::new() };
-    if opt.state.config.geometry.gradient_candidate {
-        for req in gradient_candidates(opt, &s) {
+    if opt.search.geometry.gradient_candidate {
+        for req in gradient_candidates(opt, ctx, &s) {
             s.newcomers.push(s.first.evals.len());
             s.first.evals.push(req);
             s.diffs.push(Vec::new());
         }
     }
-    advance(opt, s)
+    advance(opt, ctx, s)
 }
 
 /// The step Σ_k (d⁺_k − d⁻_k)/2 · δ_k over the mirrored pairs of the first round (candidates 2k−1
@@ -93,17 +162,17 @@ pub(crate) fn start(
 ///
 /// G is stored in the state here, in the iteration's first round: checkpoints are taken between
 /// iterations, so a resume recomputes it from the same G_{t−1} and the same rollouts.
-fn gradient_candidates(opt: &mut Hdca, s: &Screen) -> Vec<EvalRequest> {
-    let beta = opt.state.config.geometry.gradient_memory;
-    let fresh = pairs_step(opt, s);
+fn gradient_candidates(opt: &mut ScreenConfirm, ctx: &Ctx, s: &Screen) -> Vec<EvalRequest> {
+    let beta = opt.search.geometry.gradient_memory;
+    let fresh = pairs_step(&opt.search, ctx.dim(), s);
     let g = if beta > 0.0 {
         let fresh = fresh.map(|(g, sigma)| g.into_iter().map(|x| x / sigma).collect::<Vec<f64>>());
-        let g = match (opt.state.gradient.take(), fresh) {
+        let g = match (opt.gradient.take(), fresh) {
             (Some(old), Some(new)) => Some(old.iter().zip(&new).map(|(o, n)| beta * o + n).collect()),
             (Some(old), None) => Some(old.iter().map(|o| beta * o).collect()),
             (None, new) => new,
         };
-        opt.state.gradient = g.clone();
+        opt.gradient = g.clone();
         g
     } else {
         fresh.map(|(g, _)| g)
@@ -113,7 +182,7 @@ fn gradient_candidates(opt: &mut Hdca, s: &Screen) -> Vec<EvalRequest> {
     if !(norm.is_finite() && norm > 0.0) {
         return Vec::new();
     }
-    let cfg = &opt.state.config;
+    let cfg = &opt.search;
     let d = g.len();
     cfg.geometry
         .gradient_scales
@@ -121,7 +190,7 @@ fn gradient_candidates(opt: &mut Hdca, s: &Screen) -> Vec<EvalRequest> {
         .enumerate()
         .map(|(k, m)| {
             // m = 1 gives exactly the single gradient candidate of earlier versions.
-            let scale = m * opt.radius() * (d as f64 / 3.0).sqrt() / norm;
+            let scale = m * cfg.radius(opt.geo.radius) * (d as f64 / 3.0).sqrt() / norm;
             EvalRequest {
                 index: (cfg.candidates + 2 + k) as u32,
                 deltas: g.iter().map(|x| x * scale).collect(),
@@ -135,9 +204,7 @@ fn gradient_candidates(opt: &mut Hdca, s: &Screen) -> Vec<EvalRequest> {
 
 /// The pairs' step Σ_k slope_k·δ_k and the standard deviation of the slopes (1 when fewer than
 /// two pairs ran or they all agree, so the step is then not rescaled). None when no pair ran.
-fn pairs_step(opt: &Hdca, s: &Screen) -> Option<(Vec<f64>, f64)> {
-    let cfg = &opt.state.config;
-    let d = opt.state.params.len();
+fn pairs_step(cfg: &Search, d: usize, s: &Screen) -> Option<(Vec<f64>, f64)> {
     let mut g = vec![0.0; d];
     let mut slopes = Vec::new();
     for k in 1..=cfg.candidates / 2 {
@@ -161,19 +228,18 @@ fn pairs_step(opt: &Hdca, s: &Screen) -> Option<(Vec<f64>, f64)> {
 
 /// Decide what comes after the rounds done so far: another screening round, the confirmation,
 /// or the end of the iteration.
-fn advance(opt: &mut Hdca, mut s: Screen) -> IterationReport {
-    let cfg = opt.state.config.clone();
+fn advance(opt: &mut ScreenConfirm, ctx: &Ctx, mut s: Screen) -> Next {
     if s.alive.is_empty() {
-        return opt.finish_iteration(s.report);
+        return Next::Done(s.report);
     }
     // Rank by score, best first; ties keep the lower position (lower candidate index).
     s.alive.sort_by(|&a, &b| score(&s.diffs[b]).total_cmp(&score(&s.diffs[a])).then(a.cmp(&b)));
     let i = s.report.iteration;
-    if s.rounds_done < cfg.screen.rounds && (s.alive.len() > 1 || !s.newcomers.is_empty()) {
+    if s.rounds_done < opt.screen.rounds && (s.alive.len() > 1 || !s.newcomers.is_empty()) {
         s.alive.truncate(s.alive.len().div_ceil(2));
         s.alive.append(&mut s.newcomers);
         s.alive.sort_unstable();
-        let seeds = round_seeds(&cfg, i, s.rounds_done as u64);
+        let seeds = opt.round_seeds(ctx, s.rounds_done as u64);
         let mut evals =
             vec![EvalRequest { index: 0, deltas: vec![], seeds: seeds.clone(), noise: None, block: vec![] }];
         for &pos in &s.alive {
@@ -181,7 +247,8 @@ fn advance(opt: &mut Hdca, mut s: Screen) -> IterationReport {
             evals.push(EvalRequest { seeds: seeds.clone(), block: r.block_in(&s.first).to_vec(), ..r.clone() });
         }
         let next = Proposal { iteration: i, block: s.first.block.clone(), evals, confirmation: false };
-        return opt.next_round(next, Some(Stage::Screen(Box::new(s))));
+        opt.race = Some(s);
+        return Next::Round(next);
     }
     let winner = s.alive[0];
     let w = &s.first.evals[winner];
@@ -189,36 +256,36 @@ fn advance(opt: &mut Hdca, mut s: Screen) -> IterationReport {
     if score(&s.diffs[winner]) <= 0.0 {
         // Nothing looked better than the current policy: no confirmation worth its steps, and
         // (with an adaptive radius) a smaller radius next time.
-        opt.shrink_radius();
-        return opt.finish_iteration(s.report);
+        opt.search.shrink_radius(&mut opt.geo.radius);
+        return Next::Done(s.report);
     }
     let candidate = EvalRequest { block: w.block_in(&s.first).to_vec(), ..w.clone() };
-    let next = confirm::round(&cfg, i, s.first.block.clone(), candidate);
+    let next = confirm::round(ctx.seed, i, opt.screen.confirm_rollouts, s.first.block.clone(), candidate);
     s.confirming = Some(winner);
-    opt.next_round(next, Some(Stage::Screen(Box::new(s))))
+    opt.race = Some(s);
+    Next::Round(next)
 }
 
 /// A screening or confirmation round has been answered.
-pub(crate) fn next(opt: &mut Hdca, mut s: Screen, proposal: &Proposal, results: &[EvalResult]) -> IterationReport {
-    let cfg = opt.state.config.clone();
-    let shift = cfg.objective.shift_per_step;
+fn next(opt: &mut ScreenConfirm, ctx: &mut Ctx, mut s: Screen, proposal: &Proposal, results: &[EvalResult]) -> Next {
+    let shift = ctx.shift;
     if results[0].failed {
         // The current policy could not be measured on these seeds: no pairing, no update.
-        return opt.finish_iteration(s.report);
+        return Next::Done(s.report);
     }
     let current = shaped(&results[0], shift);
     if let Some(winner) = s.confirming {
         let w = &results[1];
         if w.failed {
             s.report.confirmation_failed = true;
-            return opt.finish_iteration(s.report);
+            return Next::Done(s.report);
         }
-        if confirm::decide(&cfg, &current, w, &mut s.report) {
+        if confirm::decide(opt.alpha, shift, &current, w, &mut s.report) {
             let req = &s.first.evals[winner];
             let (block, deltas, index) = (req.block_in(&s.first).to_vec(), req.deltas.clone(), req.index);
-            opt.accept(&block, &deltas, index);
+            opt.search.accept(ctx, &mut opt.geo, &block, &deltas, index);
         }
-        return opt.finish_iteration(s.report);
+        return Next::Done(s.report);
     }
     let mut still = Vec::new();
     for (k, &pos) in s.alive.iter().enumerate() {
@@ -231,5 +298,5 @@ pub(crate) fn next(opt: &mut Hdca, mut s: Screen, proposal: &Proposal, results: 
     }
     s.alive = still;
     s.rounds_done += 1;
-    advance(opt, s)
+    advance(opt, ctx, s)
 }

@@ -1,32 +1,35 @@
 //! The serialisable state of an optimizer: everything a checkpoint holds to continue a run
-//! bit for bit.
+//! bit for bit. What every method shares is in flat fields; what one method carries is in
+//! [`MethodState`], tagged by its kind.
+//!
+//! Layout version 1 kept every method's state in flat fields of its own (`adam`, `radius`,
+//! `last_step`, `gradient`, `chain_offset`, `chain_scale`, `carried_returns`); such a state still
+//! reads, and is moved into the tagged form by the config's method as it is read.
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::HdcaConfig;
-use crate::es::AdamState;
+use crate::chain::ChainState;
+use crate::config::{Algorithm, HdcaConfig};
+use crate::es::{AdamState, EsState};
+use crate::hdca::FixedState;
 use crate::report::StopReason;
 use crate::running::RunningStats;
+use crate::screen::ScreenState;
 
-/// Version of [`OptimizerState`]'s serialised layout; bump on any incompatible change.
-pub const STATE_VERSION: u32 = 1;
+pub use crate::hdca::Step;
 
-/// A step θ took: its block and deltas (the momentum candidate replays it).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Step {
-    /// Coordinates.
-    pub block: Vec<u32>,
-    /// Deltas added to them.
-    #[serde(with = "crate::nonfinite::vec")]
-    pub deltas: Vec<f64>,
-}
+/// Version of [`OptimizerState`]'s serialised layout; bump on any incompatible change. Version
+/// 1 (flat method fields) is still read.
+pub const STATE_VERSION: u32 = 2;
 
-/// Everything needed to continue a run exactly: parameters, counters, observation statistics.
+/// Everything needed to continue a run exactly: parameters, counters, observation statistics,
+/// and the method's own state.
 ///
 /// There is no generator state to save: random draws are keyed by (seed, iteration, ...).
 /// Checkpoints are taken between iterations, so a resume re-runs an interrupted iteration's
 /// rounds from its first, identically.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "Layout")]
 pub struct OptimizerState {
     /// Layout version ([`STATE_VERSION`]).
     pub version: u32,
@@ -45,34 +48,173 @@ pub struct OptimizerState {
     pub accepted: u64,
     /// Observation statistics (present when the policy normalises observations).
     pub obs_stats: Option<RunningStats>,
-    /// Returns carried as the current policy's when `reevaluate_current` is false.
-    #[serde(with = "crate::nonfinite::option_vec")]
-    pub carried_returns: Option<Vec<f64>>,
     /// Set once the run has stopped.
     pub stopped: Option<StopReason>,
-    /// ES's Adam moments.
-    #[serde(default)]
-    pub adam: Option<AdamState>,
-    /// Base search radius (None: `search_range`; it moves only with `geometry.adapt-radius`).
-    #[serde(default, with = "crate::nonfinite::option")]
-    pub radius: Option<f64>,
-    /// The last accepted step (kept for `geometry.momentum`).
-    #[serde(default)]
-    pub last_step: Option<Step>,
     /// Iteration of the latest verification (rate limit).
     #[serde(default)]
     pub last_verified: Option<u64>,
     /// Env steps spent on verifications so far (they count in `env_steps` too).
     #[serde(default)]
     pub verification_env_steps: u64,
-    /// The remembered direction G of the gradient candidates (`geometry.gradient-memory` > 0).
+    /// What the method carries between iterations.
+    pub method: MethodState,
+}
+
+/// What one method carries between iterations, tagged by its kind (`{"kind": "chain-confirm",
+/// ...}`). The kind follows from the config ([`MethodState::kind_of`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum MethodState {
+    /// HDCA or ABCA with the fixed evaluation.
+    Fixed(FixedState),
+    /// HDCA with `evaluation = "screen-confirm"`.
+    ScreenConfirm(ScreenState),
+    /// HDCA with `evaluation = "chain-confirm"`.
+    ChainConfirm(ChainState),
+    /// ARS: nothing.
+    Ars,
+    /// ES: Adam's moments.
+    Es(EsState),
+    /// GLD: nothing.
+    Gld,
+}
+
+impl MethodState {
+    /// The kind of method `config` runs, as the tag names it.
+    pub fn kind_of(config: &HdcaConfig) -> &'static str {
+        match config.algorithm {
+            Algorithm::Hdca if config.screening() => "screen-confirm",
+            Algorithm::Hdca if config.chaining() => "chain-confirm",
+            Algorithm::Hdca | Algorithm::Abca => "fixed",
+            Algorithm::Ars => "ars",
+            Algorithm::Es => "es",
+            Algorithm::Gld => "gld",
+        }
+    }
+
+    /// The state of a run of `config` that has not begun.
+    pub fn fresh(config: &HdcaConfig) -> MethodState {
+        MethodState::from_v1(config, V1Fields::default())
+    }
+
+    /// This state's tag.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            MethodState::Fixed(_) => "fixed",
+            MethodState::ScreenConfirm(_) => "screen-confirm",
+            MethodState::ChainConfirm(_) => "chain-confirm",
+            MethodState::Ars => "ars",
+            MethodState::Es(_) => "es",
+            MethodState::Gld => "gld",
+        }
+    }
+
+    /// Version 1's flat fields, as the method of `config` reads them (the others were unused).
+    fn from_v1(config: &HdcaConfig, v1: V1Fields) -> MethodState {
+        let V1Fields { carried_returns, adam, radius, last_step, gradient, chain_offset, chain_scale } = v1;
+        match MethodState::kind_of(config) {
+            "screen-confirm" => MethodState::ScreenConfirm(ScreenState { radius, last_step, gradient }),
+            // A chain never read `last_step` (its acceptances stored one with `momentum`).
+            "chain-confirm" => {
+                MethodState::ChainConfirm(ChainState { offset: chain_offset, scale: chain_scale, radius })
+            }
+            "fixed" => MethodState::Fixed(FixedState { radius, last_step, carried_returns }),
+            "ars" => MethodState::Ars,
+            "es" => MethodState::Es(EsState { adam }),
+            _ => MethodState::Gld,
+        }
+    }
+}
+
+/// Version 1's per-method fields, all at the top level of the state.
+#[derive(Default, Deserialize)]
+struct V1Fields {
     #[serde(default, with = "crate::nonfinite::option_vec")]
-    pub gradient: Option<Vec<f64>>,
-    /// `screen.chain-carry`: where a rejected chain ended, relative to θ (the next chain's o_0).
-    #[serde(default, with = "crate::nonfinite::option_vec")]
-    pub chain_offset: Option<Vec<f64>>,
-    /// `screen.chain-shrink`: the next chain's ARS step size as a multiple of `ars.step-size`
-    /// (None: 1).
+    carried_returns: Option<Vec<f64>>,
+    #[serde(default)]
+    adam: Option<AdamState>,
     #[serde(default, with = "crate::nonfinite::option")]
-    pub chain_scale: Option<f64>,
+    radius: Option<f64>,
+    #[serde(default)]
+    last_step: Option<Step>,
+    #[serde(default, with = "crate::nonfinite::option_vec")]
+    gradient: Option<Vec<f64>>,
+    #[serde(default, with = "crate::nonfinite::option_vec")]
+    chain_offset: Option<Vec<f64>>,
+    #[serde(default, with = "crate::nonfinite::option")]
+    chain_scale: Option<f64>,
+}
+
+/// What is read: the current layout, or version 1's (its flat method fields instead of
+/// `method`).
+#[derive(Deserialize)]
+struct Layout {
+    version: u32,
+    config: HdcaConfig,
+    #[serde(with = "crate::nonfinite::vec")]
+    params: Vec<f64>,
+    iteration: u64,
+    env_steps: u64,
+    rollouts: u64,
+    accepted: u64,
+    obs_stats: Option<RunningStats>,
+    stopped: Option<StopReason>,
+    #[serde(default)]
+    last_verified: Option<u64>,
+    #[serde(default)]
+    verification_env_steps: u64,
+    #[serde(default)]
+    method: Option<MethodState>,
+    #[serde(default, with = "crate::nonfinite::option_vec")]
+    carried_returns: Option<Vec<f64>>,
+    #[serde(default)]
+    adam: Option<AdamState>,
+    #[serde(default, with = "crate::nonfinite::option")]
+    radius: Option<f64>,
+    #[serde(default)]
+    last_step: Option<Step>,
+    #[serde(default, with = "crate::nonfinite::option_vec")]
+    gradient: Option<Vec<f64>>,
+    #[serde(default, with = "crate::nonfinite::option_vec")]
+    chain_offset: Option<Vec<f64>>,
+    #[serde(default, with = "crate::nonfinite::option")]
+    chain_scale: Option<f64>,
+}
+
+impl TryFrom<Layout> for OptimizerState {
+    type Error = String;
+    fn try_from(l: Layout) -> Result<Self, String> {
+        let (version, method) = match (l.version, l.method) {
+            (1, None) => {
+                let v1 = V1Fields {
+                    carried_returns: l.carried_returns,
+                    adam: l.adam,
+                    radius: l.radius,
+                    last_step: l.last_step,
+                    gradient: l.gradient,
+                    chain_offset: l.chain_offset,
+                    chain_scale: l.chain_scale,
+                };
+                (STATE_VERSION, MethodState::from_v1(&l.config, v1))
+            }
+            (1, Some(_)) => return Err("a version-1 state has no `method` field".into()),
+            // Another version is refused by name when it is restored ([`crate::Hdca::restore`]).
+            (v, Some(m)) => (v, m),
+            (v, None) => return Err(format!("a version-{v} state needs a `method` field")),
+        };
+        Ok(OptimizerState {
+            version,
+            config: l.config,
+            params: l.params,
+            iteration: l.iteration,
+            env_steps: l.env_steps,
+            rollouts: l.rollouts,
+            accepted: l.accepted,
+            obs_stats: l.obs_stats,
+            stopped: l.stopped,
+            last_verified: l.last_verified,
+            verification_env_steps: l.verification_env_steps,
+            method,
+        })
+    }
 }

@@ -5,7 +5,8 @@
 
 use hdca_core::synthetic::NoisyQuadratic;
 use hdca_core::{
-    Algorithm, ArsConfig, Correction, Evaluation, Geometry, Hdca, HdcaConfig, Optimizer, ScreenConfig, Termination,
+    Algorithm, ArsConfig, Correction, Evaluation, Geometry, Hdca, HdcaConfig, MethodState, Optimizer, ScreenConfig,
+    Termination,
 };
 
 const TRIALS: u64 = 3000;
@@ -222,8 +223,9 @@ fn chain_carry_keeps_false_acceptance_at_or_below_alpha_across_iterations() {
             let mut opt = Hdca::new(cfg, task.optimum.clone(), None).unwrap();
             while let Ok(p) = opt.ask() {
                 let decided = p.confirmation;
-                carried += (decided && opt.state().chain_offset.is_some()) as u64;
-                shrunk += (decided && opt.state().chain_scale.is_some_and(|s| s < 1.0)) as u64;
+                let MethodState::ChainConfirm(chain) = opt.state().method else { unreachable!("a chain-confirm run") };
+                carried += (decided && chain.offset.is_some()) as u64;
+                shrunk += (decided && chain.scale.is_some_and(|s| s < 1.0)) as u64;
                 let r = opt.tell(&task.evaluate(opt.params(), &p)).unwrap();
                 if decided {
                     decisions += 1;

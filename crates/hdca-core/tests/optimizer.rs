@@ -1,10 +1,25 @@
 //! Behaviour of the HDCA/ABCA core on a synthetic noisy objective.
 
 use hdca_core::{
-    Algorithm, ArsConfig, CoreError, EvalResult, Evaluation, Geometry, Hdca, HdcaConfig, IterationReport, Objective,
-    Optimizer, OptimizerState, Proposal, RunningStats, ScreenConfig, StopReason, Termination, VerifyConfig,
-    candidate_params, draws::Stream,
+    Algorithm, ArsConfig, ChainState, CoreError, EvalResult, Evaluation, Geometry, Hdca, HdcaConfig, IterationReport,
+    MethodState, Objective, Optimizer, OptimizerState, Proposal, RunningStats, ScreenConfig, ScreenState, StopReason,
+    Termination, VerifyConfig, candidate_params, draws::Stream,
 };
+
+/// The chain-confirm state of a snapshot.
+fn chain(st: &OptimizerState) -> ChainState {
+    match &st.method {
+        MethodState::ChainConfirm(c) => c.clone(),
+        other => panic!("a {} state", other.kind()),
+    }
+}
+
+fn chain_mut(st: &mut OptimizerState) -> &mut ChainState {
+    match &mut st.method {
+        MethodState::ChainConfirm(c) => c,
+        other => panic!("a {} state", other.kind()),
+    }
+}
 
 fn config(algorithm: Algorithm, seed: u64) -> HdcaConfig {
     HdcaConfig {
@@ -455,7 +470,10 @@ fn gradient_memory_resumes_mid_iteration_to_the_same_bytes_and_is_checked() {
     cfg.geometry.gradient_memory = 0.8;
     // Inside iteration 4, after the round that updated the direction.
     let full = resumes_mid_iteration_to_the_same_bytes(cfg, 3);
-    assert!(full.state().gradient.is_some(), "the direction is remembered");
+    assert!(
+        matches!(full.state().method, MethodState::ScreenConfirm(ScreenState { gradient: Some(_), .. })),
+        "the direction is remembered"
+    );
 
     for (beta, gradient, why) in [(1.0, true, "[0, 1)"), (-0.1, true, "[0, 1)"), (0.5, false, "gradient-candidate")] {
         let mut bad = sequential(4);
@@ -566,7 +584,7 @@ fn chain_carry_continues_a_rejected_chain_and_drops_a_worse_one() {
     assert!(!r.accepted);
     let ended = conf.evals[1].deltas.clone();
     assert_eq!(opt.params(), &[0.0; 6][..], "θ changes only by an accepted test");
-    assert_eq!(opt.state().chain_offset.as_deref(), Some(&ended[..]));
+    assert_eq!(chain(&opt.state()).offset.as_deref(), Some(&ended[..]));
     let next = opt.ask().unwrap();
     let (plus, minus) = (&next.evals[1].deltas, &next.evals[2].deltas);
     for ((p, m), o) in plus.iter().zip(minus).zip(&ended) {
@@ -575,14 +593,14 @@ fn chain_carry_continues_a_rejected_chain_and_drops_a_worse_one() {
     // A candidate significantly worse than θ ends the carry: the next chain starts from θ.
     let worse = |r: &mut [EvalResult]| r[1].returns.iter_mut().enumerate().for_each(|(k, x)| *x -= 50.0 + k as f64);
     let (mut opt, _, _) = to_first_confirmation(carried(8), worse);
-    assert_eq!(opt.state().chain_offset, None);
+    assert_eq!(chain(&opt.state()).offset, None);
     let next = opt.ask().unwrap();
     for (p, m) in next.evals[1].deltas.iter().zip(&next.evals[2].deltas) {
         assert!((p + m).abs() < 1e-12, "the pairs are centred on θ again");
     }
     // Off (the default), a rejected chain is forgotten: the next one starts from θ.
     let (opt, _, _) = to_first_confirmation(chained(8), tie);
-    assert_eq!(opt.state().chain_offset, None);
+    assert_eq!(chain(&opt.state()).offset, None);
 }
 
 #[test]
@@ -599,7 +617,7 @@ fn chain_carry_worse_continues_a_worse_chain_too() {
     assert!(!r.accepted);
     assert_eq!(opt.params(), &[0.0; 6][..], "θ changes only by an accepted test");
     let ended = conf.evals[1].deltas.clone();
-    assert_eq!(opt.state().chain_offset.as_deref(), Some(&ended[..]), "the worse chain goes on");
+    assert_eq!(chain(&opt.state()).offset.as_deref(), Some(&ended[..]), "the worse chain goes on");
     let next = opt.ask().unwrap();
     for ((p, m), o) in next.evals[1].deltas.iter().zip(&next.evals[2].deltas).zip(&ended) {
         assert!(((p + m) / 2.0 - o).abs() < 1e-12, "the pairs are centred where the worse chain ended");
@@ -607,7 +625,7 @@ fn chain_carry_worse_continues_a_worse_chain_too() {
     // A candidate that failed to run still ends the chain.
     let failed = |r: &mut [EvalResult]| r[1].failed = true;
     let (opt, _, _) = to_first_confirmation(keep_worse(8), failed);
-    assert_eq!(opt.state().chain_offset, None);
+    assert_eq!(chain(&opt.state()).offset, None);
     // It continues carried chains, so without chain-carry it is refused by name.
     let c = chained(8);
     let alone = HdcaConfig { screen: ScreenConfig { chain_carry_worse: true, ..c.screen }, ..c };
@@ -694,19 +712,19 @@ fn chain_shrink_shortens_steps_after_a_worse_chain_and_lengthens_them_after_an_a
     let worse = |r: &mut [EvalResult]| r[1].returns.iter_mut().enumerate().for_each(|(k, x)| *x -= 50.0 + k as f64);
     let tie = |r: &mut [EvalResult]| r[1].returns = r[0].returns.clone();
     let (opt, _, _) = to_first_confirmation(shrinking(8, 0.5), worse);
-    assert_eq!(opt.state().chain_scale, Some(0.5));
+    assert_eq!(chain(&opt.state()).scale, Some(0.5));
     let (opt, _, _) = to_first_confirmation(shrinking(8, 0.5), tie);
-    assert_eq!(opt.state().chain_scale, None);
+    assert_eq!(chain(&opt.state()).scale, None);
     let (opt, _, _) = to_first_confirmation(carried(8), worse);
-    assert_eq!(opt.state().chain_scale, None, "chain-shrink = 1 keeps the step fixed");
+    assert_eq!(chain(&opt.state()).scale, None, "chain-shrink = 1 keeps the step fixed");
     // An acceptance doubles it back, never above the configured step; the floor is 1/20.
     let better = |r: &mut [EvalResult]| r[1].returns.iter_mut().enumerate().for_each(|(k, x)| *x += 50.0 + k as f64);
     let accept_from = |scale: f64| {
         let mut st = Hdca::new(shrinking(8, 0.5), vec![0.0; 6], None).unwrap().state();
-        st.chain_scale = Some(scale);
+        chain_mut(&mut st).scale = Some(scale);
         let (opt, _, r) = confirm_from(Hdca::restore(st).unwrap(), better);
         assert!(r.accepted);
-        opt.state().chain_scale
+        chain(&opt.state()).scale
     };
     assert_eq!(accept_from(0.25), Some(0.5));
     assert_eq!(accept_from(0.75), Some(1.0));
@@ -717,7 +735,7 @@ fn chain_shrink_shortens_steps_after_a_worse_chain_and_lengthens_them_after_an_a
         let c = shrinking(9, 0.5);
         let cfg = HdcaConfig { screen: ScreenConfig { chain_steps: 1, ..c.screen }, ..c };
         let mut st = Hdca::new(cfg, vec![0.0; 6], None).unwrap().state();
-        st.chain_scale = scale;
+        chain_mut(&mut st).scale = scale;
         let (_, conf, _) = confirm_from(Hdca::restore(st).unwrap(), |_| {});
         conf.evals[1].deltas.clone()
     };

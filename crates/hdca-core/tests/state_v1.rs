@@ -3,9 +3,10 @@
 //!
 //! `tests/data/optimizer-state-v1/` holds, for one run of each method kind below, the state
 //! between two iterations in the middle of the run (`<kind>-start.json`) and at its end
-//! (`<kind>-end.json`), both serialised by the build of commit a6d1f28 (the last with the flat
-//! layout) from these same scenarios. The data were written by that build, so the test reads
-//! the old layout as old checkpoints hold it, not a re-creation of it.
+//! (`<kind>-end.json`), both serialised by the last build with the flat layout from these same
+//! scenarios (the commit that added the data holds the writer, `HDCA_WRITE_STATE_V1=1`). So the
+//! test reads the old layout as old checkpoints hold it, not a re-creation of it, and checks
+//! this build against the old build's numbers.
 
 use std::path::PathBuf;
 
@@ -51,12 +52,7 @@ fn scenarios() -> Vec<Scenario> {
             // and a first layer re-expressed when the statistics move, until they freeze.
             config: HdcaConfig {
                 reevaluate_current: false,
-                geometry: Geometry {
-                    radii: vec![1.0, 0.5],
-                    adapt_radius: true,
-                    momentum: true,
-                    ..Default::default()
-                },
+                geometry: Geometry { radii: vec![1.0, 0.5], adapt_radius: true, momentum: true, ..Default::default() },
                 normalize_until: Some(8),
                 reexpress: Some(hdca_core::FirstLayer { rows: 2, cols: 2 }),
                 ..base(Algorithm::Hdca, 21)
@@ -180,26 +176,60 @@ fn data_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/data/optimizer-state-v1")
 }
 
-/// Written once by the build of a6d1f28 (`HDCA_WRITE_STATE_V1=1`); kept to show how.
+fn read(name: &str) -> OptimizerState {
+    let text = std::fs::read_to_string(data_dir().join(name)).unwrap();
+    assert!(text.contains("\"version\":1,") && !text.contains("\"method\""), "{name} is in the old layout");
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{name}: {e}"))
+}
+
 #[test]
-fn write_version_1_states_when_asked() {
-    if std::env::var_os("HDCA_WRITE_STATE_V1").is_none() {
-        return;
-    }
-    std::fs::create_dir_all(data_dir()).unwrap();
+fn version_1_states_of_every_method_kind_restore_and_continue_bit_for_bit() {
     for s in scenarios() {
-        let mut opt = Hdca::new(s.config.clone(), vec![0.0; 6], s.obs_dim).unwrap();
-        let mut start = None;
-        while iterate(&mut opt, s.obs_dim) {
-            let json = serde_json::to_string(&opt.state()).unwrap();
-            let v: serde_json::Value = serde_json::from_str(&json).unwrap();
-            if start.is_none() && opt.iteration() >= 3 && (s.holds)(&v) {
-                start = Some(json);
+        let (start, end) = (read(&format!("{}-start.json", s.name)), read(&format!("{}-end.json", s.name)));
+        assert_eq!(start.method.kind(), s.name, "the flat fields go to the config's method");
+        assert_eq!(start.version, hdca_core::STATE_VERSION);
+        // The old layout's per-method fields land in the method's state.
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(data_dir().join(format!("{}-start.json", s.name))).unwrap())
+                .unwrap();
+        assert!((s.holds)(&v), "{}: the start state holds the kind's fields", s.name);
+        let moved = serde_json::to_value(&start.method).unwrap();
+        for (old, new) in [
+            ("carried_returns", "carried_returns"),
+            ("radius", "radius"),
+            ("last_step", "last_step"),
+            ("gradient", "gradient"),
+            ("chain_offset", "offset"),
+            ("chain_scale", "scale"),
+            ("adam", "adam"),
+        ] {
+            if !v[old].is_null() {
+                assert_eq!(v[old], moved[new], "{}: {old}", s.name);
             }
         }
-        let start = start.unwrap_or_else(|| panic!("{}: no state holds the kind's fields", s.name));
-        std::fs::write(data_dir().join(format!("{}-start.json", s.name)), start).unwrap();
-        let end = serde_json::to_string(&opt.state()).unwrap();
-        std::fs::write(data_dir().join(format!("{}-end.json", s.name)), end).unwrap();
+
+        // Resumed from the old state, the run ends where the old build's uninterrupted run did.
+        let mut resumed = Hdca::restore(start).unwrap();
+        while iterate(&mut resumed, s.obs_dim) {}
+        assert_eq!(resumed.state(), end, "{}: resumed", s.name);
+        // and so does this build's uninterrupted run.
+        let mut full = Hdca::new(s.config.clone(), vec![0.0; 6], s.obs_dim).unwrap();
+        while iterate(&mut full, s.obs_dim) {}
+        assert_eq!(full.state(), end, "{}: uninterrupted", s.name);
+        let bits = |st: &OptimizerState| st.params.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&full.state()), bits(&end), "{}: the same policy bytes", s.name);
+
+        // The new layout is tagged, and reads back to the same state.
+        let json = serde_json::to_string(&full.state()).unwrap();
+        assert!(json.contains(&format!("\"method\":{{\"kind\":\"{}\"", s.name)), "{json}");
+        assert_eq!(serde_json::from_str::<OptimizerState>(&json).unwrap(), end);
     }
+}
+
+#[test]
+fn a_method_state_of_another_kind_than_the_config_is_refused() {
+    let mut st = read("chain-confirm-start.json");
+    st.config.evaluation = Evaluation::Fixed;
+    let err = Hdca::restore(st).unwrap_err().to_string();
+    assert!(err.contains("chain-confirm") && err.contains("fixed"), "{err}");
 }
