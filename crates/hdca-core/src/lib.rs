@@ -58,7 +58,9 @@ pub mod gld;
 pub mod hdca;
 pub mod screen;
 
-// 4. What a checkpoint holds (the methods' states, tagged), and the driver over all of it.
+// 4. What a checkpoint holds (the methods' states, tagged), the method a config runs, and the
+//    driver over all of it.
+mod methods;
 pub mod optimizer;
 pub mod state;
 

@@ -15,19 +15,14 @@
 //! the iteration, so the proposal of iteration i is a pure function of (config, seed, θ^i), and a
 //! serialised [`OptimizerState`] restores an optimizer that continues bit for bit.
 
-use crate::ars::Ars;
-use crate::chain::ChainConfirm;
 use crate::config::{Algorithm, HdcaConfig, Termination};
 use crate::draws::{derive, kind};
 use crate::error::CoreError;
-use crate::es::Es;
-use crate::gld::Gld;
-use crate::hdca::Fixed;
 use crate::method::{Ctx, FirstRound, Method, Next};
+use crate::methods::AnyMethod;
 use crate::proposal::{EvalRequest, EvalResult, Proposal, shaped};
 use crate::report::{IterationReport, StopReason, Verification};
 use crate::running::RunningStats;
-use crate::screen::ScreenConfirm;
 use crate::state::{MethodState, OptimizerState, STATE_VERSION};
 use crate::welch::SampleStats;
 
@@ -41,65 +36,6 @@ enum Stage {
     Verify { round1: Proposal, results: Vec<EvalResult> },
     /// A round the method asked for.
     Method,
-}
-
-/// The method a config runs, one variant per kind of [`MethodState`].
-#[derive(Clone, Debug)]
-enum AnyMethod {
-    Fixed(Fixed),
-    ScreenConfirm(ScreenConfirm),
-    ChainConfirm(ChainConfirm),
-    Ars(Ars),
-    Es(Es),
-    Gld(Gld),
-}
-
-/// `$body` with `$m` bound to the method, whichever it is.
-macro_rules! each {
-    ($any:expr, $m:ident => $body:expr) => {
-        match $any {
-            AnyMethod::Fixed($m) => $body,
-            AnyMethod::ScreenConfirm($m) => $body,
-            AnyMethod::ChainConfirm($m) => $body,
-            AnyMethod::Ars($m) => $body,
-            AnyMethod::Es($m) => $body,
-            AnyMethod::Gld($m) => $body,
-        }
-    };
-}
-
-impl AnyMethod {
-    /// The method of `config`, continuing from `state` (which must be of its kind).
-    fn new(config: &HdcaConfig, state: MethodState) -> Result<Self, CoreError> {
-        Ok(match state {
-            MethodState::Fixed(s) if MethodState::kind_of(config) == "fixed" => AnyMethod::Fixed(Fixed::new(config, s)),
-            MethodState::ScreenConfirm(s) if config.screening() => {
-                AnyMethod::ScreenConfirm(ScreenConfirm::new(config, s))
-            }
-            MethodState::ChainConfirm(s) if config.chaining() => AnyMethod::ChainConfirm(ChainConfirm::new(config, s)),
-            MethodState::Ars if config.algorithm == Algorithm::Ars => AnyMethod::Ars(Ars::new(config)),
-            MethodState::Es(s) if config.algorithm == Algorithm::Es => AnyMethod::Es(Es::new(config, s)),
-            MethodState::Gld if config.algorithm == Algorithm::Gld => AnyMethod::Gld(Gld::new(config)),
-            other => {
-                return Err(CoreError::State(format!(
-                    "the state holds a {} method's state, and its config runs {}",
-                    other.kind(),
-                    MethodState::kind_of(config)
-                )));
-            }
-        })
-    }
-
-    fn state(&self) -> MethodState {
-        match self {
-            AnyMethod::Fixed(m) => MethodState::Fixed(m.state()),
-            AnyMethod::ScreenConfirm(m) => MethodState::ScreenConfirm(m.state()),
-            AnyMethod::ChainConfirm(m) => MethodState::ChainConfirm(m.state()),
-            AnyMethod::Ars(_) => MethodState::Ars,
-            AnyMethod::Es(m) => MethodState::Es(m.state()),
-            AnyMethod::Gld(_) => MethodState::Gld,
-        }
-    }
 }
 
 /// What every method shares of the run's state (all of [`OptimizerState`] but the method's).
@@ -263,7 +199,7 @@ impl Hdca {
 
     /// The base search radius of the next iteration.
     pub fn radius(&self) -> f64 {
-        each!(&self.method, m => m.radius()).unwrap_or(self.state.config.search_range)
+        self.method.radius().unwrap_or(self.state.config.search_range)
     }
 
     /// Env steps spent on verifications so far.
@@ -273,7 +209,7 @@ impl Hdca {
 
     fn propose(&mut self) -> Proposal {
         let ctx = self.state.ctx();
-        each!(&self.method, m => m.propose(&ctx))
+        self.method.propose(&ctx)
     }
 
     /// The verification round: V episodes of the current policy on seeds of their own, in
@@ -303,7 +239,7 @@ impl Hdca {
     fn method_answered(&mut self, next: Next) -> IterationReport {
         match next {
             Next::Round(proposal) => {
-                if each!(&self.method, m => m.merges_round_stats()) {
+                if self.method.merges_round_stats() {
                     self.merge_round_stats();
                 }
                 self.next_round(proposal, Stage::Method)
@@ -381,7 +317,7 @@ impl Hdca {
         report.verification = spent.verification;
         report.env_steps = st.env_steps;
         report.rollouts = st.rollouts;
-        report.radius = each!(&self.method, m => m.radius()).unwrap_or(st.config.search_range);
+        report.radius = self.method.radius().unwrap_or(st.config.search_range);
         report.round_pending = false;
     }
 
@@ -434,9 +370,7 @@ impl Hdca {
         let (current_returns, current_shaped, cand_offset) = if measured {
             (results[0].returns.clone(), shaped(&results[0], shift), 1)
         } else {
-            let carried = each!(&self.method, m => m.carried_current())
-                .expect("carried returns exist when not re-evaluating")
-                .to_vec();
+            let carried = self.method.carried_current().expect("carried returns exist when not re-evaluating").to_vec();
             (carried.clone(), carried, 0)
         };
         let mut report = IterationReport::empty(proposal.iteration, self.radius());
@@ -464,7 +398,7 @@ impl Hdca {
         }
 
         let first = FirstRound { proposal, results, report, current_returns, current_shaped, cand_offset };
-        let next = each!(&mut self.method, m => m.first_round(&mut self.state.ctx(), first));
+        let next = self.method.first_round(&mut self.state.ctx(), first);
         self.method_answered(next)
     }
 
@@ -568,7 +502,7 @@ impl Optimizer for Hdca {
             Stage::First => self.first_round(proposal, results.to_vec(), false),
             Stage::Verify { round1, results: first } => self.after_verification(round1, first, results),
             Stage::Method => {
-                let next = each!(&mut self.method, m => m.next_round(&mut self.state.ctx(), &proposal, results));
+                let next = self.method.next_round(&mut self.state.ctx(), &proposal, results);
                 self.method_answered(next)
             }
         })

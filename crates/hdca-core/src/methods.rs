@@ -1,0 +1,102 @@
+//! The method a config runs, one variant per kind of [`MethodState`]: built from the config and a
+//! state of its kind, and a [`Method`] itself by delegation, so the driver holds one value of
+//! one type whatever the method.
+
+use crate::ars::Ars;
+use crate::chain::ChainConfirm;
+use crate::config::{Algorithm, HdcaConfig};
+use crate::error::CoreError;
+use crate::es::Es;
+use crate::gld::Gld;
+use crate::hdca::Fixed;
+use crate::method::{Ctx, FirstRound, Method, Next};
+use crate::proposal::{EvalResult, Proposal};
+use crate::screen::ScreenConfirm;
+use crate::state::MethodState;
+
+/// The method a config runs, one variant per kind of [`MethodState`].
+#[derive(Clone, Debug)]
+pub(crate) enum AnyMethod {
+    Fixed(Fixed),
+    ScreenConfirm(ScreenConfirm),
+    ChainConfirm(ChainConfirm),
+    Ars(Ars),
+    Es(Es),
+    Gld(Gld),
+}
+
+/// `$body` with `$m` bound to the method, whichever it is.
+macro_rules! each {
+    ($any:expr, $m:ident => $body:expr) => {
+        match $any {
+            AnyMethod::Fixed($m) => $body,
+            AnyMethod::ScreenConfirm($m) => $body,
+            AnyMethod::ChainConfirm($m) => $body,
+            AnyMethod::Ars($m) => $body,
+            AnyMethod::Es($m) => $body,
+            AnyMethod::Gld($m) => $body,
+        }
+    };
+}
+
+impl AnyMethod {
+    /// The method of `config`, continuing from `state` (which must be of its kind).
+    pub(crate) fn new(config: &HdcaConfig, state: MethodState) -> Result<Self, CoreError> {
+        Ok(match state {
+            MethodState::Fixed(s) if MethodState::kind_of(config) == "fixed" => AnyMethod::Fixed(Fixed::new(config, s)),
+            MethodState::ScreenConfirm(s) if config.screening() => {
+                AnyMethod::ScreenConfirm(ScreenConfirm::new(config, s))
+            }
+            MethodState::ChainConfirm(s) if config.chaining() => AnyMethod::ChainConfirm(ChainConfirm::new(config, s)),
+            MethodState::Ars if config.algorithm == Algorithm::Ars => AnyMethod::Ars(Ars::new(config)),
+            MethodState::Es(s) if config.algorithm == Algorithm::Es => AnyMethod::Es(Es::new(config, s)),
+            MethodState::Gld if config.algorithm == Algorithm::Gld => AnyMethod::Gld(Gld::new(config)),
+            other => {
+                return Err(CoreError::State(format!(
+                    "the state holds a {} method's state, and its config runs {}",
+                    other.kind(),
+                    MethodState::kind_of(config)
+                )));
+            }
+        })
+    }
+}
+
+impl Method for AnyMethod {
+    type State = MethodState;
+
+    fn propose(&self, ctx: &Ctx) -> Proposal {
+        each!(self, m => m.propose(ctx))
+    }
+
+    fn first_round(&mut self, ctx: &mut Ctx, first: FirstRound) -> Next {
+        each!(self, m => m.first_round(ctx, first))
+    }
+
+    fn next_round(&mut self, ctx: &mut Ctx, proposal: &Proposal, results: &[EvalResult]) -> Next {
+        each!(self, m => m.next_round(ctx, proposal, results))
+    }
+
+    fn carried_current(&self) -> Option<&[f64]> {
+        each!(self, m => m.carried_current())
+    }
+
+    fn radius(&self) -> Option<f64> {
+        each!(self, m => m.radius())
+    }
+
+    fn merges_round_stats(&self) -> bool {
+        each!(self, m => m.merges_round_stats())
+    }
+
+    fn state(&self) -> MethodState {
+        match self {
+            AnyMethod::Fixed(m) => MethodState::Fixed(m.state()),
+            AnyMethod::ScreenConfirm(m) => MethodState::ScreenConfirm(m.state()),
+            AnyMethod::ChainConfirm(m) => MethodState::ChainConfirm(m.state()),
+            AnyMethod::Ars(_) => MethodState::Ars,
+            AnyMethod::Es(m) => MethodState::Es(m.state()),
+            AnyMethod::Gld(_) => MethodState::Gld,
+        }
+    }
+}
