@@ -90,16 +90,25 @@ pub fn describe(run_dir: &Path) -> anyhow::Result<Described> {
         }
         _ => return Err(UserError(format!("{} is not a run directory (no config.toml)", run_dir.display())).into()),
     }
-    let metrics: Vec<Value> = std::fs::read_to_string(RunDir::at(run_dir).metrics())
-        .unwrap_or_default()
-        .lines()
-        .filter_map(|l| serde_json::from_str(l).ok())
-        .collect();
-    let last = metrics.last();
-    let best = metrics
-        .iter()
-        .filter_map(|m| m["mean_minus_std"].as_f64().map(|s| (s, m)))
-        .max_by(|a, b| a.0.partial_cmp(&b.0).unwrap_or(std::cmp::Ordering::Equal));
+    // Streamed, line by line: a long run's metrics.jsonl is not held in memory to read three
+    // records off it. Lines that do not parse (one cut short by a crash) are skipped.
+    let (mut iterations_done, mut last, mut best) = (0usize, None::<Value>, None::<(f64, Value)>);
+    if let Ok(file) = std::fs::File::open(RunDir::at(run_dir).metrics()) {
+        use std::io::BufRead;
+        for line in std::io::BufReader::new(file).lines() {
+            let Ok(line) = line else { break };
+            let Ok(m) = serde_json::from_str::<Value>(&line) else { continue };
+            iterations_done += 1;
+            if let Some(s) = m["mean_minus_std"].as_f64()
+                && best.as_ref().is_none_or(|(b, _)| s >= *b)
+            {
+                best = Some((s, m.clone()));
+            }
+            last = Some(m);
+        }
+    }
+    let last = last.as_ref();
+    let best = best.as_ref().map(|(s, m)| (*s, m));
     // "Can't tell" is not "stopped": a lock we cannot test is reported as unknown.
     let held = RunLock::is_held(run_dir);
     let live = held == Ok(true);
@@ -146,7 +155,7 @@ pub fn describe(run_dir: &Path) -> anyhow::Result<Described> {
             Err(_) => json!("unknown"),
         },
         "state_unknown_because": held.as_ref().err(),
-        "iterations_done": metrics.len(),
+        "iterations_done": iterations_done,
         "current_mean": last.map(|m| m["mean"].clone()),
         "current_std": last.map(|m| m["std"].clone()),
         "best_mean_minus_std": best.map(|b| b.0),

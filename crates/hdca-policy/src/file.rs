@@ -159,7 +159,12 @@ impl PolicyFile {
         use std::io::Read;
         let p = path.display().to_string();
         let io = |source| PolicyFileError::Io { path: p.clone(), source };
-        // Bounded before anything is read: a huge file (or a device) is refused, not loaded.
+        // A device, a FIFO or a socket is refused before it is opened (opening a FIFO would
+        // block, and a device may never end); a huge file is refused after the limit, not loaded.
+        let meta = std::fs::metadata(path).map_err(io)?;
+        if !meta.is_file() {
+            return Err(PolicyFileError::Invalid { path: p, why: "is not a regular file".into() });
+        }
         let mut text = String::new();
         std::fs::File::open(path).map_err(io)?.take(MAX_POLICY_FILE_BYTES + 1).read_to_string(&mut text).map_err(io)?;
         if text.len() as u64 > MAX_POLICY_FILE_BYTES {

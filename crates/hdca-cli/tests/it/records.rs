@@ -154,6 +154,15 @@ fn bad_environment_variables_and_a_closed_stdout_are_handled() {
     let o = bin().args(["config", "--env", "Swimmer", "--config", "/dev/zero"]).output().unwrap();
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("larger than the limit"), "{}", stderr(&o));
+    // A policy "file" that is a device or a FIFO is refused before it is opened or read.
+    let fifo_dir = tmp_dir!("fifo-policy");
+    let fifo = fifo_dir.join("policy.json");
+    nix::unistd::mkfifo(&fifo, nix::sys::stat::Mode::S_IRWXU).unwrap();
+    for policy in [std::path::PathBuf::from("/dev/zero"), fifo] {
+        let o = bin().args(["eval", "--env", "Swimmer", "--episodes", "2", "--policy"]).arg(&policy).output().unwrap();
+        assert_eq!(o.status.code(), Some(2), "{}: {}", policy.display(), stderr(&o));
+        assert!(stderr(&o).contains("is not a regular file"), "{}: {}", policy.display(), stderr(&o));
+    }
     // stdout closed before the summary line (as `| head -0` does): the run still ends recorded.
     let dir = tmp!("closed-stdout");
     let mut child = bin()
