@@ -165,38 +165,16 @@ struct Layout {
     verification_env_steps: u64,
     #[serde(default)]
     method: Option<MethodState>,
-    #[serde(default, with = "crate::nonfinite::option_vec")]
-    carried_returns: Option<Vec<f64>>,
-    #[serde(default)]
-    adam: Option<AdamState>,
-    #[serde(default, with = "crate::nonfinite::option")]
-    radius: Option<f64>,
-    #[serde(default)]
-    last_step: Option<Step>,
-    #[serde(default, with = "crate::nonfinite::option_vec")]
-    gradient: Option<Vec<f64>>,
-    #[serde(default, with = "crate::nonfinite::option_vec")]
-    chain_offset: Option<Vec<f64>>,
-    #[serde(default, with = "crate::nonfinite::option")]
-    chain_scale: Option<f64>,
+    /// Version 1's flat method fields (absent in version 2).
+    #[serde(flatten)]
+    v1: V1Fields,
 }
 
 impl TryFrom<Layout> for OptimizerState {
     type Error = String;
     fn try_from(l: Layout) -> Result<Self, String> {
         let (version, method) = match (l.version, l.method) {
-            (1, None) => {
-                let v1 = V1Fields {
-                    carried_returns: l.carried_returns,
-                    adam: l.adam,
-                    radius: l.radius,
-                    last_step: l.last_step,
-                    gradient: l.gradient,
-                    chain_offset: l.chain_offset,
-                    chain_scale: l.chain_scale,
-                };
-                (STATE_VERSION, MethodState::from_v1(&l.config, v1))
-            }
+            (1, None) => (STATE_VERSION, MethodState::from_v1(&l.config, l.v1)),
             (1, Some(_)) => return Err("a version-1 state has no `method` field".into()),
             // Another version is refused by name when it is restored ([`crate::Hdca::restore`]).
             (v, Some(m)) => (v, m),
