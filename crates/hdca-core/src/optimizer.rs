@@ -7,9 +7,9 @@
 //! however it likes (in process, or on a farm of processes), and [`Optimizer::tell`] takes their
 //! returns in the same order. An iteration is one round for the paper's methods, and several for
 //! a confirmation, a screen-confirm race or a verification ([`IterationReport::round_pending`]).
-//! The methods' own proposals, updates and state are behind [`crate::method::Method`], in
-//! [`crate::hdca`], [`crate::screen`], [`crate::chain`], [`crate::ars`], [`crate::es`] and
-//! [`crate::gld`]; the driver knows them only by that trait and builds them from the config.
+//! The methods' own proposals, updates and state are behind the crate-private `Method` trait
+//! (src/method.rs), in [`crate::hdca`], [`crate::screen`], [`crate::chain`], [`crate::ars`],
+//! [`crate::es`] and [`crate::gld`]; the driver knows them only by that trait and builds them from the config.
 //!
 //! Everything random is drawn from counter-based streams ([`crate::draws`]) keyed by the seed and
 //! the iteration, so the proposal of iteration i is a pure function of (config, seed, θ^i), and a

@@ -31,7 +31,7 @@ pub struct FarmOptions {
     pub worker_command: Vec<String>,
     /// Jobs queued per worker at once (2 keeps a worker busy while its last result travels).
     pub depth: usize,
-    /// Remote hosts will serve this farm too ([`Farm::attach_remote`]): it may have no local
+    /// Remote hosts will serve this farm too ([`crate::Farm::attach_remote`]): it may have no local
     /// slot, and may wait for more workers than it has slots.
     pub remote_hosts: bool,
 }
