@@ -88,17 +88,25 @@ pub fn read_run(dir: &Path, x: XAxis) -> anyhow::Result<RunCurve> {
     let target = cfg.get("stop").and_then(|s| s.get("target")).and_then(|t| t.as_float());
     let setting = toml::to_string(&cfg).unwrap_or_default();
     let metrics_path = rd.metrics();
-    let metrics = match std::fs::read_to_string(&metrics_path) {
-        Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
+    // Streamed, a line at a time: a long run's file is never held whole (this runs after every
+    // iteration, for the run's own curve.png).
+    use std::io::BufRead;
+    let mut reader: Box<dyn BufRead> = match std::fs::File::open(&metrics_path) {
+        Ok(f) => Box::new(std::io::BufReader::new(f)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Box::new(std::io::empty()),
         Err(e) => return Err(e).with_context(|| format!("reading {}", metrics_path.display())),
     };
     let mut points = Vec::new();
-    let lines: Vec<&str> = metrics.lines().collect();
-    for (i, line) in lines.iter().enumerate() {
-        let v: serde_json::Value = match serde_json::from_str(line) {
+    let mut line = String::new();
+    for i in 0.. {
+        line.clear();
+        if reader.read_line(&mut line).with_context(|| format!("reading {}", metrics_path.display()))? == 0 {
+            break;
+        }
+        let v: serde_json::Value = match serde_json::from_str(&line) {
             Ok(v) => v,
-            Err(_) if i + 1 == lines.len() && !metrics.ends_with('\n') => break,
+            // Only the last line can lack its newline: cut short by a crash.
+            Err(_) if !line.ends_with('\n') => break,
             Err(e) => bail!("{}:{}: not a metrics line: {e}", metrics_path.display(), i + 1),
         };
         let num = |k: &str| v.get(k).and_then(|x| x.as_f64());
