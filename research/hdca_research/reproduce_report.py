@@ -473,10 +473,12 @@ def method_settings(run):
         if ev == "chain-confirm":
             # One candidate per iteration, built by ARS steps: n, the block, s and the radii go
             # unused, so naming them would describe a search that did not run.
-            parts.append(f"chain-confirm evaluation: K = {_g(cfg, 'screen', 'chain-steps')} ARS steps per candidate "
+            # (runs written before [chain] kept its keys in [screen] as chain-*)
+            steps = _g(cfg, "chain", "steps", _g(cfg, "screen", "chain-steps"))
+            parts.append(f"chain-confirm evaluation: K = {steps} ARS steps per candidate "
                          f"({ars_step(cfg)}), {_g(cfg, 'screen', 'confirm-rollouts')} confirmation rollouts, "
                          f"M = {_g(cfg, 'hdca', 'rollouts')}, α = {_g(cfg, 'hdca', 'alpha')}")
-            if _g(cfg, "screen", "chain-carry", False):
+            if _g(cfg, "chain", "carry", _g(cfg, "screen", "chain-carry", False)):
                 parts.append("rejected chains carried on")
         else:
             parts.append(f"{ev} evaluation, n = {_g(cfg, 'hdca', 'candidates')} candidates, "

@@ -426,23 +426,6 @@ def comparable(config_text):
 
 BUDGET_RE = re.compile(r"^\s*max-env-steps\s*=")
 
-# Config keys added after runs were archived, with the value the older binaries behaved as. An
-# older run's config.toml lacks the line, and today's resolved config has it: at this value it is
-# the same config, so the run may still be copied.
-ADDED_KEYS = {"chain-carry-worse": "false"}
-
-
-def _kv(line):
-    key, eq, value = line.partition("=")
-    return (key.strip(), value.strip()) if eq else (None, None)
-
-
-def without_added_defaults(mine, theirs):
-    """mine (comparable lines) less the ADDED_KEYS lines at their old value that theirs lacks."""
-    their_keys = {_kv(ln)[0] for ln in theirs}
-    return [ln for ln in mine if not ((k := _kv(ln))[0] in ADDED_KEYS and k[0] not in their_keys and ADDED_KEYS[k[0]] == k[1])]
-
-
 def budget_of(config_text):
     """The [stop] max-env-steps of a resolved config.toml, or None."""
     return tomllib.loads(config_text).get("stop", {}).get("max-env-steps")
@@ -496,10 +479,18 @@ def try_reuse_from(plan, task, v, spec, seed, d, sources):
     if res.returncode != 0:
         print(f"study: reuse {spec}: `{shlex.join(argv)}` failed ({res.stderr.strip()}); running instead", file=sys.stderr)
         return None
-    src_config = (src_dir / "config.toml").read_text()
+    # The source's config as `resume` reads it: in today's layout, and complete (a key added since
+    # it ran takes its declared default, which is how the build that ran it behaved).
+    src_argv = [str(BIN), "config", "--of", str(src_dir)]
+    src_res = subprocess.run(src_argv, cwd=ROOT, capture_output=True, text=True)
+    if src_res.returncode != 0:
+        print(f"study: reuse {spec}: `{shlex.join(src_argv)}` failed ({src_res.stderr.strip()}); running instead",
+              file=sys.stderr)
+        return None
+    src_config = src_res.stdout
     src_status = read_json(src_dir / "status.json") or {}
     theirs = comparable(src_config)
-    mine = without_added_defaults(comparable(res.stdout), theirs)
+    mine = comparable(res.stdout)
     extend = False
     if mine != theirs:
         strip = lambda lines: [ln for ln in lines if not BUDGET_RE.match(ln)]  # noqa: E731

@@ -243,10 +243,16 @@ class Report(Fixture):
         self.assertNotIn("combined step", self.settings_of(swimmer.replace('"screen-confirm"', '"fixed"')))
 
     def test_chain_settings_name_the_chain_not_the_candidates(self):
+        # Both layouts: [chain] (today) and the chain-* keys in [screen] (runs written before).
+        new_layout = ('[chain]\nsteps = 2\ncarry = true\n', '')
+        for chain, screen in [new_layout, ('', 'chain-steps = 2\nchain-carry = true\n')]:
+            self.check_chain_settings(chain, screen)
+
+    def check_chain_settings(self, chain, screen):
         text = self.settings_of(
             'task = "HalfCheetah"\nalgo = "hdca"\n[policy]\nkind = "linear"\nnormalize = true\n'
             '[hdca]\nevaluation = "chain-confirm"\ncandidates = 32\nblock-size = 102\nsearch-range = 0.05\n'
-            'rollouts = 4\nalpha = 0.1\n[screen]\nconfirm-rollouts = 6\nchain-steps = 2\nchain-carry = true\n'
+            'rollouts = 4\nalpha = 0.1\n[screen]\nconfirm-rollouts = 6\n' + screen + chain +
             '[geometry]\nradii = [0.25, 0.5, 1.0]\n[ars]\nstep-size = 0.02\nnoise = 0.03\ndirections = 32\n'
             'top = 4\n[verify]\nepisodes = 100\n')
         for part in ("chain-confirm evaluation: K = 2 ARS steps per candidate (N = 32 directions, top b = 4, "

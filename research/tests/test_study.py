@@ -199,15 +199,21 @@ class Reuse(unittest.TestCase):
         src = self.old.run_dir("Hopper", "ars", 1)
         write_run(src, target=100.0, means=[10, 20], status={"state": "finished", "env_steps": 2000, "verified": None})
         (src / "config.toml").write_text("# Resolved configuration (written by the old run)\n" + self.CONFIG)
-        # A stand-in for hdca-farm: `config` prints what it was told to (FAKE_CONFIG).
+        # A stand-in for hdca-farm: `config` prints what it was told to (FAKE_CONFIG); `config --of
+        # DIR` prints FAKE_OF if set, else DIR/config.toml (which the real one rewrites into
+        # today's layout, complete).
         fake = self.dir / "fake-farm"
-        fake.write_text('#!/bin/sh\n[ "$1" = config ] || exit 9\nprintf "# Resolved\\n%s" "$FAKE_CONFIG"\n')
+        fake.write_text('#!/bin/sh\n[ "$1" = config ] || exit 9\n'
+                        'if [ "$2" = --of ]; then if [ -n "$FAKE_OF" ]; then printf "%s" "$FAKE_OF"; '
+                        'else cat "$3/config.toml"; fi; exit 0; fi\n'
+                        'printf "# Resolved\\n%s" "$FAKE_CONFIG"\n')
         fake.chmod(0o755)
         self.saved_bin, study.BIN = study.BIN, fake
 
     def tearDown(self):
         study.BIN = self.saved_bin
         os.environ.pop("FAKE_CONFIG", None)
+        os.environ.pop("FAKE_OF", None)
         self.tmp.cleanup()
 
     def reuse(self):
@@ -285,11 +291,12 @@ class Reuse(unittest.TestCase):
         src, d = self.reuse()
         self.assertIsNone(src)
 
-    def test_a_key_added_since_at_its_old_value_is_the_same_config(self):
-        old = self.CONFIG + "[screen]\nrounds = 3\n"
-        (self.old.run_dir("Hopper", "ars", 1) / "config.toml").write_text(old)
-        added = old + "chain-carry-worse = false\n"
-        os.environ["FAKE_CONFIG"] = added
+    def test_the_source_config_is_compared_as_resume_reads_it(self):
+        # An old run's config.toml in an older layout (a key renamed since, a key it lacks) is
+        # the same config when `config --of` reads it as today's; the file's text is not compared.
+        (self.old.run_dir("Hopper", "ars", 1) / "config.toml").write_text(self.CONFIG + "[screen]\nchain-steps = 8\n")
+        added = self.CONFIG + "[chain]\nsteps = 8\ncarry-worse = false\n"
+        os.environ["FAKE_CONFIG"], os.environ["FAKE_OF"] = added, added
         src, d = self.reuse()
         self.assertIsNotNone(src)
         shutil.rmtree(d)

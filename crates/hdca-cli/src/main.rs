@@ -139,7 +139,18 @@ enum Command {
     Train(RunArgs),
     /// Print the resolved config that `start` with the same flags would train with (task
     /// defaults <- --config <- flags), as it would write it to RUN/config.toml, and exit.
-    Config(RunArgs),
+    Config {
+        #[command(flatten)]
+        run: RunArgs,
+        /// Instead, list every key a config file may set: its type, its value (the declared
+        /// default, or the task's with --env or --config) and its meaning, as a Markdown table.
+        #[arg(long)]
+        explain: bool,
+        /// Instead, print the config of an existing run as `resume` reads it: complete, in
+        /// today's layout (keys added since it was written at their defaults).
+        #[arg(long, value_name = "RUN_DIR", conflicts_with = "explain")]
+        of: Option<PathBuf>,
+    },
     /// Serve a head on another host with this host's workers (`start --listen` on the head).
     HostAgent(remote::AgentArgs),
     /// Continue a stopped or killed run from its newest checkpoint.
@@ -319,9 +330,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             summary::print(&session::start(&args.overrides(), args.run_dir.clone(), Shape::default())?);
             Ok(())
         }
-        Command::Config(args) => {
+        Command::Config { run, explain, of } => {
             quiet_broken_pipe();
-            print!("{}", settings::Settings::resolve(&args.overrides())?.resolved_toml());
+            let text = match (explain, of) {
+                (true, _) if run.env.is_none() && run.config.is_none() => settings::explain(None)?,
+                (true, _) => settings::explain(Some(&run.overrides()))?,
+                (false, Some(dir)) => {
+                    let cfg = settings::RunConfig::read(&RunDir::at(&dir).config())?;
+                    let task = settings::resolve_task_section(&cfg.task).ok();
+                    cfg.to_toml(task.as_ref())
+                }
+                (false, None) => settings::Settings::resolve(&run.overrides())?.resolved_toml(),
+            };
+            print!("{text}");
             Ok(())
         }
         Command::Resume { run_dir, workers, max_iterations, max_env_steps, force_config } => {
@@ -374,10 +395,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let (env, policy) = match (run_dir, env, policy) {
                 (Some(dir), env, None) => {
                     // The run's task with its [task] arguments, unless --env names another.
-                    let cfg = settings::ConfigFile::read(&RunDir::at(&dir).config())?;
+                    let cfg = settings::RunConfig::read(&RunDir::at(&dir).config())?;
                     let task = match env {
                         Some(e) => settings::TaskSection::named(e),
-                        None => cfg.task.unwrap_or_default(),
+                        None => cfg.task,
                     };
                     (task, RunDir::at(&dir).policy())
                 }

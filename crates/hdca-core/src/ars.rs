@@ -28,6 +28,11 @@ impl Ars {
     }
 }
 
+impl Ars {
+    /// The settings ARS reads, beside those every method reads ([`HdcaConfig::reads`]).
+    pub(crate) const READS: &'static [&'static str] = &["ars"];
+}
+
 impl Method for Ars {
     type State = ();
 

@@ -2,24 +2,24 @@
 //! accepted only by the test.
 //!
 //! One iteration, in ask/tell rounds:
-//! 1. **Chain.** K = `screen.chain-steps` rounds of N = `ars.directions` mirrored pairs around
+//! 1. **Chain.** K = `chain.steps` rounds of N = `ars.directions` mirrored pairs around
 //!    θ + o_k (o_0 = 0, see 3.), one rollout per pair on a seed both halves share, and
 //!    o_{k+1} = o_k + ARS's step from those pairs (top b by max(r⁺, r⁻), scaled by α/(b·σ_R)),
 //!    on the shaped return. The first round also measures the current policy for the stop rule.
 //! 2. **Confirm.** θ + o_K and θ run on `screen.confirm-rollouts` seeds no chain round used. The
 //!    candidate replaces θ only if a one-sided paired t-test at α passes on those data alone.
-//! 3. **Carry** (`screen.chain-carry`, off by default). A rejected chain is not thrown away: the
+//! 3. **Carry** (`chain.carry`, off by default). A rejected chain is not thrown away: the
 //!    next iteration's o_0 is its o_K (kept in the state, so checkpoints carry it), unless the
 //!    mirror test on the same data says the candidate is worse than θ, or it failed to run.
-//!    With `screen.chain-carry-worse` a worse chain goes on too: the chain is then ARS's own
+//!    With `chain.carry-worse` a worse chain goes on too: the chain is then ARS's own
 //!    iterate, and θ follows it only where the test says it is better.
 //!
-//! 4. **Statistics** (`screen.chain-merge-stats`, off by default). Each round's observation
+//! 4. **Statistics** (`chain.merge-stats`, off by default). Each round's observation
 //!    statistics are merged into the run's when the round is answered, as ARS merges after each
 //!    step, so the next round and the confirmation (θ too) run under the newest normalisation.
 //!    Off, the iteration's rounds all run under the statistics it began with.
 //!
-//! 5. **Step size** (`screen.chain-shrink` < 1, off by default). A chain the confirmation finds
+//! 5. **Step size** (`chain.shrink` < 1, off by default). A chain the confirmation finds
 //!    significantly worse than θ shortens the next chains' ARS steps by that factor; an
 //!    acceptance lengthens them again, up to `ars.step-size`.
 //!
@@ -33,7 +33,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::ars::ArsConfig;
-use crate::config::{HdcaConfig, ScreenConfig};
+use crate::config::{ChainConfig, HdcaConfig, ScreenConfig};
 use crate::confirm;
 use crate::dense::{DenseNoise, dense_noise};
 use crate::draws::{derive, kind};
@@ -45,10 +45,10 @@ use crate::report::IterationReport;
 /// What chain-confirm carries between iterations.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct ChainState {
-    /// `screen.chain-carry`: where a rejected chain ended, relative to θ (the next chain's o_0).
+    /// `chain.carry`: where a rejected chain ended, relative to θ (the next chain's o_0).
     #[serde(default, with = "crate::nonfinite::option_vec")]
     pub offset: Option<Vec<f64>>,
-    /// `screen.chain-shrink`: the next chain's ARS step size as a multiple of `ars.step-size`
+    /// `chain.shrink`: the next chain's ARS step size as a multiple of `ars.step-size`
     /// (None: 1).
     #[serde(default, with = "crate::nonfinite::option")]
     pub scale: Option<f64>,
@@ -63,6 +63,7 @@ pub struct ChainState {
 pub(crate) struct ChainConfirm {
     ars: ArsConfig,
     screen: ScreenConfig,
+    cfg: ChainConfig,
     alpha: f64,
     /// The current policy's rollouts in the first round (the stop rule's).
     rollouts: usize,
@@ -78,6 +79,7 @@ impl ChainConfirm {
         Self {
             ars: cfg.ars.clone(),
             screen: cfg.screen.clone(),
+            cfg: cfg.chain.clone(),
             alpha: cfg.alpha,
             rollouts: cfg.rollouts,
             search: Search::new(cfg),
@@ -86,10 +88,10 @@ impl ChainConfirm {
         }
     }
 
-    /// o_0: θ itself, or (`screen.chain-carry`) where the last rejected chain ended.
+    /// o_0: θ itself, or (`chain.carry`) where the last rejected chain ended.
     fn origin(&self, d: usize) -> Vec<f64> {
         match &self.state.offset {
-            Some(o) if self.screen.chain_carry && o.len() == d => o.clone(),
+            Some(o) if self.cfg.carry && o.len() == d => o.clone(),
             _ => vec![0.0; d],
         }
     }
@@ -149,7 +151,7 @@ impl ChainConfirm {
         }
         c.steps_done += 1;
         let i = c.report.iteration;
-        if c.steps_done < self.screen.chain_steps {
+        if c.steps_done < self.cfg.steps {
             let next = self.pairs_round(ctx, c.steps_done as u64, &c.offset);
             self.chain = Some(c);
             return Next::Round(next);
@@ -180,7 +182,7 @@ impl ChainConfirm {
             return Next::Done(c.report);
         }
         let current = shaped(cur, shift);
-        let shrink = self.screen.chain_shrink;
+        let shrink = self.cfg.shrink;
         if confirm::decide(self.alpha, shift, &current, cand, &mut c.report) {
             let block: Vec<u32> = (0..c.offset.len() as u32).collect();
             ctx.accept_sparse(&block, &c.offset);
@@ -189,12 +191,12 @@ impl ChainConfirm {
             if shrink < 1.0 {
                 self.state.scale = Some((self.scale() / shrink).min(1.0));
             }
-        } else if self.screen.chain_carry || shrink < 1.0 {
+        } else if self.cfg.carry || shrink < 1.0 {
             // Continue the rejected chain unless the same data say it is worse than θ; a worse
             // one also shortens the next chains' steps.
             let worse = confirm::worse(self.alpha, shift, &current, cand);
-            if self.screen.chain_carry {
-                let keep = !worse || self.screen.chain_carry_worse;
+            if self.cfg.carry {
+                let keep = !worse || self.cfg.carry_worse;
                 self.state.offset = if keep { Some(c.offset) } else { None };
             }
             if worse && shrink < 1.0 {
@@ -203,6 +205,23 @@ impl ChainConfirm {
         }
         Next::Done(c.report)
     }
+}
+
+impl ChainConfirm {
+    /// The settings chain-confirm reads, beside those every method reads
+    /// ([`HdcaConfig::reads`]). Its one candidate comes from `[ars]` steps, so `[hdca]`'s
+    /// candidate settings, `[geometry]` (but for the reported radius) and the screening rounds
+    /// have no effect.
+    pub(crate) const READS: &'static [&'static str] = &[
+        "alpha",
+        "reevaluate_current",
+        "evaluation",
+        "normalize_until",
+        "reexpress",
+        "ars",
+        "screen.confirm_rollouts",
+        "chain",
+    ];
 }
 
 impl Method for ChainConfirm {
@@ -239,7 +258,7 @@ impl Method for ChainConfirm {
     }
 
     fn merges_round_stats(&self) -> bool {
-        self.screen.chain_merge_stats
+        self.cfg.merge_stats
     }
 
     fn state(&self) -> ChainState {
@@ -260,5 +279,5 @@ struct Chain {
     report: IterationReport,
 }
 
-/// The smallest step-size multiple `screen.chain-shrink` goes down to.
+/// The smallest step-size multiple `chain.shrink` goes down to.
 const MIN_SCALE: f64 = 0.05;

@@ -4,6 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::CoreError;
+use crate::section;
 
 /// The update rule.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -76,85 +77,85 @@ mod algorithm_names {
     }
 }
 
-/// When to stop; whichever limit is reached first ends the run.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct Termination {
-    /// Stop when mean − std of the current policy's returns reaches this (the paper's rule).
-    pub target: Option<f64>,
-    /// Stop after this many iterations.
-    pub max_iterations: Option<u64>,
-    /// Stop once this many environment steps have been spent.
-    pub max_env_steps: Option<u64>,
+section! {
+    /// `[stop]`: when to stop; whichever limit is reached first ends the run.
+    #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(default)]
+    pub struct Termination {
+        /// Stop when mean − std of the current policy's returns reaches this (the paper's rule;
+        /// with `verify.episodes` it is the screen before the verification).
+        pub target: Option<f64> = None,
+        /// Stop after this many iterations.
+        pub max_iterations: Option<u64> = None,
+        /// Stop once this many environment steps have been spent.
+        pub max_env_steps: Option<u64> = None,
+    }
 }
 
-/// Hyperparameters of a run: HDCA/ABCA's at the top level, the baselines' in their own structs.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct HdcaConfig {
-    /// Update rule.
-    pub algorithm: Algorithm,
-    /// Search range s: perturbations are drawn from Uniform(−s, s).
-    pub search_range: f64,
-    /// Candidates per iteration n.
-    pub candidates: usize,
-    /// Coordinates per block c (drawn without replacement).
-    pub block_size: usize,
-    /// Rollouts per evaluation M (>= 2: the Welch test needs a sample variance).
-    pub rollouts: usize,
-    /// Significance level α of the one-sided test (HDCA only).
-    pub alpha: f64,
-    /// Run seed; every random draw derives from it.
-    pub seed: u64,
-    /// Re-measure the current policy with fresh rollouts every iteration (default). When false,
-    /// an accepted candidate's own scores are carried over as the current policy's, which is
-    /// biased upward (winner's curse); offered only to reproduce that variant.
-    pub reevaluate_current: bool,
-    /// Stopping rule.
-    pub termination: Termination,
-    /// Multiple-comparison correction across the n tests of an iteration (HDCA only).
+section! {
+    /// Hyperparameters of a run. A config file writes the method as `algo`, the termination as
+    /// `[stop]` and the scalars below (HDCA/ABCA's own) in `[hdca]`; the other sections under their
+    /// own names.
+    #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
     #[serde(default)]
-    pub correction: Correction,
-    /// Common random numbers: every candidate and the current policy use the iteration's same
-    /// rollout seeds, and HDCA compares them with a paired test.
-    #[serde(default)]
-    pub common_random_numbers: bool,
-    /// Confirmation: before accepting, re-evaluate the winner with fresh rollouts and accept
-    /// only if that fresh sample is also significantly better (one test at α).
-    #[serde(default)]
-    pub confirm: bool,
-    /// ARS's hyperparameters (`algo = "ars"`).
-    #[serde(default)]
-    pub ars: ArsConfig,
-    /// ES's hyperparameters (`algo = "es"`).
-    #[serde(default)]
-    pub es: EsConfig,
-    /// GLD's hyperparameters (`algo = "gld"`; its candidates and rollouts are the fields above).
-    #[serde(default)]
-    pub gld: GldConfig,
-    /// How HDCA evaluates an iteration's candidates (`fixed` is the paper's).
-    #[serde(default)]
-    pub evaluation: Evaluation,
-    /// Sequential evaluation settings (`evaluation = screen-confirm`).
-    #[serde(default)]
-    pub screen: ScreenConfig,
-    /// Where HDCA/ABCA candidates are drawn (the defaults are the paper's).
-    #[serde(default)]
-    pub geometry: Geometry,
-    /// The training objective, as opposed to the reported return (every method).
-    #[serde(default)]
-    pub objective: Objective,
-    /// The verified stop (every method).
-    #[serde(default)]
-    pub verify: VerifyConfig,
-    /// HDCA/ABCA: observation statistics stop changing once this many iterations have ended (a
-    /// warm-up), so the incumbent's behaviour no longer moves under the test. None: they never
-    /// freeze. The baselines ignore it (ARS V2 updates its statistics throughout).
-    #[serde(default)]
-    pub normalize_until: Option<u64>,
-    /// HDCA/ABCA: when the observation statistics move, re-express the policy's first layer so
-    /// that its function is unchanged (see [`FirstLayer`]). None: the statistics change the
-    /// incumbent. The baselines ignore it.
-    #[serde(default)]
-    pub reexpress: Option<FirstLayer>,
+    pub struct HdcaConfig {
+        /// The method: hdca | abca | ars | es | gld.
+        pub algorithm: Algorithm = Algorithm::Hdca,
+        /// Search range s: perturbations are drawn from Uniform(−s, s).
+        pub search_range: f64 = 0.1,
+        /// Candidates per iteration n.
+        pub candidates: usize = 32,
+        /// Coordinates per block c (drawn without replacement).
+        pub block_size: usize = 4,
+        /// Rollouts per evaluation M (>= 2: the Welch test needs a sample variance).
+        pub rollouts: usize = 4,
+        /// Significance level α of the one-sided test.
+        pub alpha: f64 = 0.05,
+        /// Run seed; every random draw derives from it.
+        pub seed: u64 = 1,
+        /// Re-measure the current policy with fresh rollouts every iteration. When false, an
+        /// accepted candidate's own scores are carried over as the current policy's, which is
+        /// biased upward (winner's curse); offered only to reproduce that variant.
+        pub reevaluate_current: bool = true,
+        /// Stopping rule.
+        @nested pub termination: Termination = Termination::default(),
+        /// Multiple-comparison correction across the n tests of an iteration: none | bonferroni.
+        pub correction: Correction = Correction::None,
+        /// Common random numbers: every candidate and the current policy use the iteration's same
+        /// rollout seeds, and HDCA compares them with a paired test.
+        pub common_random_numbers: bool = false,
+        /// Confirmation: before accepting, re-evaluate the winner with fresh rollouts and accept
+        /// only if that fresh sample is also significantly better (one test at α).
+        pub confirm: bool = false,
+        /// ARS's hyperparameters (`algo = "ars"`, and chain-confirm's steps).
+        @nested pub ars: ArsConfig = ArsConfig::default(),
+        /// ES's hyperparameters (`algo = "es"`).
+        @nested pub es: EsConfig = EsConfig::default(),
+        /// GLD's hyperparameters (`algo = "gld"`; its candidates and rollouts are `[hdca]`'s).
+        @nested pub gld: GldConfig = GldConfig::default(),
+        /// How HDCA evaluates an iteration's candidates: fixed (the paper's) | screen-confirm |
+        /// chain-confirm.
+        pub evaluation: Evaluation = Evaluation::Fixed,
+        /// Sequential evaluation settings (`evaluation = "screen-confirm"`).
+        @nested pub screen: ScreenConfig = ScreenConfig::default(),
+        /// Chain settings (`evaluation = "chain-confirm"`).
+        @nested pub chain: ChainConfig = ChainConfig::default(),
+        /// Where HDCA/ABCA candidates are drawn (the defaults are the paper's).
+        @nested pub geometry: Geometry = Geometry::default(),
+        /// The training objective, as opposed to the reported return (every method).
+        @nested pub objective: Objective = Objective::default(),
+        /// The verified stop (every method).
+        @nested pub verify: VerifyConfig = VerifyConfig::default(),
+        /// HDCA/ABCA: observation statistics stop changing once this many iterations have ended
+        /// (a warm-up), so the incumbent's behaviour no longer moves under the test; 0 or unset:
+        /// they never freeze. The baselines ignore it (ARS V2 updates its statistics throughout).
+        #[serde(deserialize_with = "crate::keys::zero_is_none")]
+        pub normalize_until: Option<u64> = None,
+        /// HDCA/ABCA: when the observation statistics move, re-express the policy's first layer so
+        /// that its function is unchanged (see [`FirstLayer`]). None: the statistics change the
+        /// incumbent. The baselines ignore it. Derived from `[hdca] reexpress` and the policy.
+        @derived pub reexpress: Option<FirstLayer> = None,
+    }
 }
 
 /// Where the first layer sits in the flat parameter vector: `W` (rows × cols, row-major) at
@@ -169,36 +170,6 @@ pub struct FirstLayer {
     pub cols: usize,
 }
 
-impl Default for HdcaConfig {
-    /// The paper's HDCA with the values of the crate's examples; callers set what they need.
-    fn default() -> Self {
-        Self {
-            algorithm: Algorithm::Hdca,
-            search_range: 0.1,
-            candidates: 32,
-            block_size: 4,
-            rollouts: 4,
-            alpha: 0.05,
-            seed: 1,
-            reevaluate_current: true,
-            termination: Termination::default(),
-            correction: Correction::None,
-            common_random_numbers: false,
-            confirm: false,
-            ars: ArsConfig::default(),
-            es: EsConfig::default(),
-            gld: GldConfig::default(),
-            evaluation: Evaluation::Fixed,
-            screen: ScreenConfig::default(),
-            geometry: Geometry::default(),
-            objective: Objective::default(),
-            verify: VerifyConfig::default(),
-            normalize_until: None,
-            reexpress: None,
-        }
-    }
-}
-
 /// How an HDCA iteration evaluates its candidates.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -210,7 +181,7 @@ pub enum Evaluation {
     /// and accept the winner only if a paired test on fresh confirmation seeds passes
     /// (see [`crate::screen`]).
     ScreenConfirm,
-    /// One candidate per iteration, the end of `screen.chain-steps` ARS steps from θ (`[ars]`
+    /// One candidate per iteration, the end of `chain.steps` ARS steps from θ (`[ars]`
     /// settings), accepted only if a paired test on fresh confirmation seeds passes (see
     /// [`crate::chain`]).
     ChainConfirm,
@@ -227,193 +198,165 @@ impl Evaluation {
     }
 }
 
-/// Settings of `evaluation = screen-confirm`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct ScreenConfig {
-    /// Rollouts per survivor per screening round, on seeds shared by the whole round.
-    pub rollouts: usize,
-    /// Screening rounds; after each but the last the better half survives.
-    pub rounds: usize,
-    /// Paired rollouts of the winner and the current policy on fresh seeds (>= 2).
-    pub confirm_rollouts: usize,
-    /// `evaluation = chain-confirm`: ARS steps chained into the iteration's candidate.
-    pub chain_steps: usize,
-    /// `evaluation = chain-confirm`: a chain the confirmation rejects is not thrown away. The
-    /// next iteration's chain continues from where it ended (θ + o_K), unless the rejected
-    /// candidate was significantly worse than θ (the mirror test at α), or failed; then it starts
-    /// from θ again. θ still changes only when the test says the candidate is better.
-    pub chain_carry: bool,
-    /// `evaluation = chain-confirm` with `chain_carry`: a chain that tested significantly worse
-    /// than θ goes on too, as ARS's own iterate would, instead of starting again from θ. θ still
-    /// changes only when the test says the candidate is better; what changes is the search,
-    /// which may pass through worse policies to reach better ones (a failed candidate still
-    /// ends the chain).
-    pub chain_carry_worse: bool,
-    /// `evaluation = chain-confirm`: merge each round's observation statistics into the run's
-    /// as soon as the round is answered, as ARS does after each step, so the next chain round and
-    /// the confirmation run under the newest normalisation. Off: an iteration's rounds all run
-    /// under the statistics it began with, merged when it ends.
-    pub chain_merge_stats: bool,
-    /// `evaluation = chain-confirm`: after a chain the confirmation finds significantly worse
-    /// than θ (the mirror test at α), the next chains' ARS step size is multiplied by this; after
-    /// an acceptance it is divided by it again, never above `ars.step-size`, never below 1/20 of
-    /// it. 1 (the default) keeps the step size fixed. The test's verdict is the trust signal
-    /// ARS itself lacks: a step that made things worse was too long for where θ is.
-    pub chain_shrink: f64,
-}
-
-impl Default for ScreenConfig {
-    fn default() -> Self {
-        Self {
-            rollouts: 1,
-            rounds: 3,
-            confirm_rollouts: 4,
-            chain_steps: 8,
-            chain_carry: false,
-            chain_carry_worse: false,
-            chain_merge_stats: false,
-            chain_shrink: 1.0,
-        }
+section! {
+    /// `[screen]`: the rounds of `evaluation = "screen-confirm"`, and the confirmation of both
+    /// screen-confirm and chain-confirm.
+    #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(default)]
+    pub struct ScreenConfig {
+        /// Rollouts per survivor per screening round, on seeds shared by the whole round.
+        pub rollouts: usize = 1,
+        /// Screening rounds; after each but the last the better half survives.
+        pub rounds: usize = 3,
+        /// Paired rollouts of the winner and the current policy on fresh seeds (>= 2).
+        pub confirm_rollouts: usize = 4,
     }
 }
 
-/// Search geometry of HDCA/ABCA candidates. The default is the paper's: one radius, one block
-/// shared by every candidate of an iteration, no momentum.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct Geometry {
-    /// Radius multipliers: candidate j draws from Uniform(−r·m, r·m) with m = radii[(j−1) mod K]
-    /// and r the current base radius (initially `search_range`).
-    pub radii: Vec<f64>,
-    /// After an acceptance the base radius moves halfway (geometrically) toward the winner's;
-    /// after an iteration whose screen found nothing better it is multiplied by `shrink`. It
-    /// stays within [search_range / 20, search_range · 20].
-    pub adapt_radius: bool,
-    /// Factor applied to the base radius after an iteration without a better candidate (1 = none).
-    pub shrink: f64,
-    /// Each candidate draws its own block instead of sharing the iteration's.
-    pub block_per_candidate: bool,
-    /// The last accepted step is offered again as candidate n + 1.
-    pub momentum: bool,
-    /// Candidates come in mirrored pairs θ + δ, θ − δ (2k−1 and 2k share block and |δ|): when
-    /// every direction is uphill on one side only, one of each pair improves.
-    pub antithetic: bool,
-    /// Screen-confirm with mirrored pairs: after the first screening round, one more candidate
-    /// is built from it, a step along Σ_k (d⁺_k − d⁻_k)·δ_k (the pairs' paired differences, as ARS
-    /// would combine them) with the norm of a radius-1 candidate. It joins the race in the
-    /// second round and must pass the same confirmation; nothing is accepted untested.
-    pub gradient_candidate: bool,
-    /// The step lengths tried along that direction, in multiples of a radius-1 candidate's
-    /// norm: one candidate per entry (a line search whose points are tested like the rest).
-    pub gradient_scales: Vec<f64>,
-    /// β in [0, 1): the direction of those candidates is G_t = β·G_{t−1} + ĝ_t, where ĝ_t is this
-    /// iteration's pairs' step divided by the spread of their slopes (ARS's σ_R), so every
-    /// iteration counts alike. While candidates are rejected θ stays put and G averages the
-    /// noise of the iterations' estimates away; 0 (the default) uses ĝ_t alone.
-    pub gradient_memory: f64,
-}
-
-impl Default for Geometry {
-    fn default() -> Self {
-        Self {
-            radii: vec![1.0],
-            adapt_radius: false,
-            shrink: 1.0,
-            block_per_candidate: false,
-            momentum: false,
-            antithetic: false,
-            gradient_candidate: false,
-            gradient_scales: vec![1.0],
-            gradient_memory: 0.0,
-        }
+section! {
+    /// `[chain]`: `evaluation = "chain-confirm"`, whose one candidate per iteration is the end of
+    /// a chain of ARS steps (`[ars]`) from θ.
+    #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(default)]
+    pub struct ChainConfig {
+        /// ARS steps chained into the iteration's candidate.
+        pub steps: usize = 8,
+        /// A chain the confirmation rejects is not thrown away. The next iteration's chain
+        /// continues from where it ended (θ + o_K), unless the rejected candidate was
+        /// significantly worse than θ (the mirror test at α), or failed; then it starts from θ
+        /// again. θ still changes only when the test says the candidate is better.
+        pub carry: bool = false,
+        /// With `carry`: a chain that tested significantly worse than θ goes on too, as ARS's own
+        /// iterate would, instead of starting again from θ. θ still changes only when the test
+        /// says the candidate is better; what changes is the search, which may pass through
+        /// worse policies to reach better ones (a failed candidate still ends the chain).
+        pub carry_worse: bool = false,
+        /// Merge each round's observation statistics into the run's as soon as the round is
+        /// answered, as ARS does after each step, so the next chain round and the confirmation
+        /// run under the newest normalisation. Off: an iteration's rounds all run under the
+        /// statistics it began with, merged when it ends.
+        pub merge_stats: bool = false,
+        /// After a chain the confirmation finds significantly worse than θ (the mirror test at
+        /// α), the next chains' ARS step size is multiplied by this; after an acceptance it is
+        /// divided by it again, never above `ars.step-size`, never below 1/20 of it. 1 keeps the
+        /// step size fixed. The test's verdict is the trust signal ARS itself lacks: a step that
+        /// made things worse was too long for where θ is.
+        pub shrink: f64 = 1.0,
     }
 }
 
-/// `[ars]`: ARS hyperparameters.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct ArsConfig {
-    /// Step size α.
-    pub step_size: f64,
-    /// Exploration noise ν.
-    pub noise: f64,
-    /// Directions per iteration N.
-    pub directions: usize,
-    /// Top directions b (b = N is V1/V2 without "-t").
-    pub top: usize,
-    /// Reward shift per step (1 for Hopper in the paper, removing the survival bonus).
-    pub reward_shift: f64,
-}
-
-impl Default for ArsConfig {
-    fn default() -> Self {
-        Self { step_size: 0.02, noise: 0.03, directions: 8, top: 4, reward_shift: 0.0 }
+section! {
+    /// `[geometry]`: where HDCA/ABCA candidates are drawn. The default is the paper's: one radius,
+    /// one block shared by every candidate of an iteration, no momentum.
+    #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(default)]
+    pub struct Geometry {
+        /// Radius multipliers: candidate j draws from Uniform(−r·m, r·m) with m = radii[(j−1) mod
+        /// K] and r the current base radius (initially `search_range`).
+        pub radii: Vec<f64> = vec![1.0],
+        /// After an acceptance the base radius moves halfway (geometrically) toward the winner's;
+        /// after an iteration whose screen found nothing better it is multiplied by `shrink`. It
+        /// stays within [search_range / 20, search_range · 20].
+        pub adapt_radius: bool = false,
+        /// Factor applied to the base radius after an iteration without a better candidate (1 =
+        /// none).
+        pub shrink: f64 = 1.0,
+        /// Each candidate draws its own block instead of sharing the iteration's.
+        pub block_per_candidate: bool = false,
+        /// The last accepted step is offered again as candidate n + 1.
+        pub momentum: bool = false,
+        /// Candidates come in mirrored pairs θ + δ, θ − δ (2k−1 and 2k share block and |δ|): when
+        /// every direction is uphill on one side only, one of each pair improves.
+        pub antithetic: bool = false,
+        /// Screen-confirm with mirrored pairs: after the first screening round, one more
+        /// candidate is built from it, a step along Σ_k (d⁺_k − d⁻_k)·δ_k (the pairs' paired
+        /// differences, as ARS would combine them) with the norm of a radius-1 candidate. It
+        /// joins the race in the second round and must pass the same confirmation; nothing is
+        /// accepted untested.
+        pub gradient_candidate: bool = false,
+        /// The step lengths tried along that direction, in multiples of a radius-1 candidate's
+        /// norm: one candidate per entry (a line search whose points are tested like the rest).
+        pub gradient_scales: Vec<f64> = vec![1.0],
+        /// β in [0, 1): the direction of those candidates is G_t = β·G_{t−1} + ĝ_t, where ĝ_t is
+        /// this iteration's pairs' step divided by the spread of their slopes (ARS's σ_R), so
+        /// every iteration counts alike. While candidates are rejected θ stays put and G averages
+        /// the noise of the iterations' estimates away; 0 uses ĝ_t alone.
+        pub gradient_memory: f64 = 0.0,
     }
 }
 
-/// `[es]`: ES hyperparameters.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct EsConfig {
-    /// Noise σ.
-    pub sigma: f64,
-    /// Antithetic pairs per iteration P.
-    pub pairs: usize,
-    /// Adam learning rate.
-    pub learning_rate: f64,
-    /// L2 weight decay coefficient.
-    pub weight_decay: f64,
-    /// Reward shift per step before ranking (earlier versions took ARS's `reward-shift`).
-    pub reward_shift: f64,
-}
-
-impl Default for EsConfig {
-    fn default() -> Self {
-        Self { sigma: 0.02, pairs: 16, learning_rate: 0.01, weight_decay: 0.005, reward_shift: 0.0 }
+section! {
+    /// `[ars]`: Augmented Random Search (Mania et al. 2018).
+    #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(default)]
+    pub struct ArsConfig {
+        /// Step size α.
+        pub step_size: f64 = 0.02,
+        /// Exploration noise ν.
+        pub noise: f64 = 0.03,
+        /// Directions per iteration N.
+        pub directions: usize = 8,
+        /// Top directions b (b = N is V1/V2 without "-t").
+        pub top: usize = 4,
+        /// Reward shift per step (1 for Hopper in the paper, removing the survival bonus).
+        pub reward_shift: f64 = 0.0,
     }
 }
 
-/// `[gld]`: GLD hyperparameters (the candidates and rollouts are `[hdca]`'s).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct GldConfig {
-    /// Largest ball radius R.
-    pub max_radius: f64,
-    /// Number of radii K (R, R/2, ..., R/2^(K−1)).
-    pub radii: usize,
-}
-
-impl Default for GldConfig {
-    fn default() -> Self {
-        Self { max_radius: 1.0, radii: 5 }
+section! {
+    /// `[es]`: OpenAI evolution strategies (Salimans et al. 2017).
+    #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(default)]
+    pub struct EsConfig {
+        /// Noise σ.
+        pub sigma: f64 = 0.02,
+        /// Antithetic pairs per iteration P.
+        pub pairs: usize = 16,
+        /// Adam learning rate.
+        pub learning_rate: f64 = 0.01,
+        /// L2 weight decay coefficient.
+        pub weight_decay: f64 = 0.005,
+        /// Reward shift per step before ranking (earlier versions took ARS's `reward-shift`).
+        pub reward_shift: f64 = 0.0,
     }
 }
 
-/// The training objective: what tests and updates see. Reports always use the true return.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct Objective {
-    /// Subtracted per environment step (e.g. Hopper's survival bonus of 1): shaped return =
-    /// return − shift × steps. ARS's own `reward-shift` applies on top of it.
-    pub shift_per_step: f64,
+section! {
+    /// `[gld]`: gradientless descent with ball sampling (Golovin et al. 2019); its candidates and
+    /// rollouts are `[hdca]`'s.
+    #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(default)]
+    pub struct GldConfig {
+        /// Largest ball radius R.
+        pub max_radius: f64 = 1.0,
+        /// Number of radii K (R, R/2, ..., R/2^(K−1)).
+        pub radii: usize = 5,
+    }
 }
 
-/// The verified stop: when mean − std of the current policy's fresh rollouts reaches the target
-/// (the screen), run `episodes` more episodes on seeds no training rollout uses and stop only if
-/// their mean reaches the target.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct VerifyConfig {
-    /// Verification episodes V; 0 stops on the screen alone (the paper's rule).
-    pub episodes: usize,
-    /// At most one verification per this many iterations.
-    pub interval: u64,
+section! {
+    /// `[objective]`: the training objective, what tests and updates see. Reports always use the
+    /// true return.
+    #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(default)]
+    pub struct Objective {
+        /// Subtracted per environment step (e.g. Hopper's survival bonus of 1): shaped return =
+        /// return − shift × steps. ARS's own `reward-shift` applies on top of it.
+        pub shift_per_step: f64 = 0.0,
+    }
 }
 
-impl Default for VerifyConfig {
-    fn default() -> Self {
-        Self { episodes: 0, interval: 5 }
+section! {
+    /// `[verify]`: the verified stop. When mean − std of the current policy's fresh rollouts
+    /// reaches the target (the screen), run `episodes` more episodes on seeds no training rollout
+    /// uses and stop only if their mean reaches the target.
+    #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(default)]
+    pub struct VerifyConfig {
+        /// Verification episodes V; 0 stops on the screen alone (the paper's rule).
+        pub episodes: usize = 0,
+        /// At most one verification per this many iterations.
+        pub interval: u64 = 5,
     }
 }
 
@@ -492,10 +435,10 @@ impl HdcaConfig {
             );
         }
         if self.chaining() {
-            if self.screen.chain_steps == 0 || self.screen.chain_steps > limits::MAX_CHAIN_STEPS {
+            if self.chain.steps == 0 || self.chain.steps > limits::MAX_CHAIN_STEPS {
                 return bad(
-                    "screen.chain-steps",
-                    format!("must be in 1..={}, got {}", limits::MAX_CHAIN_STEPS, self.screen.chain_steps),
+                    "chain.steps",
+                    format!("must be in 1..={}, got {}", limits::MAX_CHAIN_STEPS, self.chain.steps),
                 );
             }
             if a.directions == 0 || a.top == 0 || a.top > a.directions || !(a.noise > 0.0 && a.step_size > 0.0) {
@@ -511,15 +454,12 @@ impl HdcaConfig {
             if !self.reevaluate_current {
                 return bad("evaluation", "chain-confirm needs reevaluate-current = true".into());
             }
-            let shrink = self.screen.chain_shrink;
+            let shrink = self.chain.shrink;
             if !(shrink > 0.0 && shrink <= 1.0) {
-                return bad("screen.chain-shrink", format!("must be in (0, 1], got {shrink}"));
+                return bad("chain.shrink", format!("must be in (0, 1], got {shrink}"));
             }
-            if self.screen.chain_carry_worse && !self.screen.chain_carry {
-                return bad(
-                    "screen.chain-carry-worse",
-                    "continues carried chains: it needs screen.chain-carry = true".into(),
-                );
+            if self.chain.carry_worse && !self.chain.carry {
+                return bad("chain.carry-worse", "continues carried chains: it needs chain.carry = true".into());
             }
         }
         let g = &self.geometry;

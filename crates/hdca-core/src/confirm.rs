@@ -40,7 +40,7 @@ pub(crate) fn decide(
 }
 
 /// The mirror test on the same data: is the candidate significantly worse than the current
-/// policy at α? (`screen.chain-carry` drops a chain that is.)
+/// policy at α? (`chain.carry` drops a chain that is.)
 pub(crate) fn worse(alpha: f64, shift: f64, current: &[f64], candidate: &EvalResult) -> bool {
     paired_test(current, &shaped(candidate, shift), alpha).margin > 0.0
 }

@@ -36,6 +36,11 @@ impl Es {
     }
 }
 
+impl Es {
+    /// The settings ES reads, beside those every method reads ([`HdcaConfig::reads`]).
+    pub(crate) const READS: &'static [&'static str] = &["es"];
+}
+
 impl Method for Es {
     type State = EsState;
 

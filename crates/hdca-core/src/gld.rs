@@ -27,6 +27,11 @@ impl Gld {
     }
 }
 
+impl Gld {
+    /// The settings GLD reads, beside those every method reads ([`HdcaConfig::reads`]).
+    pub(crate) const READS: &'static [&'static str] = &["gld", "candidates"];
+}
+
 impl Method for Gld {
     type State = ();
 

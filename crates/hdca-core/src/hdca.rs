@@ -46,6 +46,19 @@ pub(crate) struct Search {
 }
 
 impl Search {
+    /// The settings of HDCA/ABCA's search, which fixed evaluation and screen-confirm share.
+    pub(crate) const READS: &'static [&'static str] = &[
+        "search_range",
+        "candidates",
+        "block_size",
+        "reevaluate_current",
+        "evaluation",
+        "normalize_until",
+        "reexpress",
+    ];
+}
+
+impl Search {
     pub(crate) fn new(cfg: &HdcaConfig) -> Self {
         Self {
             abca: cfg.algorithm == crate::config::Algorithm::Abca,
@@ -254,6 +267,23 @@ impl Fixed {
         });
         Proposal { iteration: i, block: round1.block.clone(), evals, confirmation: true }
     }
+}
+
+impl Fixed {
+    /// The settings fixed evaluation reads beside the search's ([`Search::READS`]) and those
+    /// every method reads ([`HdcaConfig::reads`]); the geometry's gradient candidates are
+    /// screen-confirm's.
+    pub(crate) const READS: &'static [&'static str] = &[
+        "common_random_numbers",
+        "geometry.radii",
+        "geometry.adapt_radius",
+        "geometry.shrink",
+        "geometry.block_per_candidate",
+        "geometry.momentum",
+        "geometry.antithetic",
+    ];
+    /// The test's settings, which HDCA reads and ABCA (the highest mean wins) does not.
+    pub(crate) const TEST_READS: &'static [&'static str] = &["alpha", "correction", "confirm"];
 }
 
 impl Method for Fixed {

@@ -38,6 +38,7 @@ pub mod config;
 pub mod dense;
 pub mod draws;
 pub mod error;
+pub mod keys;
 pub mod nonfinite;
 pub mod proposal;
 pub mod report;
@@ -66,8 +67,8 @@ pub mod state;
 
 pub use chain::ChainState;
 pub use config::{
-    Algorithm, ArsConfig, Correction, EsConfig, Evaluation, FirstLayer, Geometry, GldConfig, HdcaConfig, Objective,
-    ScreenConfig, Termination, VerifyConfig,
+    Algorithm, ArsConfig, ChainConfig, Correction, EsConfig, Evaluation, FirstLayer, Geometry, GldConfig, HdcaConfig,
+    Objective, ScreenConfig, Termination, VerifyConfig,
 };
 pub use dense::{DenseNoise, dense_noise};
 pub use error::CoreError;

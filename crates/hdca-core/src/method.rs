@@ -109,7 +109,7 @@ pub(crate) trait Method {
     }
 
     /// Merge each round's observation statistics as soon as the method asks for the next round,
-    /// rather than when the iteration ends (chain-confirm's `screen.chain-merge-stats`).
+    /// rather than when the iteration ends (chain-confirm's `chain.merge-stats`).
     fn merges_round_stats(&self) -> bool {
         false
     }

@@ -8,7 +8,7 @@ use crate::config::{Algorithm, HdcaConfig};
 use crate::error::CoreError;
 use crate::es::Es;
 use crate::gld::Gld;
-use crate::hdca::Fixed;
+use crate::hdca::{Fixed, Search};
 use crate::method::{Ctx, FirstRound, Method, Next};
 use crate::proposal::{EvalResult, Proposal};
 use crate::screen::ScreenConfirm;
@@ -59,6 +59,35 @@ impl AnyMethod {
                 )));
             }
         })
+    }
+}
+
+impl HdcaConfig {
+    /// The settings every method reads: the seed, the rollouts per evaluation (the stop rule's
+    /// measurement of the current policy), the stopping rule, the objective and the verified
+    /// stop.
+    const COMMON_READS: &'static [&'static str] =
+        &["algorithm", "seed", "rollouts", "termination", "objective", "verify"];
+
+    /// The settings the method of this config reads, as field paths (`"screen.rollouts"`; a
+    /// section's name stands for all of its keys). A setting outside them has no effect on
+    /// the run, which the run layer says when a user sets one.
+    pub fn reads(&self) -> Vec<&'static str> {
+        let own: &[&[&'static str]] = match self.algorithm {
+            Algorithm::Ars => &[Ars::READS],
+            Algorithm::Es => &[Es::READS],
+            Algorithm::Gld => &[Gld::READS],
+            Algorithm::Abca => &[Search::READS, Fixed::READS],
+            Algorithm::Hdca if self.screening() => &[Search::READS, ScreenConfirm::READS],
+            Algorithm::Hdca if self.chaining() => &[ChainConfirm::READS],
+            Algorithm::Hdca => &[Search::READS, Fixed::READS, Fixed::TEST_READS],
+        };
+        Self::COMMON_READS.iter().chain(own.iter().copied().flatten()).copied().collect()
+    }
+
+    /// Whether the method of this config reads the setting at `path` (a field path).
+    pub fn reads_path(&self, path: &str) -> bool {
+        self.reads().iter().any(|r| path == *r || path.strip_prefix(r).is_some_and(|rest| rest.starts_with('.')))
     }
 }
 

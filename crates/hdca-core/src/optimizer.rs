@@ -88,7 +88,7 @@ pub trait Optimizer {
     /// Current parameters θ^i.
     fn params(&self) -> &[f64];
     /// Observation statistics the next proposal's policies use (frozen for the iteration, except
-    /// with `screen.chain-merge-stats`, which merges each chain round's when it is answered).
+    /// with `chain.merge-stats`, which merges each chain round's when it is answered).
     fn obs_stats(&self) -> Option<&RunningStats>;
     /// Serialisable snapshot.
     fn state(&self) -> OptimizerState;
@@ -278,7 +278,7 @@ impl Hdca {
     }
 
     /// Merge the statistics of the rounds answered so far into the run's, in round order, now
-    /// rather than when the iteration ends (`screen.chain-merge-stats`): the next round's
+    /// rather than when the iteration ends (`chain.merge-stats`): the next round's
     /// policies, θ's included, then run under the newer normalisation.
     fn merge_round_stats(&mut self) {
         let stats = std::mem::take(&mut self.spent.stats);

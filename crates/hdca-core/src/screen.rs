@@ -73,6 +73,13 @@ impl ScreenConfirm {
     }
 }
 
+impl ScreenConfirm {
+    /// The settings screen-confirm reads beside the search's ([`crate::hdca::Search::READS`])
+    /// and those every method reads ([`HdcaConfig::reads`]): its own confirmation replaces the
+    /// correction, the common random numbers and `confirm`.
+    pub(crate) const READS: &'static [&'static str] = &["alpha", "geometry", "screen"];
+}
+
 impl Method for ScreenConfirm {
     type State = ScreenState;
 

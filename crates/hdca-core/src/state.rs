@@ -4,7 +4,9 @@
 //!
 //! Layout version 1 kept every method's state in flat fields of its own (`adam`, `radius`,
 //! `last_step`, `gradient`, `chain_offset`, `chain_scale`, `carried_returns`); such a state still
-//! reads, and is moved into the tagged form by the config's method as it is read.
+//! reads, and is moved into the tagged form by the config's method as it is read. Versions 1
+//! and 2 kept the chain-confirm settings in `screen` (`chain_steps`, ...); they are read into
+//! `chain` (version 3).
 
 use serde::{Deserialize, Serialize};
 
@@ -18,9 +20,9 @@ use crate::screen::ScreenState;
 
 pub use crate::hdca::Step;
 
-/// Version of [`OptimizerState`]'s serialised layout; bump on any incompatible change. Version
-/// 1 (flat method fields) is still read.
-pub const STATE_VERSION: u32 = 2;
+/// Version of [`OptimizerState`]'s serialised layout; bump on any incompatible change. Versions
+/// 1 (flat method fields) and 2 (chain settings in `screen`) are still read.
+pub const STATE_VERSION: u32 = 3;
 
 /// Everything needed to continue a run exactly: parameters, counters, observation statistics,
 /// and the method's own state.
@@ -150,6 +152,7 @@ struct V1Fields {
 #[derive(Deserialize)]
 struct Layout {
     version: u32,
+    #[serde(deserialize_with = "config_of_any_version")]
     config: HdcaConfig,
     #[serde(with = "crate::nonfinite::vec")]
     params: Vec<f64>,
@@ -176,6 +179,8 @@ impl TryFrom<Layout> for OptimizerState {
         let (version, method) = match (l.version, l.method) {
             (1, None) => (STATE_VERSION, MethodState::from_v1(&l.config, l.v1)),
             (1, Some(_)) => return Err("a version-1 state has no `method` field".into()),
+            // Only the config's layout changed, and it was moved as it was read.
+            (2, Some(m)) => (STATE_VERSION, m),
             // Another version is refused by name when it is restored ([`crate::Hdca::restore`]).
             (v, Some(m)) => (v, m),
             (v, None) => return Err(format!("a version-{v} state needs a `method` field")),
@@ -195,4 +200,22 @@ impl TryFrom<Layout> for OptimizerState {
             method,
         })
     }
+}
+
+/// A state's config, of any version: the chain-confirm settings that versions 1 and 2 kept in
+/// `screen` as `chain_steps`, `chain_carry`, ... move to `chain` (only where `chain` is absent,
+/// so a version-3 config is read as written).
+fn config_of_any_version<'de, D: serde::Deserializer<'de>>(d: D) -> Result<HdcaConfig, D::Error> {
+    use serde::de::Error;
+    let mut v = serde_json::Value::deserialize(d)?;
+    if let Some(obj) = v.as_object_mut()
+        && !obj.contains_key("chain")
+        && let Some(serde_json::Value::Object(screen)) = obj.get_mut("screen")
+    {
+        let old: Vec<String> = screen.keys().filter(|k| k.starts_with("chain_")).cloned().collect();
+        let chain: serde_json::Map<String, serde_json::Value> =
+            old.iter().filter_map(|k| screen.remove(k).map(|x| (k["chain_".len()..].to_string(), x))).collect();
+        obj.insert("chain".into(), serde_json::Value::Object(chain));
+    }
+    HdcaConfig::deserialize(v).map_err(D::Error::custom)
 }

@@ -5,8 +5,8 @@
 
 use hdca_core::synthetic::NoisyQuadratic;
 use hdca_core::{
-    Algorithm, ArsConfig, Correction, Evaluation, Geometry, Hdca, HdcaConfig, MethodState, Optimizer, ScreenConfig,
-    Termination,
+    Algorithm, ArsConfig, ChainConfig, Correction, Evaluation, Geometry, Hdca, HdcaConfig, MethodState, Optimizer,
+    ScreenConfig, Termination,
 };
 
 const TRIALS: u64 = 3000;
@@ -42,7 +42,7 @@ fn screen_config(seed: u64, n: usize) -> HdcaConfig {
     HdcaConfig {
         candidates: n,
         evaluation: Evaluation::ScreenConfirm,
-        screen: ScreenConfig { rollouts: 2, rounds: 3, confirm_rollouts: 4, ..Default::default() },
+        screen: ScreenConfig { rollouts: 2, rounds: 3, confirm_rollouts: 4 },
         geometry: Geometry { radii: vec![0.5, 1.0, 2.0], block_per_candidate: true, ..Default::default() },
         ..config(seed, Correction::None, false, false)
     }
@@ -133,7 +133,8 @@ fn screen_confirm_has_power_when_some_candidates_are_better() {
 fn chain_config(seed: u64, step: f64) -> HdcaConfig {
     HdcaConfig {
         evaluation: Evaluation::ChainConfirm,
-        screen: ScreenConfig { confirm_rollouts: 4, chain_steps: 4, ..Default::default() },
+        screen: ScreenConfig { confirm_rollouts: 4, ..Default::default() },
+        chain: ChainConfig { steps: 4, ..Default::default() },
         ars: ArsConfig { step_size: step, noise: step, directions: 4, top: 2, reward_shift: 0.0 },
         ..config(seed, Correction::None, false, false)
     }
@@ -205,20 +206,20 @@ fn common_random_numbers_find_real_improvements_more_often() {
 
 #[test]
 fn chain_carry_keeps_false_acceptance_at_or_below_alpha_across_iterations() {
-    // With `screen.chain-carry` a rejected chain goes on in the next iteration, so a candidate
-    // is built from earlier iterations' data too (and with `screen.chain-shrink`, its step size
+    // With `chain.carry` a rejected chain goes on in the next iteration, so a candidate
+    // is built from earlier iterations' data too (and with `chain.shrink`, its step size
     // as well). Each confirmation's seeds are still fresh, so every decision taken at the
     // optimum (until the first acceptance moves θ off it) accepts a worse candidate with
-    // probability at most α. `screen.chain-carry-worse` carries the chains that tested worse
+    // probability at most α. `chain.carry-worse` carries the chains that tested worse
     // as well, which are the most likely to be far from θ.
     let task = NoisyQuadratic { optimum: vec![0.5; 6], noise: 1.0, shared: 0.7 };
     for (shrink, carry_worse) in [(1.0, false), (0.7, false), (1.0, true)] {
         let (mut decisions, mut false_accepts, mut carried, mut shrunk) = (0u64, 0u64, 0u64, 0u64);
         for seed in 0..1000 {
             let mut cfg = chain_config(seed, 1e-3);
-            cfg.screen.chain_carry = true;
-            cfg.screen.chain_shrink = shrink;
-            cfg.screen.chain_carry_worse = carry_worse;
+            cfg.chain.carry = true;
+            cfg.chain.shrink = shrink;
+            cfg.chain.carry_worse = carry_worse;
             cfg.termination.max_iterations = Some(3);
             let mut opt = Hdca::new(cfg, task.optimum.clone(), None).unwrap();
             while let Ok(p) = opt.ask() {

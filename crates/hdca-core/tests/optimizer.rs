@@ -1,9 +1,9 @@
 //! Behaviour of the HDCA/ABCA core on a synthetic noisy objective.
 
 use hdca_core::{
-    Algorithm, ArsConfig, ChainState, CoreError, EvalResult, Evaluation, Geometry, Hdca, HdcaConfig, IterationReport,
-    MethodState, Objective, Optimizer, OptimizerState, Proposal, RunningStats, ScreenConfig, ScreenState, StopReason,
-    Termination, VerifyConfig, candidate_params, draws::Stream,
+    Algorithm, ArsConfig, ChainConfig, ChainState, CoreError, EvalResult, Evaluation, Geometry, Hdca, HdcaConfig,
+    IterationReport, MethodState, Objective, Optimizer, OptimizerState, Proposal, RunningStats, ScreenConfig,
+    ScreenState, StopReason, Termination, VerifyConfig, candidate_params, draws::Stream,
 };
 
 /// The chain-confirm state of a snapshot.
@@ -291,7 +291,7 @@ fn failed_evaluations_are_never_accepted() {
 fn sequential(seed: u64) -> HdcaConfig {
     HdcaConfig {
         evaluation: Evaluation::ScreenConfirm,
-        screen: ScreenConfig { rollouts: 2, rounds: 3, confirm_rollouts: 4, ..Default::default() },
+        screen: ScreenConfig { rollouts: 2, rounds: 3, confirm_rollouts: 4 },
         geometry: Geometry {
             radii: vec![0.5, 1.0, 2.0],
             adapt_radius: true,
@@ -499,7 +499,8 @@ fn screen_confirm_survives_failed_evaluations_in_every_round() {
 fn chained(seed: u64) -> HdcaConfig {
     HdcaConfig {
         evaluation: Evaluation::ChainConfirm,
-        screen: ScreenConfig { confirm_rollouts: 4, chain_steps: 3, ..Default::default() },
+        screen: ScreenConfig { confirm_rollouts: 4, ..Default::default() },
+        chain: ChainConfig { steps: 3, ..Default::default() },
         ars: ArsConfig { step_size: 0.05, noise: 0.05, directions: 4, top: 2, reward_shift: 0.0 },
         objective: Objective { shift_per_step: 0.5 },
         verify: VerifyConfig { episodes: 12, interval: 3 },
@@ -551,10 +552,7 @@ fn chain_confirm_resumes_mid_iteration_and_survives_faults() {
     }
 
     for (cfg, key) in [
-        (
-            HdcaConfig { screen: ScreenConfig { chain_steps: 0, ..chained(1).screen }, ..chained(1) },
-            "screen.chain-steps",
-        ),
+        (HdcaConfig { chain: ChainConfig { steps: 0, ..chained(1).chain }, ..chained(1) }, "chain.steps"),
         (HdcaConfig { ars: ArsConfig { top: 5, ..chained(1).ars }, ..chained(1) }, "ars"),
         (
             HdcaConfig { screen: ScreenConfig { confirm_rollouts: 1, ..chained(1).screen }, ..chained(1) },
@@ -566,10 +564,10 @@ fn chain_confirm_resumes_mid_iteration_and_survives_faults() {
     }
 }
 
-/// chain-confirm with `screen.chain-carry`: a rejected chain is continued by the next iteration.
+/// chain-confirm with `chain.carry`: a rejected chain is continued by the next iteration.
 fn carried(seed: u64) -> HdcaConfig {
     let c = chained(seed);
-    HdcaConfig { screen: ScreenConfig { chain_carry: true, ..c.screen }, ..c }
+    HdcaConfig { chain: ChainConfig { carry: true, ..c.chain }, ..c }
 }
 
 #[test]
@@ -607,7 +605,7 @@ fn chain_carry_continues_a_rejected_chain_and_drops_a_worse_one() {
 fn chain_carry_worse_continues_a_worse_chain_too() {
     let keep_worse = |seed: u64| {
         let c = carried(seed);
-        HdcaConfig { screen: ScreenConfig { chain_carry_worse: true, ..c.screen }, ..c }
+        HdcaConfig { chain: ChainConfig { carry_worse: true, ..c.chain }, ..c }
     };
     same_bytes_and_better(keep_worse(3), 3.0);
     resumes_mid_iteration_to_the_same_bytes(keep_worse(4), 2);
@@ -628,9 +626,9 @@ fn chain_carry_worse_continues_a_worse_chain_too() {
     assert_eq!(chain(&opt.state()).offset, None);
     // It continues carried chains, so without chain-carry it is refused by name.
     let c = chained(8);
-    let alone = HdcaConfig { screen: ScreenConfig { chain_carry_worse: true, ..c.screen }, ..c };
+    let alone = HdcaConfig { chain: ChainConfig { carry_worse: true, ..c.chain }, ..c };
     let err = Hdca::new(alone, vec![0.0; 6], None).unwrap_err().to_string();
-    assert!(err.contains("screen.chain-carry-worse"), "{err}");
+    assert!(err.contains("chain.carry-worse"), "{err}");
 }
 
 #[test]
@@ -647,7 +645,7 @@ fn chain_merge_stats_moves_the_normalisation_between_rounds_only_when_asked() {
     // The statistics' count each round runs under, per iteration, and the run's after 3 iterations.
     let trace = |merge: bool| {
         let mut cfg = carried(7);
-        cfg.screen.chain_merge_stats = merge;
+        cfg.chain.merge_stats = merge;
         let mut opt = Hdca::new(cfg, vec![0.0; 6], Some(2)).unwrap();
         let mut seen: Vec<Vec<u64>> = Vec::new();
         while opt.iteration() < 3 {
@@ -677,7 +675,7 @@ fn chain_merge_stats_moves_the_normalisation_between_rounds_only_when_asked() {
     // Stopped inside iteration 2 (its first rounds' statistics already merged) and resumed from
     // the checkpoint of iteration 2's start: the rounds run again and end in the same bytes.
     let mut cfg = carried(7);
-    cfg.screen.chain_merge_stats = true;
+    cfg.chain.merge_stats = true;
     let mut opt = Hdca::new(cfg, vec![0.0; 6], Some(2)).unwrap();
     let mut checkpoint = opt.state();
     loop {
@@ -703,7 +701,7 @@ fn chain_merge_stats_moves_the_normalisation_between_rounds_only_when_asked() {
 fn chain_shrink_shortens_steps_after_a_worse_chain_and_lengthens_them_after_an_acceptance() {
     let shrinking = |seed: u64, f: f64| {
         let c = carried(seed);
-        HdcaConfig { screen: ScreenConfig { chain_shrink: f, ..c.screen }, ..c }
+        HdcaConfig { chain: ChainConfig { shrink: f, ..c.chain }, ..c }
     };
     same_bytes_and_better(shrinking(3, 0.5), 3.0);
     resumes_mid_iteration_to_the_same_bytes(shrinking(4, 0.5), 2);
@@ -733,7 +731,7 @@ fn chain_shrink_shortens_steps_after_a_worse_chain_and_lengthens_them_after_an_a
     // half the candidate on the same data.
     let one_step = |scale: Option<f64>| {
         let c = shrinking(9, 0.5);
-        let cfg = HdcaConfig { screen: ScreenConfig { chain_steps: 1, ..c.screen }, ..c };
+        let cfg = HdcaConfig { chain: ChainConfig { steps: 1, ..c.chain }, ..c };
         let mut st = Hdca::new(cfg, vec![0.0; 6], None).unwrap().state();
         chain_mut(&mut st).scale = scale;
         let (_, conf, _) = confirm_from(Hdca::restore(st).unwrap(), |_| {});
@@ -747,7 +745,7 @@ fn chain_shrink_shortens_steps_after_a_worse_chain_and_lengthens_them_after_an_a
 
     for bad in [0.0, 1.5, f64::NAN] {
         let err = Hdca::new(shrinking(1, bad), vec![0.0; 6], None).unwrap_err().to_string();
-        assert!(err.contains("screen.chain-shrink"), "{err}");
+        assert!(err.contains("chain.shrink"), "{err}");
     }
 }
 

@@ -11,9 +11,9 @@
 use std::path::PathBuf;
 
 use hdca_core::{
-    Algorithm, ArsConfig, EsConfig, EvalResult, Evaluation, Geometry, GldConfig, Hdca, HdcaConfig, Objective,
-    Optimizer, OptimizerState, Proposal, RunningStats, ScreenConfig, Termination, VerifyConfig, candidate_params,
-    draws::Stream,
+    Algorithm, ArsConfig, ChainConfig, EsConfig, EvalResult, Evaluation, Geometry, GldConfig, Hdca, HdcaConfig,
+    Objective, Optimizer, OptimizerState, Proposal, RunningStats, ScreenConfig, Termination, VerifyConfig,
+    candidate_params, draws::Stream,
 };
 
 /// A scenario: its name, config, observation dimension, and whether a state holds what the
@@ -64,7 +64,7 @@ fn scenarios() -> Vec<Scenario> {
             name: "screen-confirm",
             config: HdcaConfig {
                 evaluation: Evaluation::ScreenConfirm,
-                screen: ScreenConfig { rollouts: 2, rounds: 3, confirm_rollouts: 4, ..Default::default() },
+                screen: ScreenConfig { rollouts: 2, rounds: 3, confirm_rollouts: 4 },
                 geometry: Geometry {
                     radii: vec![0.5, 1.0, 2.0],
                     adapt_radius: true,
@@ -88,15 +88,8 @@ fn scenarios() -> Vec<Scenario> {
             name: "chain-confirm",
             config: HdcaConfig {
                 evaluation: Evaluation::ChainConfirm,
-                screen: ScreenConfig {
-                    confirm_rollouts: 4,
-                    chain_steps: 2,
-                    chain_carry: true,
-                    chain_carry_worse: true,
-                    chain_merge_stats: true,
-                    chain_shrink: 0.5,
-                    ..Default::default()
-                },
+                screen: ScreenConfig { confirm_rollouts: 4, ..Default::default() },
+                chain: ChainConfig { steps: 2, carry: true, carry_worse: true, merge_stats: true, shrink: 0.5 },
                 ars: ArsConfig { step_size: 0.3, noise: 0.1, directions: 4, top: 2, reward_shift: 0.0 },
                 objective: Objective { shift_per_step: 0.25 },
                 ..base(Algorithm::Hdca, 23)

@@ -21,7 +21,7 @@ use nix::fcntl::{Flock, FlockArg};
 use serde::{Deserialize, Serialize};
 
 use crate::UserError;
-use crate::settings::ConfigFile;
+use crate::settings::RunConfig;
 
 /// `format` of checkpoint files.
 pub const CHECKPOINT_FORMAT: &str = "hdca-farm-checkpoint";
@@ -42,7 +42,7 @@ pub struct Checkpoint {
     /// [`CHECKPOINT_VERSION`].
     pub version: u32,
     /// The resolved config the run was started with.
-    pub config: ConfigFile,
+    pub config: RunConfig,
     /// Optimizer state before the next iteration.
     pub optimizer: OptimizerState,
     /// Best mean − std seen so far (None before the first iteration).
@@ -324,7 +324,7 @@ mod non_finite_tests {
         let ckpt = Checkpoint {
             format: CHECKPOINT_FORMAT.into(),
             version: CHECKPOINT_VERSION,
-            config: ConfigFile::default(),
+            config: RunConfig::default(),
             optimizer,
             best_score: Some(f64::NEG_INFINITY),
             elapsed_s: 1.5,

@@ -13,6 +13,7 @@ pub mod metrics;
 pub mod run_dir;
 pub mod session;
 pub mod settings;
+pub mod task_section;
 pub mod tensorboard;
 pub mod train;
 

@@ -127,10 +127,9 @@ pub fn resume(run_dir: &Path, shape: Shape, opts: ResumeOptions) -> anyhow::Resu
     let _lock = checkpoint::RunLock::acquire(run_dir)?;
     log_to_run_dir(run_dir)?;
     let cfg_path = RunDir::at(run_dir).config();
-    let file_cfg = settings::ConfigFile::read(&cfg_path)?;
+    let file_cfg = settings::RunConfig::read(&cfg_path)?;
     let (path, mut ckpt) = checkpoint::newest(run_dir)?;
-    let strip_stop = |c: &settings::ConfigFile| settings::ConfigFile { stop: None, ..c.clone() };
-    if strip_stop(&file_cfg) != strip_stop(&ckpt.config) {
+    if file_cfg.without_stop() != ckpt.config.without_stop() {
         if !opts.force_config {
             return Err(UserError(format!(
                 "{} differs from the configuration checkpoint {} was written with; \
@@ -143,8 +142,8 @@ pub fn resume(run_dir: &Path, shape: Shape, opts: ResumeOptions) -> anyhow::Resu
         tracing::warn!("continuing with the edited {}", cfg_path.display());
     }
     let cfg = if opts.force_config { file_cfg } else { ckpt.config.clone() };
-    let task = settings::resolve_task_section(&cfg.task.clone().unwrap_or_default())?;
-    let mut settings = Settings::from_complete(task, cfg)?;
+    let task = settings::resolve_task_section(&cfg.task)?;
+    let mut settings = Settings::from_run_config(task, cfg)?;
     let mut termination = ckpt.optimizer.config.termination.clone();
     if opts.max_iterations.is_some() {
         termination.max_iterations = opts.max_iterations;

@@ -176,7 +176,8 @@ fn out_of_range_flags_config_keys_and_policy_fields_are_refused_by_name() {
             "hidden",
             start(&[]),
             "[policy]\nkind = \"mlp\"\nhidden = 18446744073709551615\n",
-            vec!["parameters", "hidden"],
+            // Beyond TOML's integers: the parser names the line and the value.
+            vec!["hidden.toml", "line 3", "18446744073709551615", "too large"],
         ),
         ("hidden-big", start(&[]), "[policy]\nkind = \"mlp\"\nhidden = 10000000\n", vec!["parameters", "hidden"]),
         ("hidden-zero", start(&[]), "[policy]\nkind = \"mlp\"\nhidden = 0\n", vec!["policy.hidden"]),

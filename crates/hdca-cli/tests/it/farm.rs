@@ -195,7 +195,7 @@ fn dense_baseline_jobs_give_identical_bytes_on_the_farm() {
 
 #[test]
 fn chain_rounds_with_merged_statistics_reach_every_worker() {
-    // `screen.chain-merge-stats` changes the normalisation between rounds of one iteration: the
+    // `chain.merge-stats` changes the normalisation between rounds of one iteration: the
     // farm must send the new policy (θ with the newer statistics) before a round's jobs, or its
     // workers would run the round with the statistics of the round before and differ from the
     // in-process trainer.
@@ -206,8 +206,8 @@ fn chain_rounds_with_merged_statistics_reach_every_worker() {
         std::fs::write(
             &path,
             format!(
-                "[hdca]\nevaluation = \"chain-confirm\"\n[screen]\nchain-steps = 3\nchain-carry = true\n\
-                 confirm-rollouts = 2\nchain-merge-stats = {merge}\n[ars]\ndirections = 4\ntop = 2\n"
+                "[hdca]\nevaluation = \"chain-confirm\"\n[screen]\nconfirm-rollouts = 2\n[chain]\nsteps = 3\ncarry = true\n\
+                 merge-stats = {merge}\n[ars]\ndirections = 4\ntop = 2\n"
             ),
         )
         .unwrap();

@@ -368,6 +368,26 @@ fn a_version_1_checkpoint_still_resumes() {
 }
 
 #[test]
+fn a_version_2_chain_checkpoint_resumes_bit_for_bit() {
+    // tests/data/run-v2-chain was written by the last build before [chain] (state version 2,
+    // the chain-confirm settings in [screen] as chain-*, in config.toml and in the checkpoint):
+    // Swimmer, chain-confirm with 2 ARS steps, carry, carry-worse, merged statistics and a
+    // shrink, stopped after iteration 2. That build resumed it to iteration 4 and wrote
+    // policy-after-iteration-4.json; this one must write the same bytes.
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/data/run-v2-chain");
+    let dir = tmp!("v2-chain");
+    std::fs::create_dir_all(dir.join("checkpoints")).unwrap();
+    for f in ["config.toml", "metrics.jsonl", "checkpoints/iter-00000002.json"] {
+        std::fs::copy(src.join(f), dir.join(f)).unwrap();
+    }
+    let o = bin().arg("resume").arg(&dir).args(["--workers", "0", "--max-iterations", "4"]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let want = std::fs::read(src.join("policy-after-iteration-4.json")).unwrap();
+    assert!(std::fs::read(dir.join("policy.json")).unwrap() == want, "the resumed policy differs from the old build's");
+    assert_eq!(metrics_lines(&dir), 4);
+}
+
+#[test]
 fn a_full_disk_stops_the_run_with_one_clear_message_naming_the_file() {
     // A 32 KiB tmpfs in a private mount namespace (it vanishes with the process): root only.
     if !nix::unistd::geteuid().is_root() || Command::new("unshare").arg("--version").output().is_err() {

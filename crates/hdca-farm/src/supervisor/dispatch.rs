@@ -121,7 +121,7 @@ impl Farm {
     /// The version workers know the policy of a round by (θ and its normalisation): a new one
     /// whenever the iteration, θ or the normalisation changes, so a worker never evaluates a
     /// round's jobs with an earlier round's policy. The rounds of an iteration usually share
-    /// both; with `screen.chain-merge-stats` the statistics move between them.
+    /// both; with `chain.merge-stats` the statistics move between them.
     fn policy_version(&mut self, iteration: u64, params: &[f64], norm: Option<&Normalizer>) -> u64 {
         let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<u64>>();
         let key = (iteration, bits(params), norm.map(|n| (bits(&n.mean), bits(&n.std))));
