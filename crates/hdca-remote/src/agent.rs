@@ -309,66 +309,97 @@ fn probe(connect: &str) -> Reach {
     Reach::Unreachable(why)
 }
 
-/// One session with the head: declare this host, join, then relay until the session ends.
-fn serve(
-    session: &zenoh::Session,
-    run: &str,
-    hello: &Hello,
-    pool: &mut LocalPool,
-    waker: &Waker,
-    stale: &mut HashSet<u64>,
-    served: &mut Served,
-) -> Result<Ended, RemoteError> {
-    let sid = hello.session;
-    let me = format!("hosts/{}/{sid}", hello.name);
-    let _token = session
-        .liveliness()
-        .declare_token(key(run, &me))
-        .wait()
-        .map_err(RemoteError::zenoh("declare this host's token"))?;
-    let (tx, rx) = channel();
-    let (tx2, w2) = (tx.clone(), waker.clone());
-    let _inbox = session
-        .declare_subscriber(key(run, &format!("{me}/in")))
-        .callback(move |s| {
-            let _ = tx2.send(Inbound::Batch(s.payload().to_bytes().into_owned()));
-            w2.wake();
-        })
-        .wait()
-        .map_err(RemoteError::zenoh("subscribe to this host's inbox"))?;
-    let (tx3, w3) = (tx, waker.clone());
-    let _head = session
-        .liveliness()
-        .declare_subscriber(key(run, "head"))
-        .callback(move |s| {
-            if s.kind() == SampleKind::Delete {
-                let _ = tx3.send(Inbound::HeadGone);
-                w3.wake();
-            }
-        })
-        .wait()
-        .map_err(RemoteError::zenoh("watch the head"))?;
-    // When a beat last came, and when one last listed this session (the head's roster).
-    let beat = std::sync::Arc::new(std::sync::Mutex::new((Instant::now(), Instant::now())));
-    let heard = beat.clone();
-    let _beat = session
-        .declare_subscriber(key(run, "beat"))
-        .callback(move |s| {
-            let listed = crate::link::roster_has(&s.payload().to_bytes(), sid);
-            let mut b = heard.lock().expect("not poisoned");
-            b.0 = Instant::now();
-            if listed {
-                b.1 = b.0;
-            }
-        })
-        .wait()
-        .map_err(RemoteError::zenoh("listen to the head's heartbeat"))?;
-    let outbox = session
-        .declare_publisher(key(run, &format!("{me}/out")))
-        .congestion_control(CongestionControl::Block)
-        .express(true)
-        .wait()
-        .map_err(RemoteError::zenoh("open this host's outbox"))?;
+/// What a session declares on the head's run: this host's liveliness token, its inbox (batches
+/// go to `rx`), a watch on the head's token, its heartbeat, and the outbox for results. They
+/// live as long as the session: dropping them undeclares them.
+struct Links {
+    _token: zenoh::liveliness::LivelinessToken,
+    _inbox: zenoh::pubsub::Subscriber<()>,
+    _head: zenoh::pubsub::Subscriber<()>,
+    _beat: zenoh::pubsub::Subscriber<()>,
+    rx: std::sync::mpsc::Receiver<Inbound>,
+    /// When a beat last came, and when one last listed this session (the head's roster).
+    beat: std::sync::Arc<std::sync::Mutex<(Instant, Instant)>>,
+    outbox: zenoh::pubsub::Publisher<'static>,
+}
+
+impl Links {
+    fn declare(session: &zenoh::Session, run: &str, hello: &Hello, waker: &Waker) -> Result<Self, RemoteError> {
+        let sid = hello.session;
+        let me = format!("hosts/{}/{sid}", hello.name);
+        let token = session
+            .liveliness()
+            .declare_token(key(run, &me))
+            .wait()
+            .map_err(RemoteError::zenoh("declare this host's token"))?;
+        let (tx, rx) = channel();
+        let (tx2, w2) = (tx.clone(), waker.clone());
+        let inbox = session
+            .declare_subscriber(key(run, &format!("{me}/in")))
+            .callback(move |s| {
+                let _ = tx2.send(Inbound::Batch(s.payload().to_bytes().into_owned()));
+                w2.wake();
+            })
+            .wait()
+            .map_err(RemoteError::zenoh("subscribe to this host's inbox"))?;
+        let (tx3, w3) = (tx, waker.clone());
+        let head = session
+            .liveliness()
+            .declare_subscriber(key(run, "head"))
+            .callback(move |s| {
+                if s.kind() == SampleKind::Delete {
+                    let _ = tx3.send(Inbound::HeadGone);
+                    w3.wake();
+                }
+            })
+            .wait()
+            .map_err(RemoteError::zenoh("watch the head"))?;
+        let beat = std::sync::Arc::new(std::sync::Mutex::new((Instant::now(), Instant::now())));
+        let heard = beat.clone();
+        let beats = session
+            .declare_subscriber(key(run, "beat"))
+            .callback(move |s| {
+                let listed = crate::link::roster_has(&s.payload().to_bytes(), sid);
+                let mut b = heard.lock().expect("not poisoned");
+                b.0 = Instant::now();
+                if listed {
+                    b.1 = b.0;
+                }
+            })
+            .wait()
+            .map_err(RemoteError::zenoh("listen to the head's heartbeat"))?;
+        let outbox = session
+            .declare_publisher(key(run, &format!("{me}/out")))
+            .congestion_control(CongestionControl::Block)
+            .express(true)
+            .wait()
+            .map_err(RemoteError::zenoh("open this host's outbox"))?;
+        Ok(Links { _token: token, _inbox: inbox, _head: head, _beat: beats, rx, beat, outbox })
+    }
+
+    /// Why the session has ended, if it has: a client whose only link (to the head) closed has
+    /// lost the head, whether or not the head's token deletion reached it (a link closes when
+    /// the head's host dies, or after the lease when it is cut off or frozen); and so has one
+    /// that hears no heartbeat, or none that lists it, within the lease.
+    fn ended(&self, session: &zenoh::Session) -> Option<Ended> {
+        let info = session.info();
+        if info.routers_zid().wait().count() + info.peers_zid().wait().count() == 0 {
+            return Some(Ended::LinkLost("its link closed"));
+        }
+        let (heard, listed) = *self.beat.lock().expect("not poisoned");
+        if heard.elapsed() > LEASE {
+            return Some(Ended::LinkLost("no heartbeat within the lease"));
+        }
+        if listed.elapsed() > LEASE {
+            return Some(Ended::LinkLost("the head no longer serves this session"));
+        }
+        None
+    }
+}
+
+/// Ask the head to admit this host: the first answer that is one (on the run's own key, small,
+/// the farm's JSON), or None when nothing answered.
+fn join(session: &zenoh::Session, run: &str, hello: &Hello) -> Result<Option<Answer>, RemoteError> {
     let join_key = key(run, "join");
     let replies = session
         .get(&join_key)
@@ -377,146 +408,117 @@ fn serve(
         .timeout(Duration::from_secs(10))
         .wait()
         .map_err(RemoteError::zenoh("join"))?;
-    // The first answer that is one: on the run's own key, small, the farm's JSON.
-    let Some(answer) = std::iter::from_fn(|| replies.recv().ok()).find_map(|r| {
+    Ok(std::iter::from_fn(|| replies.recv().ok()).find_map(|r| {
         let s = r.result().ok()?;
         let b = s.payload().to_bytes();
         (s.key_expr().as_str() == join_key && b.len() <= MAX_HANDSHAKE_BYTES)
             .then(|| serde_json::from_slice::<Answer>(&b).ok())
             .flatten()
-    }) else {
-        return Ok(Ended::LinkLost("it did not answer the join"));
-    };
-    if !answer.accepted {
-        return Err(RemoteError::Refused(format!("refused by the head: {}", answer.why)));
-    }
-    tracing::info!(host = %hello.name, session = sid, run = %run, workers = hello.workers, task = %hello.task, "joined the head");
-    // Admitted now: beats from before the answer did not list this session yet.
-    beat.lock().expect("not poisoned").1 = Instant::now();
+    }))
+}
 
-    let mut policy: Option<(InHeader, Vec<u64>)> = None;
-    let mut queue: VecDeque<(InHeader, Vec<u64>)> = VecDeque::new();
-    let mut held: HashMap<u64, InHeader> = HashMap::new();
-    let mut last_check = Instant::now();
-    let ended = loop {
-        let mut ended = None;
-        for msg in rx.try_iter() {
-            let Inbound::Batch(bytes) = msg else {
-                ended = Some(Ended::LinkLost("its liveliness token went"));
-                break;
-            };
-            let batch = match decode_batch::<InHeader>(&bytes) {
-                Ok(b) => b,
-                Err(e) => {
-                    served.drop_message(&format!("a batch that does not decode: {}", e.0));
-                    continue;
+/// The jobs of one session: the latest policy, the jobs waiting for a worker, and every job
+/// this host holds (waiting or running), by id.
+#[derive(Default)]
+struct Relay {
+    policy: Option<(InHeader, Vec<u64>)>,
+    queue: VecDeque<(InHeader, Vec<u64>)>,
+    held: HashMap<u64, InHeader>,
+}
+
+impl Relay {
+    /// Take in one batch from the inbox. A message that is not a sound one is dropped and
+    /// counted; `Some` when the head ended the run; an error when it retired this host.
+    fn take(&mut self, bytes: &[u8], stale: &HashSet<u64>, served: &mut Served) -> Result<Option<Ended>, RemoteError> {
+        let batch = match decode_batch::<InHeader>(bytes) {
+            Ok(b) => b,
+            Err(e) => {
+                served.drop_message(&format!("a batch that does not decode: {}", e.0));
+                return Ok(None);
+            }
+        };
+        for (h, words) in batch {
+            if let Err(why) = served.check(&h, &words) {
+                served.drop_message(&why);
+                continue;
+            }
+            match h.kind {
+                MSG_POLICY => self.policy = Some((h, words)),
+                MSG_JOB if self.held.contains_key(&h.job_id) || stale.contains(&h.job_id) => {
+                    served.drop_message(&format!("a second job {}", h.job_id));
                 }
-            };
-            for (h, words) in batch {
-                if let Err(why) = served.check(&h, &words) {
-                    served.drop_message(&why);
-                    continue;
+                MSG_JOB if self.policy.as_ref().is_none_or(|(p, _)| p.version != h.version) => {
+                    served.drop_message(&format!(
+                        "job {} for policy version {}, which came before it",
+                        h.job_id, h.version
+                    ));
                 }
-                match h.kind {
-                    MSG_POLICY => policy = Some((h, words)),
-                    MSG_JOB if held.contains_key(&h.job_id) || stale.contains(&h.job_id) => {
-                        served.drop_message(&format!("a second job {}", h.job_id));
-                    }
-                    MSG_JOB if policy.as_ref().is_none_or(|(p, _)| p.version != h.version) => {
-                        served.drop_message(&format!(
-                            "job {} for policy version {}, which came before it",
-                            h.job_id, h.version
-                        ));
-                    }
-                    MSG_JOB => {
-                        held.insert(h.job_id, h);
-                        queue.push_back((h, words));
-                    }
-                    MSG_SHUTDOWN => {
-                        tracing::info!("the head ended the run");
-                        return Ok(Ended::Shutdown);
-                    }
-                    MSG_REFUSE => {
-                        return Err(RemoteError::Refused(format!(
-                            "retired by the head: {}",
-                            decode_text(h.n_seeds, &words)
-                        )));
-                    }
-                    k => served.drop_message(&format!("message kind {k}")),
+                MSG_JOB => {
+                    self.held.insert(h.job_id, h);
+                    self.queue.push_back((h, words));
                 }
+                MSG_SHUTDOWN => {
+                    tracing::info!("the head ended the run");
+                    return Ok(Some(Ended::Shutdown));
+                }
+                MSG_REFUSE => {
+                    let why = decode_text(h.n_seeds, &words);
+                    return Err(RemoteError::Refused(format!("retired by the head: {why}")));
+                }
+                k => served.drop_message(&format!("message kind {k}")),
             }
         }
-        if let Some(e) = ended {
-            break e;
-        }
-        let mut out: Vec<(OutHeader, Vec<u64>)> = Vec::new();
-        let mut lost: Vec<Held> = Vec::new();
-        while let Some((h, words)) = queue.front() {
-            // Each job's policy came before it, but a later one may have replaced it since (a
-            // new round's, or one put on the inbox by someone else): then the job is dropped,
-            // and the head re-queues it when this host misses its deadline.
-            let Some((ph, pw)) = policy.as_ref().filter(|(p, _)| p.version == h.version) else {
-                let (h, _) = queue.pop_front().expect("looked at");
-                held.remove(&h.job_id);
+        Ok(None)
+    }
+
+    /// Give waiting jobs to the local workers while they have room. Each job's policy came
+    /// before it, but a later one may have replaced it since (a new round's, or one put on the
+    /// inbox by someone else): then the job is dropped, and the head re-queues it when this host
+    /// misses its deadline.
+    fn submit(&mut self, pool: &mut LocalPool, served: &mut Served, lost: &mut Vec<Held>) -> Result<(), RemoteError> {
+        while let Some((h, words)) = self.queue.front() {
+            let Some((ph, pw)) = self.policy.as_ref().filter(|(p, _)| p.version == h.version) else {
+                let (h, _) = self.queue.pop_front().expect("looked at");
+                self.held.remove(&h.job_id);
                 served.drop_message(&format!("job {}: its policy version {} was replaced", h.job_id, h.version));
                 continue;
             };
-            if !pool.submit(h, words, (ph, pw), &mut lost)? {
+            if !pool.submit(h, words, (ph, pw), lost)? {
                 break;
             }
-            queue.pop_front();
+            self.queue.pop_front();
         }
-        let mut failed = pool.pump(Duration::from_millis(100), &mut |job, r, attached| {
-            if stale.remove(&job.job) {
-                return Ok(()); // a job of a session the head has given up on
-            }
-            let h = held
-                .remove(&job.job)
-                .ok_or_else(|| format!("a result for job {}, which this host does not hold", job.job))?;
-            let stats = r.stats.as_ref().map(|(c, m, m2)| (*c, m.as_slice(), m2.as_slice()));
-            let header = OutHeader {
-                protocol: PROTOCOL_VERSION,
-                kind: MSG_RESULT,
-                n_rollouts: r.returns.len() as u32,
-                job_id: job.job,
-                iteration: h.iteration,
-                version: h.version,
-                obs_dim: r.stats.as_ref().map_or(0, |(_, m, _)| m.len() as u32),
-                sim_warnings: r.sim_warnings.min(u32::MAX as u64) as u32,
-                ..Default::default()
-            };
-            out.push((header, encode_result(&r.returns, &r.steps, stats)));
-            served.results += 1;
-            served.attached += u64::from(attached);
-            Ok(())
-        })?;
-        if last_check.elapsed() > Duration::from_millis(100) {
-            // A client whose only link (to the head) closed has lost the head, whether or not
-            // the head's token deletion reached it: a link closes when the head's host dies,
-            // or after the lease when it is cut off or frozen.
-            let info = session.info();
-            if info.routers_zid().wait().count() + info.peers_zid().wait().count() == 0 {
-                break Ended::LinkLost("its link closed");
-            }
-            let (heard, listed) = *beat.lock().expect("not poisoned");
-            if heard.elapsed() > LEASE {
-                break Ended::LinkLost("no heartbeat within the lease");
-            }
-            if listed.elapsed() > LEASE {
-                break Ended::LinkLost("the head no longer serves this session");
-            }
-            let m = held.values().next().map_or(0, |h| h.n_seeds as usize);
-            failed.extend(pool.check_children(m)?);
-            last_check = Instant::now();
-        }
-        failed.extend(lost);
-        // What a failed worker held goes back to the head, which decides where it runs next
-        // (attempts are counted there, for every host alike).
+        Ok(())
+    }
+
+    /// The result message for a local worker's answer to `job`.
+    fn result(&mut self, job: u64, r: &JobResult) -> Result<(OutHeader, Vec<u64>), String> {
+        let h =
+            self.held.remove(&job).ok_or_else(|| format!("a result for job {job}, which this host does not hold"))?;
+        let stats = r.stats.as_ref().map(|(c, m, m2)| (*c, m.as_slice(), m2.as_slice()));
+        let header = OutHeader {
+            protocol: PROTOCOL_VERSION,
+            kind: MSG_RESULT,
+            n_rollouts: r.returns.len() as u32,
+            job_id: job,
+            iteration: h.iteration,
+            version: h.version,
+            obs_dim: r.stats.as_ref().map_or(0, |(_, m, _)| m.len() as u32),
+            sim_warnings: r.sim_warnings.min(u32::MAX as u64) as u32,
+            ..Default::default()
+        };
+        Ok((header, encode_result(&r.returns, &r.steps, stats)))
+    }
+
+    /// What failed workers held goes back to the head, which decides where it runs next
+    /// (attempts are counted there, for every host alike): an error for a job that was running,
+    /// a return for one that was only queued.
+    fn returned(&mut self, failed: Vec<Held>, stale: &mut HashSet<u64>, out: &mut Vec<(OutHeader, Vec<u64>)>) {
         for f in failed {
             if stale.remove(&f.job) {
                 continue;
             }
-            let Some(h) = held.remove(&f.job) else { continue };
+            let Some(h) = self.held.remove(&f.job) else { continue };
             let kind = if f.was_running { MSG_ERROR } else { MSG_RETURNED };
             let (len, words) = encode_text("the host's worker running it failed");
             let header = OutHeader {
@@ -530,13 +532,70 @@ fn serve(
             };
             out.push((header, if kind == MSG_ERROR { words } else { vec![] }));
         }
+    }
+}
+
+/// One session with the head: declare this host, join, then relay until the session ends.
+fn serve(
+    session: &zenoh::Session,
+    run: &str,
+    hello: &Hello,
+    pool: &mut LocalPool,
+    waker: &Waker,
+    stale: &mut HashSet<u64>,
+    served: &mut Served,
+) -> Result<Ended, RemoteError> {
+    let links = Links::declare(session, run, hello, waker)?;
+    let Some(answer) = join(session, run, hello)? else {
+        return Ok(Ended::LinkLost("it did not answer the join"));
+    };
+    if !answer.accepted {
+        return Err(RemoteError::Refused(format!("refused by the head: {}", answer.why)));
+    }
+    tracing::info!(host = %hello.name, session = hello.session, run = %run, workers = hello.workers, task = %hello.task, "joined the head");
+    // Admitted now: beats from before the answer did not list this session yet.
+    links.beat.lock().expect("not poisoned").1 = Instant::now();
+
+    let mut relay = Relay::default();
+    let mut last_check = Instant::now();
+    let ended = 'session: loop {
+        for msg in links.rx.try_iter() {
+            let Inbound::Batch(bytes) = msg else {
+                break 'session Ended::LinkLost("its liveliness token went");
+            };
+            if let Some(ended) = relay.take(&bytes, stale, served)? {
+                return Ok(ended);
+            }
+        }
+        let mut lost: Vec<Held> = Vec::new();
+        relay.submit(pool, served, &mut lost)?;
+        let mut out: Vec<(OutHeader, Vec<u64>)> = Vec::new();
+        let mut failed = pool.pump(Duration::from_millis(100), &mut |job, r, attached| {
+            if stale.remove(&job.job) {
+                return Ok(()); // a job of a session the head has given up on
+            }
+            out.push(relay.result(job.job, &r)?);
+            served.results += 1;
+            served.attached += u64::from(attached);
+            Ok(())
+        })?;
+        if last_check.elapsed() > Duration::from_millis(100) {
+            if let Some(ended) = links.ended(session) {
+                break ended;
+            }
+            let m = relay.held.values().next().map_or(0, |h| h.n_seeds as usize);
+            failed.extend(pool.check_children(m)?);
+            last_check = Instant::now();
+        }
+        failed.extend(lost);
+        relay.returned(failed, stale, &mut out);
         if !out.is_empty() {
-            outbox.put(encode_batch(&out)).wait().map_err(RemoteError::zenoh("send results"))?;
+            links.outbox.put(encode_batch(&out)).wait().map_err(RemoteError::zenoh("send results"))?;
         }
     };
     // The jobs this session's workers still hold are the head's to re-queue now; their results
     // are dropped when they come. Jobs not yet given to a worker are simply forgotten.
-    stale.extend(held.keys().filter(|j| !queue.iter().any(|(q, _)| q.job_id == **j)));
+    stale.extend(relay.held.keys().filter(|j| !relay.queue.iter().any(|(q, _)| q.job_id == **j)));
     Ok(ended)
 }
 

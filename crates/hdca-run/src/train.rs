@@ -307,30 +307,7 @@ pub fn run(
     let mut curve = crate::curves::CurveTicker::default();
     let mut scalars = crate::tensorboard::Scalars::open(run_dir, s.opt.iteration());
     let budget = Budget::new(&settings.hdca.termination, s.opt.iteration(), s.opt.state().env_steps);
-    // A live progress bar when a person watches; plain per-iteration lines otherwise.
-    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    if tty {
-        let first = s.opt.iteration();
-        let iteration = std::rc::Rc::new(std::cell::Cell::new(first));
-        let it = iteration.clone();
-        let bar = Box::new(move |done: usize, total: usize| {
-            let width = 30;
-            let filled = done * width / total.max(1);
-            eprint!(
-                "\r\x1b[2K  iter {:>4} [{}{}] {done}/{total} evaluations",
-                it.get(),
-                "#".repeat(filled),
-                "-".repeat(width - filled)
-            );
-            if done == total {
-                it.set(it.get() + 1);
-            }
-        });
-        // The farm reports as results arrive; in process the per-iteration lines suffice.
-        if let Some(farm) = evaluator.farm_mut() {
-            farm.progress = Some(bar);
-        }
-    }
+    let tty = show_progress(evaluator, s.opt.iteration());
     tracing::info!(task = %task_name, algo = %settings.hdca.algorithm, params = spec.num_params(),
                    iteration = s.opt.iteration(), run_dir = %run_dir.display(), "training");
     write_live(run_dir, evaluator);
@@ -356,14 +333,10 @@ pub fn run(
                 let interrupted = e
                     .downcast_ref::<hdca_farm::FarmError>()
                     .is_some_and(|f| matches!(f, hdca_farm::FarmError::Interrupted));
-                let status = json!({
-                    "state": if interrupted { "interrupted" } else { "failed" },
-                    "iteration": s.opt.iteration(),
-                    "note": "stopped during this iteration; `hdca-farm resume` continues from the last checkpoint",
-                    "error": format!("{e:#}"),
-                    "elapsed_s": s.elapsed_before + started.elapsed().as_secs_f64(),
-                });
-                write_atomic(&RunDir::at(run_dir).status(), format!("{status:#}\n").as_bytes())?;
+                let state = if interrupted { "interrupted" } else { "failed" };
+                let note = "stopped during this iteration; `hdca-farm resume` continues from the last checkpoint";
+                let elapsed = s.elapsed_before + started.elapsed().as_secs_f64();
+                write_stopped(run_dir, (state, s.opt.iteration(), note), &e, elapsed)?;
                 curve.tick(run_dir, true);
                 return Err(e);
             }
@@ -388,10 +361,7 @@ pub fn run(
             PolicyFile::from_params(&task_name, spec, &params_before, norm.as_ref().map(|n| (n, count_before)))
                 .write(&RunDir::at(run_dir).best())?;
         }
-        let norm_after = s.opt.obs_stats().map(Normalizer::from_stats);
-        let count_after = s.opt.obs_stats().map_or(0, |st| st.count);
-        PolicyFile::from_params(&task_name, spec, s.opt.params(), norm_after.as_ref().map(|n| (n, count_after)))
-            .write(&RunDir::at(run_dir).policy())?;
+        write_policy(&task_name, spec, &s.opt, run_dir)?;
         let (restarts, requeued) = fault_counters(evaluator);
         let line = MetricsLine {
             rollouts_per_s: rollouts_this / eval_secs.max(1e-9),
@@ -420,14 +390,8 @@ pub fn run(
                 report.iteration,
                 RunDir::at(run_dir).log().display()
             );
-            let status = json!({
-                "state": "failed",
-                "iteration": report.iteration,
-                "note": "every evaluation failed; fix the task or its workers, then `hdca-farm resume`",
-                "error": format!("{e:#}"),
-                "elapsed_s": total_elapsed,
-            });
-            write_atomic(&RunDir::at(run_dir).status(), format!("{status:#}\n").as_bytes())?;
+            let note = "every evaluation failed; fix the task or its workers, then `hdca-farm resume`";
+            write_stopped(run_dir, ("failed", report.iteration, note), &e, total_elapsed)?;
             curve.tick(run_dir, true);
             return Err(e);
         }
@@ -437,21 +401,11 @@ pub fn run(
         if tty {
             eprint!("\r\x1b[2K");
         }
+        let eta = budget.eta(report.iteration + 1, report.env_steps, started.elapsed().as_secs_f64());
         let _ = writeln!(
             crate::log::Tee,
-            "iter {:>4} | return {:>9.2} ± {:<8.2} | {} | margin {:>8} | {:>6.2}M steps | {:>7.0} rollouts/s | {}{}",
-            report.iteration,
-            report.current.mean,
-            report.current.std(),
-            if report.accepted { "accepted" } else { "kept    " },
-            // No test ran (nothing to confirm), or every sample had zero variance: no number.
-            if report.best_margin.is_finite() { format!("{:+.3}", report.best_margin) } else { "n/a".into() },
-            report.env_steps as f64 / 1e6,
-            rollouts_this / eval_secs.max(1e-9),
-            hms(total_elapsed),
-            budget
-                .eta(report.iteration + 1, report.env_steps, started.elapsed().as_secs_f64())
-                .map_or(String::new(), |eta| format!(" | budget spent in ≤ {}", hms(eta))),
+            "{}",
+            iteration_line(&report, rollouts_this / eval_secs.max(1e-9), total_elapsed, eta)
         );
         let stop = report.stop.clone();
         last = Some(report);
@@ -468,6 +422,73 @@ pub fn run(
         run_dir: run_dir.to_path_buf(),
         already_finished: false,
     })
+}
+
+/// A live progress bar when a person watches (stderr is a terminal); plain per-iteration lines
+/// otherwise. Returns whether the bar is on.
+fn show_progress(evaluator: &mut dyn Evaluator, first: u64) -> bool {
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    if !tty {
+        return false;
+    }
+    let iteration = std::rc::Rc::new(std::cell::Cell::new(first));
+    let it = iteration.clone();
+    let bar = Box::new(move |done: usize, total: usize| {
+        let width = 30;
+        let filled = done * width / total.max(1);
+        eprint!(
+            "\r\x1b[2K  iter {:>4} [{}{}] {done}/{total} evaluations",
+            it.get(),
+            "#".repeat(filled),
+            "-".repeat(width - filled)
+        );
+        if done == total {
+            it.set(it.get() + 1);
+        }
+    });
+    // The farm reports as results arrive; in process the per-iteration lines suffice.
+    if let Some(farm) = evaluator.farm_mut() {
+        farm.progress = Some(bar);
+    }
+    true
+}
+
+/// status.json of a session that stopped short: its (state, iteration, note), the error, the
+/// run's wall time.
+fn write_stopped(
+    run_dir: &Path,
+    (state, iteration, note): (&str, u64, &str),
+    e: &anyhow::Error,
+    elapsed: f64,
+) -> anyhow::Result<()> {
+    let status = json!({ "state": state, "iteration": iteration, "note": note, "error": format!("{e:#}"), "elapsed_s": elapsed });
+    write_atomic(&RunDir::at(run_dir).status(), format!("{status:#}\n").as_bytes())
+}
+
+/// policy.json: θ after the iteration, with its normalisation.
+fn write_policy(task_name: &str, spec: &PolicySpec, opt: &Hdca, run_dir: &Path) -> anyhow::Result<()> {
+    let norm = opt.obs_stats().map(Normalizer::from_stats);
+    let count = opt.obs_stats().map_or(0, |st| st.count);
+    PolicyFile::from_params(task_name, spec, opt.params(), norm.as_ref().map(|n| (n, count)))
+        .write(&RunDir::at(run_dir).policy())?;
+    Ok(())
+}
+
+/// The per-iteration line of the log and the terminal.
+fn iteration_line(report: &IterationReport, rollouts_per_s: f64, total_elapsed: f64, eta: Option<f64>) -> String {
+    format!(
+        "iter {:>4} | return {:>9.2} ± {:<8.2} | {} | margin {:>8} | {:>6.2}M steps | {:>7.0} rollouts/s | {}{}",
+        report.iteration,
+        report.current.mean,
+        report.current.std(),
+        if report.accepted { "accepted" } else { "kept    " },
+        // No test ran (nothing to confirm), or every sample had zero variance: no number.
+        if report.best_margin.is_finite() { format!("{:+.3}", report.best_margin) } else { "n/a".into() },
+        report.env_steps as f64 / 1e6,
+        rollouts_per_s,
+        hms(total_elapsed),
+        eta.map_or(String::new(), |eta| format!(" | budget spent in ≤ {}", hms(eta))),
+    )
 }
 
 /// The run's budgets (iterations, env steps) as this session found them: what the progress

@@ -117,6 +117,88 @@ fn job_message(
     (h, words)
 }
 
+/// One proposal's evaluation under way: what to send, what is queued, what has come back.
+struct Round<'a> {
+    proposal: &'a Proposal,
+    params: &'a [f64],
+    norm: Option<&'a Normalizer>,
+    /// The policy's version ([`Farm::policy_version`]) and its message header.
+    version: u64,
+    policy_header: InHeader,
+    /// The policy message, encoded only if some worker or host lacks this version (once per
+    /// version, not per job).
+    policy_words: Option<Vec<u64>>,
+    expect: Expect,
+    normalize: bool,
+    /// Jobs queued per local worker.
+    depth: usize,
+    /// Rollouts per job (the deadlines scale with it).
+    m: usize,
+    queue: VecDeque<usize>,
+    results: Vec<Option<EvalResult>>,
+    remaining: usize,
+}
+
+impl<'a> Round<'a> {
+    fn new(
+        proposal: &'a Proposal,
+        params: &'a [f64],
+        norm: Option<&'a Normalizer>,
+        version: u64,
+        opts: &crate::FarmOptions,
+    ) -> Self {
+        let n = proposal.evals.len();
+        Round {
+            proposal,
+            params,
+            norm,
+            version,
+            policy_header: InHeader {
+                protocol: PROTOCOL_VERSION,
+                kind: MSG_POLICY,
+                version,
+                iteration: proposal.iteration,
+                n_params: params.len() as u32,
+                obs_dim: norm.map_or(0, |n| n.mean.len() as u32),
+                ..Default::default()
+            },
+            policy_words: None,
+            expect: Expect {
+                normalize: opts.normalize,
+                obs_dim: opts.spec.obs_dim,
+                // 0: a Gymnasium env without a time limit of its own (its worker picks one).
+                max_steps: match opts.task.max_steps() {
+                    0 => u64::MAX,
+                    m => m as u64,
+                },
+            },
+            normalize: opts.normalize,
+            depth: opts.depth,
+            m: proposal.evals.first().map_or(0, |e| e.seeds.len()),
+            queue: (0..n).collect(),
+            results: vec![None; n],
+            remaining: n,
+        }
+    }
+
+    fn policy_words(&mut self) -> &Vec<u64> {
+        let (params, norm) = (self.params, self.norm);
+        self.policy_words
+            .get_or_insert_with(|| encode_policy(params, norm.map(|n| (n.mean.as_slice(), n.std.as_slice()))))
+    }
+
+    /// The job message for request `req` as job `job_id`.
+    fn job(&self, req: usize, job_id: u64) -> (InHeader, Vec<u64>) {
+        job_message(self.proposal, req, (job_id, self.version), self.params.len(), self.normalize)
+    }
+
+    /// Record request `r` as a failed evaluation.
+    fn fail(&mut self, r: usize) {
+        self.results[r] = Some(EvalResult::failed());
+        self.remaining -= 1;
+    }
+}
+
 impl Farm {
     /// The version workers know the policy of a round by (θ and its normalisation): a new one
     /// whenever the iteration, θ or the normalisation changes, so a worker never evaluates a
@@ -133,6 +215,9 @@ impl Farm {
     }
 
     /// Evaluate every request of `proposal` on the farm; results come back in request order.
+    /// Each pass hands out work (to local workers, then to remote hosts), gives up on hosts past
+    /// their deadline, takes in what arrived, and puts what must be redone back at the front of
+    /// the queue, in request order.
     pub fn evaluate(
         &mut self,
         proposal: &Proposal,
@@ -140,241 +225,232 @@ impl Farm {
         norm: Option<&Normalizer>,
     ) -> Result<Vec<EvalResult>, FarmError> {
         let version = self.policy_version(proposal.iteration, params, norm);
-        // Encoded only if some worker or host lacks this version (once per version, not per job).
-        let mut policy_words: Option<Vec<u64>> = None;
-        let policy_header = InHeader {
-            protocol: PROTOCOL_VERSION,
-            kind: MSG_POLICY,
-            version,
-            iteration: proposal.iteration,
-            n_params: params.len() as u32,
-            obs_dim: norm.map_or(0, |n| n.mean.len() as u32),
-            ..Default::default()
-        };
-        let m = proposal.evals.first().map_or(0, |e| e.seeds.len());
-        let opts = self.pool.options();
-        let (normalize, depth) = (opts.normalize, opts.depth);
-        let expect = Expect {
-            normalize,
-            obs_dim: opts.spec.obs_dim,
-            // 0: a Gymnasium env without a time limit of its own (its worker picks one).
-            max_steps: match opts.task.max_steps() {
-                0 => u64::MAX,
-                m => m as u64,
-            },
-        };
+        let mut round = Round::new(proposal, params, norm, version, self.pool.options());
         self.pool.set_iteration(Some(proposal.iteration));
         self.attempts = vec![0; proposal.evals.len()];
         self.host_losses = vec![0; proposal.evals.len()];
-        let mut queue: VecDeque<usize> = (0..proposal.evals.len()).collect();
-        let mut results: Vec<Option<EvalResult>> = vec![None; proposal.evals.len()];
-        let mut remaining = proposal.evals.len();
         let mut last_check = Instant::now();
         let mut last_wait_note = Instant::now();
-        while remaining > 0 {
-            // Hand out work in request order: every worker keeps up to `depth` jobs queued so it
-            // never waits for the supervisor, except near the end of the queue, where a second
-            // queued job would leave another worker idle while this one still has work.
+        while round.remaining > 0 {
             let ready = self.pool.ready_workers() + self.hosts.iter().map(|h| h.workers).sum::<usize>();
-            // Workers that could not be reached (an attached one that just left): theirs go back.
-            let mut unreachable: Vec<(usize, String)> = Vec::new();
-            for (si, slot) in self.pool.slots.iter_mut().enumerate().filter(|(_, s)| s.ready) {
-                let depth = if queue.len() > ready { depth } else { 1 };
-                let mut sent = false;
-                if slot.in_flight.is_empty() && !queue.is_empty() {
-                    slot.last_progress = Instant::now();
-                }
-                while slot.in_flight.len() < depth
-                    && let Some(req) = queue.pop_front()
-                {
-                    if slot.version != Some(version) {
-                        let words = policy_words.get_or_insert_with(|| {
-                            encode_policy(params, norm.map(|n| (n.mean.as_slice(), n.std.as_slice())))
-                        });
-                        if let Err(e) = send_words(&slot.publisher, policy_header, words) {
-                            queue.push_front(req);
-                            unreachable.push((si, e.to_string()));
-                            break;
-                        }
-                        slot.version = Some(version);
-                        self.policies_sent += 1;
-                    }
-                    let job_id = self.next_job;
-                    self.next_job += 1;
-                    let (h, words) = job_message(proposal, req, (job_id, version), params.len(), normalize);
-                    if let Err(e) = send_words(&slot.publisher, h, &words) {
-                        queue.push_front(req);
-                        unreachable.push((si, e.to_string()));
-                        break;
-                    }
-                    slot.in_flight.push(InFlight { job: job_id, request: req });
-                    self.jobs_sent += 1;
-                    sent = true;
-                }
-                // Wake only a worker that got something: a result must not wake the whole farm.
-                if sent && let Err(e) = slot.notifier.notify() {
-                    unreachable.push((si, ipc("notify an inbox")(e).to_string()));
-                }
-            }
-            // Remote hosts: the same order, one batch per host, at most workers × REMOTE_DEPTH in
-            // flight, and never more than the host's share (by workers) of what is left, queued
-            // or in flight anywhere. The deep credits hide the network's round trip while the
-            // queue is long; near its end they would leave a backlog waiting on one host while
-            // the other workers, done, stand idle (1 local + 1 remote worker lost about a tenth
-            // of their env steps/s to that tail at 64 jobs an iteration).
-            let mut lost_hosts: Vec<(HostId, String)> = Vec::new();
-            if let Some(remote) = self.remote.as_mut()
-                && !self.hosts.is_empty()
-            {
-                let left = queue.len()
-                    + self.pool.slots.iter().map(|s| s.in_flight.len()).sum::<usize>()
-                    + self.hosts.iter().map(|h| h.in_flight.len()).sum::<usize>();
-                for host in &mut self.hosts {
-                    let share = (left * host.workers).div_ceil(ready.max(1));
-                    let credits = (host.workers * REMOTE_DEPTH).min(share).max(host.workers);
-                    // Refill in batches: one put (and one wake of the agent) per job would cost
-                    // both hosts CPU for every result. A host that still holds a job per worker
-                    // and half its credits has work queued past the next round trip.
-                    if host.in_flight.len() >= host.workers && host.in_flight.len() * 2 > credits {
-                        continue;
-                    }
-                    let mut batch: Vec<(InHeader, Vec<u64>)> = Vec::new();
-                    let mut placed = Vec::new();
-                    while host.in_flight.len() + placed.len() < credits
-                        && let Some(req) = queue.pop_front()
-                    {
-                        if host.version != Some(version) && batch.is_empty() {
-                            let words = policy_words.get_or_insert_with(|| {
-                                encode_policy(params, norm.map(|n| (n.mean.as_slice(), n.std.as_slice())))
-                            });
-                            batch.push((policy_header, words.clone()));
-                        }
-                        let job_id = self.next_job;
-                        self.next_job += 1;
-                        batch.push(job_message(proposal, req, (job_id, version), params.len(), normalize));
-                        placed.push(InFlight { job: job_id, request: req });
-                    }
-                    if batch.is_empty() {
-                        continue;
-                    }
-                    match remote.send(host.id, &batch) {
-                        Ok(()) => {
-                            if host.version != Some(version) {
-                                host.version = Some(version);
-                                self.policies_sent += 1;
-                            }
-                            self.jobs_sent += placed.len() as u64;
-                            if host.in_flight.is_empty() {
-                                host.last_progress = Instant::now(); // its deadline starts now
-                            }
-                            host.in_flight.extend(placed);
-                        }
-                        Err(why) => {
-                            // Not sent: back to the front, in order; the host is given up on.
-                            for j in placed.into_iter().rev() {
-                                queue.push_front(j.request);
-                            }
-                            lost_hosts.push((host.id, format!("cannot be reached: {why}")));
-                        }
-                    }
-                }
-            }
-            // A host that holds jobs and answers none within its deadline is given up on, as a
-            // hung local worker is: its link may be up (its token there) while nothing comes.
-            let deadline = remote_job_deadline(m);
-            for host in self.hosts.iter().filter(|h| !h.in_flight.is_empty()) {
-                if host.last_progress.elapsed() > deadline {
-                    lost_hosts.push((
-                        host.id,
-                        format!(
-                            "no answer within the job deadline of {deadline:?}, holding {} jobs",
-                            host.in_flight.len()
-                        ),
-                    ));
-                }
-            }
-            if ready == 0 && !queue.is_empty() && last_wait_note.elapsed() > Duration::from_secs(10) {
+            let unreachable = self.send_local(&mut round, ready);
+            let mut lost_hosts = self.send_remote(&mut round, ready);
+            lost_hosts.extend(self.overdue_hosts(round.m));
+            if ready == 0 && !round.queue.is_empty() && last_wait_note.elapsed() > Duration::from_secs(10) {
                 tracing::warn!(
                     iteration = proposal.iteration,
-                    waiting = queue.len(),
+                    waiting = round.queue.len(),
                     run_id = %self.pool.run_id(),
                     "no worker is ready; waiting for one to attach (python -m hdca_farm.worker --run RUN_DIR) or a host to join"
                 );
                 last_wait_note = Instant::now();
             }
-            let mut lost = Vec::new();
+            let mut again = Vec::new();
             for (si, why) in unreachable {
-                lost.extend(self.pool.replace_worker(si, Fault::Died(format!("unreachable: {why}")))?);
+                again.extend(self.pool.replace_worker(si, Fault::Died(format!("unreachable: {why}")))?);
             }
             let mut attached_results = 0;
-            let requeue = self.pool.pump(Duration::from_millis(100), &mut |job, r, attached| {
+            again.extend(self.pool.pump(Duration::from_millis(100), &mut |job, r, attached| {
                 let req = job.request;
-                results[req] = Some(expect.check(proposal, &results, req, r)?);
-                remaining -= 1;
+                round.results[req] = Some(round.expect.check(proposal, &round.results, req, r)?);
+                round.remaining -= 1;
                 attached_results += u64::from(attached);
                 Ok(())
-            })?;
+            })?);
             self.attached_results += attached_results;
             // Remote arrivals (the pump woke for them, or timed out).
-            let mut again = requeue;
-            again.extend(lost);
             let mut host_requeue: Vec<usize> = Vec::new();
             for (host, why) in lost_hosts {
                 host_requeue.extend(self.drop_host(host, &why));
             }
-            self.remote_arrivals(proposal, &expect, &mut results, &mut remaining, &mut again, &mut host_requeue);
-            for r in host_requeue {
-                if results[r].is_some() {
-                    continue;
-                }
-                self.host_losses[r] += 1;
-                if self.host_losses[r] >= MAX_HOST_LOSSES {
-                    tracing::error!(
-                        request = r,
-                        losses = self.host_losses[r],
-                        "request was on {MAX_HOST_LOSSES} hosts that were lost; recorded as a failed evaluation"
-                    );
-                    results[r] = Some(EvalResult::failed());
-                    remaining -= 1;
-                    self.failed_evaluations += 1;
-                } else {
-                    again.push(Held { request: r, was_running: false, job: 0 });
-                }
-            }
+            self.remote_arrivals(&mut round, &mut again, &mut host_requeue);
+            again.extend(self.after_host_losses(&mut round, host_requeue));
             if let Some(p) = self.progress.as_mut() {
-                p(proposal.evals.len() - remaining, proposal.evals.len());
+                p(proposal.evals.len() - round.remaining, proposal.evals.len());
             }
-            // Requeued requests go first, in request order; a result never depends on who ran it.
             if last_check.elapsed() > Duration::from_millis(100) {
-                again.extend(self.pool.check_children(m)?);
+                again.extend(self.pool.check_children(round.m)?);
                 last_check = Instant::now();
             }
-            again.sort_unstable();
-            for Held { request: r, was_running, .. } in again.into_iter().rev() {
-                if results[r].is_some() {
-                    continue;
+            self.requeue(&mut round, again);
+        }
+        Ok(round.results.into_iter().map(|r| r.expect("all filled")).collect())
+    }
+
+    /// Hand out work in request order: every worker keeps up to `depth` jobs queued so it never
+    /// waits for the supervisor, except near the end of the queue, where a second queued job
+    /// would leave another worker idle while this one still has work. Returns the workers that
+    /// could not be reached (an attached one that just left), whose jobs went back to the queue.
+    fn send_local(&mut self, round: &mut Round, ready: usize) -> Vec<(usize, String)> {
+        let mut unreachable: Vec<(usize, String)> = Vec::new();
+        for (si, slot) in self.pool.slots.iter_mut().enumerate().filter(|(_, s)| s.ready) {
+            let depth = if round.queue.len() > ready { round.depth } else { 1 };
+            let mut sent = false;
+            if slot.in_flight.is_empty() && !round.queue.is_empty() {
+                slot.last_progress = Instant::now();
+            }
+            while slot.in_flight.len() < depth
+                && let Some(req) = round.queue.pop_front()
+            {
+                if slot.version != Some(round.version) {
+                    if let Err(e) = send_words(&slot.publisher, round.policy_header, round.policy_words()) {
+                        round.queue.push_front(req);
+                        unreachable.push((si, e.to_string()));
+                        break;
+                    }
+                    slot.version = Some(round.version);
+                    self.policies_sent += 1;
                 }
-                if was_running {
-                    self.attempts[r] += 1;
+                let job_id = self.next_job;
+                self.next_job += 1;
+                let (h, words) = round.job(req, job_id);
+                if let Err(e) = send_words(&slot.publisher, h, &words) {
+                    round.queue.push_front(req);
+                    unreachable.push((si, e.to_string()));
+                    break;
                 }
-                if self.attempts[r] >= MAX_ATTEMPTS {
-                    // The documented rule: a request that took down MAX_ATTEMPTS workers is a
-                    // failed evaluation; the optimizer never accepts it, and the run goes on.
-                    tracing::error!(
-                        request = r,
-                        attempts = self.attempts[r],
-                        iteration = proposal.iteration,
-                        "request failed on every worker that ran it; recorded as a failed evaluation"
-                    );
-                    results[r] = Some(EvalResult::failed());
-                    remaining -= 1;
-                    self.failed_evaluations += 1;
-                } else {
-                    queue.push_front(r);
+                slot.in_flight.push(InFlight { job: job_id, request: req });
+                self.jobs_sent += 1;
+                sent = true;
+            }
+            // Wake only a worker that got something: a result must not wake the whole farm.
+            if sent && let Err(e) = slot.notifier.notify() {
+                unreachable.push((si, ipc("notify an inbox")(e).to_string()));
+            }
+        }
+        unreachable
+    }
+
+    /// Remote hosts: the same order, one batch per host, at most workers × REMOTE_DEPTH in
+    /// flight, and never more than the host's share (by workers) of what is left, queued or in
+    /// flight anywhere. The deep credits hide the network's round trip while the queue is long;
+    /// near its end they would leave a backlog waiting on one host while the other workers, done,
+    /// stand idle (1 local + 1 remote worker lost about a tenth of their env steps/s to that tail
+    /// at 64 jobs an iteration). Returns the hosts that could not be reached.
+    fn send_remote(&mut self, round: &mut Round, ready: usize) -> Vec<(HostId, String)> {
+        let mut lost_hosts: Vec<(HostId, String)> = Vec::new();
+        let Some(remote) = self.remote.as_mut() else { return lost_hosts };
+        if self.hosts.is_empty() {
+            return lost_hosts;
+        }
+        let left = round.queue.len()
+            + self.pool.slots.iter().map(|s| s.in_flight.len()).sum::<usize>()
+            + self.hosts.iter().map(|h| h.in_flight.len()).sum::<usize>();
+        for host in &mut self.hosts {
+            let share = (left * host.workers).div_ceil(ready.max(1));
+            let credits = (host.workers * REMOTE_DEPTH).min(share).max(host.workers);
+            // Refill in batches: one put (and one wake of the agent) per job would cost both
+            // hosts CPU for every result. A host that still holds a job per worker and half its
+            // credits has work queued past the next round trip.
+            if host.in_flight.len() >= host.workers && host.in_flight.len() * 2 > credits {
+                continue;
+            }
+            let mut batch: Vec<(InHeader, Vec<u64>)> = Vec::new();
+            let mut placed = Vec::new();
+            while host.in_flight.len() + placed.len() < credits
+                && let Some(req) = round.queue.pop_front()
+            {
+                if host.version != Some(round.version) && batch.is_empty() {
+                    batch.push((round.policy_header, round.policy_words().clone()));
+                }
+                let job_id = self.next_job;
+                self.next_job += 1;
+                batch.push(round.job(req, job_id));
+                placed.push(InFlight { job: job_id, request: req });
+            }
+            if batch.is_empty() {
+                continue;
+            }
+            match remote.send(host.id, &batch) {
+                Ok(()) => {
+                    if host.version != Some(round.version) {
+                        host.version = Some(round.version);
+                        self.policies_sent += 1;
+                    }
+                    self.jobs_sent += placed.len() as u64;
+                    if host.in_flight.is_empty() {
+                        host.last_progress = Instant::now(); // its deadline starts now
+                    }
+                    host.in_flight.extend(placed);
+                }
+                Err(why) => {
+                    // Not sent: back to the front, in order; the host is given up on.
+                    for j in placed.into_iter().rev() {
+                        round.queue.push_front(j.request);
+                    }
+                    lost_hosts.push((host.id, format!("cannot be reached: {why}")));
                 }
             }
         }
-        Ok(results.into_iter().map(|r| r.expect("all filled")).collect())
+        lost_hosts
+    }
+
+    /// The hosts that hold jobs and answered none within the deadline of a job of `m` rollouts:
+    /// they are given up on, as a hung local worker is (a link may be up, its token there,
+    /// while nothing comes).
+    fn overdue_hosts(&self, m: usize) -> Vec<(HostId, String)> {
+        let deadline = remote_job_deadline(m);
+        self.hosts
+            .iter()
+            .filter(|h| !h.in_flight.is_empty() && h.last_progress.elapsed() > deadline)
+            .map(|h| {
+                let why =
+                    format!("no answer within the job deadline of {deadline:?}, holding {} jobs", h.in_flight.len());
+                (h.id, why)
+            })
+            .collect()
+    }
+
+    /// The requests that lost hosts held: each goes back to the queue, unless it has now been
+    /// on [`MAX_HOST_LOSSES`] lost hosts, when it is recorded as a failed evaluation.
+    fn after_host_losses(&mut self, round: &mut Round, host_requeue: Vec<usize>) -> Vec<Held> {
+        let mut again = Vec::new();
+        for r in host_requeue {
+            if round.results[r].is_some() {
+                continue;
+            }
+            self.host_losses[r] += 1;
+            if self.host_losses[r] >= MAX_HOST_LOSSES {
+                tracing::error!(
+                    request = r,
+                    losses = self.host_losses[r],
+                    "request was on {MAX_HOST_LOSSES} hosts that were lost; recorded as a failed evaluation"
+                );
+                round.fail(r);
+                self.failed_evaluations += 1;
+            } else {
+                again.push(Held { request: r, was_running: false, job: 0 });
+            }
+        }
+        again
+    }
+
+    /// Requeued requests go first, in request order (a result never depends on who ran it); one
+    /// that was running when its worker failed counts an attempt, and one that took down
+    /// [`MAX_ATTEMPTS`] workers is a failed evaluation (the documented rule: the optimizer never
+    /// accepts it, and the run goes on).
+    fn requeue(&mut self, round: &mut Round, mut again: Vec<Held>) {
+        again.sort_unstable();
+        for Held { request: r, was_running, .. } in again.into_iter().rev() {
+            if round.results[r].is_some() {
+                continue;
+            }
+            if was_running {
+                self.attempts[r] += 1;
+            }
+            if self.attempts[r] >= MAX_ATTEMPTS {
+                tracing::error!(
+                    request = r,
+                    attempts = self.attempts[r],
+                    iteration = round.proposal.iteration,
+                    "request failed on every worker that ran it; recorded as a failed evaluation"
+                );
+                round.fail(r);
+                self.failed_evaluations += 1;
+            } else {
+                round.queue.push_front(r);
+            }
+        }
     }
 
     /// What remote hosts sent since the last look (the pump woke for it, or timed out): results
@@ -383,15 +459,8 @@ impl Farm {
     /// answer to the job it names) is dropped and counted, and the job stays where it is: over a
     /// link that does not prove who sent it, anybody could have put it on the host's key, and
     /// the host's own answer may still come. A host that never gives one meets its deadline.
-    fn remote_arrivals(
-        &mut self,
-        proposal: &Proposal,
-        expect: &Expect,
-        results: &mut [Option<EvalResult>],
-        remaining: &mut usize,
-        again: &mut Vec<Held>,
-        host_requeue: &mut Vec<usize>,
-    ) {
+    fn remote_arrivals(&mut self, round: &mut Round, again: &mut Vec<Held>, host_requeue: &mut Vec<usize>) {
+        let proposal = round.proposal;
         for event in self.remote.as_mut().map_or_else(Vec::new, |r| r.poll()) {
             match event {
                 RemoteEvent::Messages { host, messages } => {
@@ -442,8 +511,8 @@ impl Farm {
                                 Ok(())
                             }
                             Some(r) => {
-                                results[req] = Some(expect.check(proposal, results, req, r)?);
-                                *remaining -= 1;
+                                round.results[req] = Some(round.expect.check(proposal, &round.results, req, r)?);
+                                round.remaining -= 1;
                                 self.remote_results += 1;
                                 Ok(())
                             }
