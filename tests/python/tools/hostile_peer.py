@@ -10,8 +10,11 @@ supervisor exits it keeps sending, on the results service:
 - a flood of all of these, with wake-ups on the results event.
 It also tries to publish into every worker's inbox and to notify its event (both must be refused:
 an inbox admits only the supervisor). With ``--claim`` it first holds a free external slot, as
-a worker would, and says hello there in the victim's name, then never answers. It prints one JSON
-line of what it managed to do.
+a worker would, and says hello there in the victim's name, then never answers. With
+``--forge-sender`` every other message also carries the victim's pid in the sample header that
+iceoryx2 itself writes (its sender's node id, in shared memory the sender can write): the
+header then names the victim as the sender, as its claimed pid does. It prints one JSON line of
+what it managed to do.
 """
 
 import ctypes
@@ -34,6 +37,7 @@ def main():
     # believed the hello would send jobs there and, at the job deadline, SIGKILL the victim.
     claim = "--claim" in sys.argv[3:] or "--claim-only" in sys.argv[3:]
     flood = "--claim-only" not in sys.argv[3:]  # --claim-only: the hello and nothing else
+    forge_sender = "--forge-sender" in sys.argv[3:]
     with open(os.path.join(run_dir, "live.json")) as f:
         live = json.load(f)
     run_id, sup_pid = live["run_id"], int(live["supervisor_pid"])
@@ -78,7 +82,23 @@ def main():
     else:
         n_params = arch["hidden"] * (o + a + 1) + a
 
-    def send(kind, slot, job=0, protocol=proto.PROTOCOL_VERSION, pid=None, iteration=0, words=()):
+    forged = 0
+
+    def forge(sample):
+        """Rewrite the pid in the sample's header (iceoryx2's node id of the sender: seconds,
+        nanoseconds, pid, counter as u32s) to the victim's. The header sits before the user
+        header in the sample's chunk; found by its bytes, which this node's id gives."""
+        nonlocal forged
+        own = sample.header.node_id.value.to_bytes(16, "little")
+        span = 512
+        start = sample.user_header_ptr - span
+        at = ctypes.string_at(start, span).rfind(own)
+        if at < 0:
+            return
+        ctypes.memmove(start + at + 8, ctypes.byref(ctypes.c_uint32(victim)), 4)
+        forged += sample.header.node_id.pid(iox2.ServiceType.Ipc) == victim
+
+    def send(kind, slot, job=0, protocol=proto.PROTOCOL_VERSION, pid=None, iteration=0, words=(), forge_it=False):
         h = proto.OutHeader()
         h.protocol, h.kind, h.worker, h.job_id, h.iteration = protocol, kind, slot, job, iteration
         h.obs_dim, h.act_dim, h.n_params = farm["obs_dim"], farm["act_dim"], n_params
@@ -88,6 +108,8 @@ def main():
         w = (ctypes.c_uint64 * max(len(words), 1))(*words)
         try:
             sample = pub.loan_slice_uninit(len(words))
+            if forge_it:
+                forge(sample)
             ctypes.memmove(sample.user_header_ptr, ctypes.byref(h), ctypes.sizeof(h))
             if words:
                 ctypes.memmove(sample.payload_ptr, w, 8 * len(words))
@@ -101,23 +123,29 @@ def main():
     job = 0
     if held is not None:
         sent += send(proto.MSG_HELLO, held[0], pid=victim)
+        if forge_sender:
+            # Header and claim agree now: only the slot's holder (this process, as iceoryx2's
+            # records say) tells the hello is not the victim's.
+            sent += send(proto.MSG_HELLO, held[0], pid=victim, forge_it=True)
     start = time.monotonic()
     while not flood and _alive(sup_pid) and time.monotonic() - start < 120:
         time.sleep(0.05)
     while flood and _alive(sup_pid) and time.monotonic() - start < 120:
         for s in slots:
+            f = forge_sender and (job + s) % 2 == 1
             # A plausible result (finite returns, one rollout) for a job a worker may hold now.
-            sent += send(proto.MSG_RESULT, s, job=job, words=[0x4059000000000000, 100])
-            sent += send(proto.MSG_RESULT, s, job=10**9 + job)
-            sent += send(proto.MSG_HELLO, s, pid=victim)
-            sent += send(proto.MSG_ERROR, s, job=job)
-            sent += send(77, s)
-            sent += send(proto.MSG_RESULT, s, protocol=proto.PROTOCOL_VERSION + 1)
+            sent += send(proto.MSG_RESULT, s, job=job, words=[0x4059000000000000, 100], forge_it=f)
+            sent += send(proto.MSG_RESULT, s, job=10**9 + job, forge_it=f)
+            sent += send(proto.MSG_HELLO, s, pid=victim, forge_it=f)
+            sent += send(proto.MSG_ERROR, s, job=job, forge_it=f)
+            sent += send(77, s, forge_it=f)
+            sent += send(proto.MSG_RESULT, s, protocol=proto.PROTOCOL_VERSION + 1, forge_it=f)
         job = (job + 1) % 400
         if job % 50 == 0:
             time.sleep(0.01)
     inboxes = len(slots) - (held is not None)
-    report = {"sent": sent, "refused_inboxes": refused_inboxes, "inboxes": inboxes, "claimed": held and held[0]}
+    report = {"sent": sent, "refused_inboxes": refused_inboxes, "inboxes": inboxes, "claimed": held and held[0],
+              "forged": forged}
     print(json.dumps(report), flush=True)
 
 

@@ -26,7 +26,9 @@ fn forged_messages_on_every_service_change_nothing_and_kill_nobody() {
     // The run waits for a third worker in an external slot, so the forger is at work before
     // the first iteration and stays at work until the end. The forger holds the other external
     // slot and says hello there in the victim's name: believed, that hello would make the
-    // victim's pid the slot's, to be signalled if the slot hung. The job deadline keeps its
+    // victim's pid the slot's, to be signalled if the slot hung. Every other message, that hello
+    // included, also carries the victim's pid in the sample header iceoryx2 writes (the forger
+    // rewrites it in shared memory), so header and claim agree. The job deadline keeps its
     // default: a shortened one retired the honest worker, slowed by the flood on a loaded
     // machine (the forger's hello is dropped, so its slot never holds a job to hang on).
     let dir = tmp!("forged");
@@ -42,7 +44,7 @@ fn forged_messages_on_every_service_change_nothing_and_kill_nobody() {
         .arg(&script)
         .arg(&dir)
         .arg(victim_pid.to_string())
-        .arg("--claim")
+        .args(["--claim", "--forge-sender"])
         .stdout(Stdio::piped())
         .spawn()
         .unwrap();
@@ -62,9 +64,11 @@ fn forged_messages_on_every_service_change_nothing_and_kill_nobody() {
     assert!(out.status.success(), "the run did not survive the forger: {log}");
     let forger = procs.0.remove(1).wait_with_output().unwrap();
     let report: serde_json::Value = serde_json::from_slice(&forger.stdout).expect("the forger's report");
+    eprintln!("the forger's report: {report}");
     assert!(report["sent"].as_u64().unwrap() > 100, "the forger sent almost nothing: {report}");
     assert_eq!(report["refused_inboxes"], report["inboxes"], "an inbox admitted a second publisher: {report}");
     assert!(report["claimed"].is_u64(), "the forger could not hold an external slot: {report}");
+    assert!(report["forged"].as_u64().unwrap() > 50, "the forger could not rewrite its sample headers: {report}");
 
     let m = last_metrics(&dir);
     assert_eq!(m["worker_restarts"], 0, "an honest worker was replaced: {m}");
