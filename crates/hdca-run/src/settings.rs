@@ -940,6 +940,29 @@ mod tests {
         }
     }
 
+    /// Every declared optimizer key is read by some method: a key added without saying which
+    /// method reads it would be named "not read" for every one.
+    #[test]
+    fn every_declared_key_is_read_by_some_method() {
+        let evaluations =
+            [hdca_core::Evaluation::Fixed, hdca_core::Evaluation::ScreenConfirm, hdca_core::Evaluation::ChainConfirm];
+        let configs: Vec<HdcaConfig> = Algorithm::ALL
+            .into_iter()
+            .flat_map(|algorithm| {
+                evaluations.map(|evaluation| HdcaConfig { algorithm, evaluation, ..Default::default() })
+            })
+            .collect();
+        for f in schema() {
+            if let Some(core) = &f.core {
+                assert!(
+                    configs.iter().any(|c| c.reads_path(core)),
+                    "no method reads `{}`: add it to a method's READS",
+                    f.path
+                );
+            }
+        }
+    }
+
     #[test]
     fn old_spellings_are_read_as_the_new_ones() {
         let l =
