@@ -336,6 +336,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 (true, _) if run.env.is_none() && run.config.is_none() => settings::explain(None)?,
                 (true, _) => settings::explain(Some(&run.overrides()))?,
                 (false, Some(dir)) => {
+                    if !RunDir::at(&dir).config().is_file() {
+                        return Err(
+                            UserError(format!("{} is not a run directory (no config.toml)", dir.display())).into()
+                        );
+                    }
                     let cfg = settings::RunConfig::read(&RunDir::at(&dir).config())?;
                     let task = settings::resolve_task_section(&cfg.task).ok();
                     cfg.to_toml(task.as_ref())

@@ -69,6 +69,22 @@ fn config_prints_what_a_run_writes() {
     std::fs::write(&bad, "[hdca]\ncandidate = 3\n").unwrap();
     let o = run(bin().args(["config", "--env", "Hopper", "--config"]).arg(&bad));
     assert_user_error(&o, &["bad.toml", "candidate"]);
+    // `--of` prints a run's config as `resume` reads it: here the file itself.
+    let o = run(bin().args(["config", "--of"]).arg(&dir));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(String::from_utf8(o.stdout).unwrap(), std::fs::read_to_string(dir.join("config.toml")).unwrap());
+    assert_user_error(&run(bin().args(["config", "--of"]).arg(dir.join("nothing"))), &["is not a run directory"]);
+    // An old spelling still reads, with a warning naming both spellings.
+    let old = dir.join("old.toml");
+    std::fs::write(&old, "[hdca]\nevaluation = \"chain-confirm\"\n[screen]\nchain-steps = 3\n").unwrap();
+    let o = run(bin().args(["config", "--env", "Hopper", "--config"]).arg(&old));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("`screen.chain-steps` is now spelled `chain.steps`"), "{}", stderr(&o));
+    assert!(String::from_utf8(o.stdout).unwrap().contains("[chain]\nsteps = 3\n"));
+    // --explain lists every key; with --env, the task's values.
+    let o = run(bin().args(["config", "--explain", "--env", "Hopper"]));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(String::from_utf8(o.stdout).unwrap().contains("| `hdca.candidates` | integer | `64` |"));
 }
 
 fn assert_user_error(o: &Output, needles: &[&str]) {
