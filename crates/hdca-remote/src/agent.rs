@@ -581,6 +581,15 @@ fn serve(
         })?;
         if last_check.elapsed() > Duration::from_millis(100) {
             if let Some(ended) = links.ended(session) {
+                // What came before the link closed still counts: the head's shutdown is the last
+                // thing it sends before it exits, and may have arrived during the pump above.
+                for msg in links.rx.try_iter() {
+                    if let Inbound::Batch(bytes) = msg
+                        && let Some(shutdown) = relay.take(&bytes, stale, served)?
+                    {
+                        return Ok(shutdown);
+                    }
+                }
                 break ended;
             }
             let m = relay.held.values().next().map_or(0, |h| h.n_seeds as usize);
