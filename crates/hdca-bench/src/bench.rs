@@ -7,19 +7,35 @@
 //! Both count environment steps per wall-clock second over the same duration; repetitions
 //! alternate the two and the median ratio is reported.
 //!
+//! Peers of a native task, on the same policy in the same invocation (each opt-in, since each
+//! adds a side to every repetition):
+//! - `--python`: a farm of K Python workers on the task's Gymnasium twin (`gym:<id>`), the path
+//!   the task took before it was native; the ratio is native farm / Python farm.
+//! - `--envpool`: EnvPool's C++ task with K threads (`python -m hdca_farm.bench_envpool` in a venv
+//!   with envpool installed), for each env count asked, run for the env steps the farm did in that
+//!   repetition; the ratio is farm / EnvPool.
+//!
 //! For a Python-only task (`--env gym:ID`) the same comparison is made with Python: K plain
 //! single-process Gymnasium loops (`python -m hdca_farm.bench_loop`, the worker's own episode
 //! loop and forward pass) against a farm of K Python workers.
+//!
+//! Jobs per batch: a batch ends at a barrier, like an iteration, so it should last well beyond one
+//! job. Each worker gets enough jobs for about half a second of its loop's rate (measured by the
+//! first no-IPC loop), at least 2 and at most 32: Hopper's short falls keep the 32 they always
+//! had, while a 4-episode Ant or Humanoid job of ~4,000 steps is about 2 per worker.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use hdca_core::draws::{Stream, derive, kind};
 use hdca_core::{EvalRequest, Proposal};
 use hdca_farm::{Farm, FarmOptions};
 use hdca_policy::{Architecture, PolicySpec};
 use hdca_tasks::{Runner, TaskId, TaskOptions, TaskRef, models_dir, python_exe};
+
+/// Seconds of a worker's loop rate that one batch's jobs should take (module doc).
+const BATCH_SECONDS: f64 = 0.5;
 use serde_json::json;
 
 const ROLLOUTS_PER_JOB: usize = 4;
@@ -55,7 +71,7 @@ pub fn run_loop(task_id: TaskId, seconds: f64, offset: u64) -> anyhow::Result<()
         steps += r.steps.iter().sum::<u64>();
         job += 1;
     }
-    println!("{}", json!({"steps": steps, "secs": start.elapsed().as_secs_f64()}));
+    println!("{}", json!({"steps": steps, "jobs": job, "secs": start.elapsed().as_secs_f64()}));
     Ok(())
 }
 
@@ -162,27 +178,114 @@ fn latency(exe: &Path, hidden: usize, jobs: usize) -> anyhow::Result<serde_json:
               "policies_sent": farm.policies_sent, "jobs_sent": farm.jobs_sent}))
 }
 
+/// What a native benchmark measures beside the no-IPC limit (module doc).
+#[derive(Clone, Debug, Default)]
+pub struct Peers {
+    /// A farm of Python workers on the task's Gymnasium twin.
+    pub python: bool,
+    /// EnvPool: the interpreter of a venv with envpool installed, and the env counts to run.
+    pub envpool: Option<(PathBuf, Vec<usize>)>,
+}
+
+/// Jobs per worker in a batch: about [`BATCH_SECONDS`] of one no-IPC loop's job rate, in 2..=32.
+fn jobs_per_worker(loop_exe: &Path, task: TaskId) -> anyhow::Result<usize> {
+    let out = Command::new(loop_exe)
+        .args(["loop", "--env", &task.to_string(), "--seconds", "1"])
+        .stderr(Stdio::inherit())
+        .output()?;
+    anyhow::ensure!(out.status.success(), "the no-IPC loop failed");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout)?;
+    let (Some(jobs), Some(secs)) = (v["jobs"].as_f64(), v["secs"].as_f64()) else {
+        anyhow::bail!("the no-IPC loop printed no jobs and secs: {v}")
+    };
+    Ok(((BATCH_SECONDS * jobs / secs).round() as usize).clamp(2, 32))
+}
+
+/// `--envpool`'s loop: EnvPool's `gym_id` task with `threads` threads and `envs` envs, stepping
+/// the policy in `policy` for `steps` env steps; its steps per second.
+fn envpool_steps_per_s(
+    python: &Path,
+    gym_id: &str,
+    policy: &Path,
+    threads: usize,
+    envs: usize,
+    steps: u64,
+) -> anyhow::Result<f64> {
+    let what = format!("EnvPool's {gym_id} ({envs} envs)");
+    sum_of_loops(&what, 1, |_| {
+        let mut c = Command::new(python);
+        c.args(["-m", "hdca_farm.bench_envpool", "--env", gym_id, "--policy"])
+            .arg(policy)
+            .args(["--threads", &threads.to_string(), "--envs", &envs.to_string(), "--steps", &steps.to_string()])
+            .env("PYTHONPATH", hdca_farm_python_dir());
+        c
+    })
+}
+
+/// The folder holding the `hdca_farm` package, for a venv that does not have it installed.
+fn hdca_farm_python_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../python")
+}
+
 /// The whole benchmark; a human table on stderr, one JSON document on stdout.
-pub fn run(farm_exe: &Path, task: TaskId, workers: &[usize], seconds: f64, reps: usize) -> anyhow::Result<()> {
+pub fn run(
+    farm_exe: &Path,
+    task: TaskId,
+    workers: &[usize],
+    seconds: f64,
+    reps: usize,
+    peers: &Peers,
+) -> anyhow::Result<()> {
     let exe = farm_exe.to_path_buf();
     let loop_exe = std::env::current_exe()?;
     let t = task.load(&models_dir())?;
     let spec = t.policy_spec(Architecture::Linear { bias: false });
     let params = fixed_linear_params(&spec);
     drop(t);
+    let gym_id = task.info().gym_id;
+    let per_worker = jobs_per_worker(&loop_exe, task)?;
+    eprintln!("{task}: {per_worker} jobs of {ROLLOUTS_PER_JOB} episodes per worker in each batch");
+    let dir = std::env::temp_dir().join(format!("hdca-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let policy_path = dir.join("policy.json");
+    hdca_policy::PolicyFile::from_params(&task.to_string(), &spec, &params, None).write(&policy_path)?;
     let mut throughput = Vec::new();
     for &k in workers {
         let mut farm = Farm::start(farm_options(&exe, task, spec.clone(), k)?)?;
-        let mut r = compare(
-            &Side { task: task.to_string(), k, seconds, reps, baseline: "limit", key: "limit", target: 0.95 },
-            || limit_steps_per_s(&loop_exe, task, k, seconds),
-            || farm_steps_per_s(&mut farm, &params, seconds, 32 * k),
-        )?;
+        let mut python = match peers.python {
+            true => {
+                let twin = TaskRef::resolve(&format!("gym:{gym_id}"))?;
+                Some(Farm::start(FarmOptions::new(twin, spec.clone(), k, exe.clone()))?)
+            }
+            false => None,
+        };
+        let jobs = per_worker * k;
+        let mut baselines: Vec<Baseline> =
+            vec![Baseline::new("limit", "limit", Some(0.95), |_| limit_steps_per_s(&loop_exe, task, k, seconds))];
+        if let Some(py) = python.as_mut() {
+            let name = format!("Python workers (gym:{gym_id})");
+            let p = &params;
+            baselines
+                .push(Baseline::new(&name, "python_workers", None, move |_| farm_steps_per_s(py, p, seconds, jobs)));
+        }
+        for &envs in peers.envpool.iter().flat_map(|(_, e)| e) {
+            let py = &peers.envpool.as_ref().expect("envpool given").0;
+            let (name, key) = (format!("EnvPool ({k} threads, {envs} envs)"), format!("envpool_{envs}_envs"));
+            let policy = policy_path.clone();
+            baselines.push(Baseline::new(&name, &key, Some(1.0), move |steps| {
+                envpool_steps_per_s(py, gym_id, &policy, k, envs, steps)
+            }));
+        }
+        let side = Side { task: task.to_string(), k, seconds, reps };
+        let mut r = compare(&side, || farm_steps_per_s(&mut farm, &params, seconds, jobs), baselines)?;
         let worker_hwm = farm.worker_pids().first().and_then(|&pid| vm_hwm_kib(pid));
         drop(farm);
+        drop(python);
         r["worker_peak_rss_kib"] = json!(worker_hwm);
+        r["jobs_per_batch"] = json!(jobs);
         throughput.push(r);
     }
+    let _ = std::fs::remove_dir_all(&dir);
     let lat_small = latency(&exe, 66, 2000)?;
     eprintln!(
         "latency, {} params: p50 {:.0} us, p99 {:.0} us",
@@ -204,7 +307,6 @@ pub fn run(farm_exe: &Path, task: TaskId, workers: &[usize], seconds: f64, reps:
         json!({"task": task.to_string(), "throughput": throughput, "latency": [lat_small, lat_big],
                "supervisor_peak_rss_kib": sup_hwm, "nproc": std::thread::available_parallelism().map_or(0, |n| n.get())})
     );
-    let _ = Duration::ZERO;
     Ok(())
 }
 
@@ -236,11 +338,12 @@ pub fn run_python(task: &TaskRef, workers: &[usize], seconds: f64, reps: usize) 
         // Python workers only (a gym: task): `exe` is not started.
         let opts = FarmOptions::new(task.clone(), spec.clone(), k, std::env::current_exe()?);
         let mut farm = Farm::start(opts)?;
-        let mut r = compare(
-            &Side { task: task.name(), k, seconds, reps, baseline: "plain loops", key: "plain_loops", target: 0.9 },
-            || python_limit_steps_per_s(&g.env, &policy_path, k, seconds),
-            || farm_steps_per_s(&mut farm, &params, seconds, PY_JOBS_PER_WORKER * k),
-        )?;
+        let plain = Baseline::new("plain loops", "plain_loops", Some(0.9), |_| {
+            python_limit_steps_per_s(&g.env, &policy_path, k, seconds)
+        });
+        let side = Side { task: task.name(), k, seconds, reps };
+        let mut r =
+            compare(&side, || farm_steps_per_s(&mut farm, &params, seconds, PY_JOBS_PER_WORKER * k), vec![plain])?;
         let worker_hwm = farm.worker_pids().first().and_then(|&pid| vm_hwm_kib(pid));
         drop(farm);
         r["worker_peak_rss_kib"] = json!(worker_hwm);
@@ -254,45 +357,88 @@ pub fn run_python(task: &TaskRef, workers: &[usize], seconds: f64, reps: usize) 
     Ok(())
 }
 
-/// What one side-by-side comparison is about (for its printout and JSON keys).
+/// What one side-by-side comparison is about (for its printout).
 struct Side {
     task: String,
     k: usize,
     seconds: f64,
     reps: usize,
-    baseline: &'static str,
-    key: &'static str,
-    target: f64,
 }
 
-/// Alternate baseline and farm measurements `reps` times (so slow drift of the shared machine
-/// hits both sides alike), print each repetition, and return the medians as a JSON row.
+/// One thing the farm is compared with: its name, its JSON key, the target of farm / it (if
+/// any), and how to measure its steps per second (given the env steps the farm did in its latest
+/// measurement, for a baseline that runs a fixed number of steps).
+struct Baseline<'a> {
+    name: String,
+    key: String,
+    target: Option<f64>,
+    measure: Box<dyn FnMut(u64) -> anyhow::Result<f64> + 'a>,
+}
+
+impl<'a> Baseline<'a> {
+    fn new(name: &str, key: &str, target: Option<f64>, measure: impl FnMut(u64) -> anyhow::Result<f64> + 'a) -> Self {
+        Baseline { name: name.into(), key: key.into(), target, measure: Box::new(measure) }
+    }
+}
+
+/// Measure the farm and each baseline `reps` times, the farm first in even repetitions and last
+/// in odd ones (so slow drift of the shared machine hits every side alike), print each
+/// repetition, and return the medians as a JSON row. The first baseline's ratio is also the row's
+/// `ratio_median` and `ratios` (the keys of earlier reports).
 fn compare(
     side: &Side,
-    mut baseline: impl FnMut() -> anyhow::Result<f64>,
     mut farm: impl FnMut() -> anyhow::Result<f64>,
+    mut baselines: Vec<Baseline<'_>>,
 ) -> anyhow::Result<serde_json::Value> {
-    let Side { task, k, seconds, reps, baseline: name, key, target } = side;
-    let (mut limits, mut farms, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
+    let Side { task, k, seconds, reps } = side;
+    let mut farms = Vec::new();
+    let mut rates: Vec<Vec<f64>> = vec![Vec::new(); baselines.len()];
+    let mut farm_steps = 0u64;
     for rep in 0..*reps {
-        let (l, f) = if rep % 2 == 0 {
-            let l = baseline()?;
-            (l, farm()?)
-        } else {
-            let f = farm()?;
-            (baseline()?, f)
+        let mut f = None;
+        let mut measure_farm = |f: &mut Option<f64>, steps: &mut u64| -> anyhow::Result<()> {
+            let r = farm()?;
+            *steps = (r * seconds).round() as u64;
+            *f = Some(r);
+            Ok(())
         };
-        eprintln!("  {task} workers={k} rep {rep}: {name} {l:>9.0} steps/s  farm {f:>9.0} steps/s  ratio {:.3}", f / l);
-        limits.push(l);
+        if rep % 2 == 0 {
+            measure_farm(&mut f, &mut farm_steps)?;
+        }
+        let mut order: Vec<usize> = (0..baselines.len()).collect();
+        if rep % 2 == 1 {
+            order.reverse();
+        }
+        let mut this = vec![0.0; baselines.len()];
+        for i in order {
+            this[i] = (baselines[i].measure)(farm_steps)?;
+        }
+        if rep % 2 == 1 {
+            measure_farm(&mut f, &mut farm_steps)?;
+        }
+        let f = f.expect("the farm was measured");
+        let line: Vec<String> =
+            baselines.iter().zip(&this).map(|(b, l)| format!("{} {l:.0} (ratio {:.3})", b.name, f / l)).collect();
+        eprintln!("  {task} workers={k} rep {rep}: farm {f:.0} steps/s; {}", line.join("; "));
         farms.push(f);
-        ratios.push(f / l);
+        for (v, l) in rates.iter_mut().zip(this) {
+            v.push(l);
+        }
     }
-    let (lm, fm, rm) = (median(&mut limits), median(&mut farms), median(&mut ratios.clone()));
-    eprintln!(
-        "{task} workers={k}: median {name} {lm:.0} steps/s, farm {fm:.0} steps/s, ratio {rm:.3} (target >= {target})"
-    );
-    let mut row = json!({"workers": k, "seconds_per_side": seconds, "reps": reps,
-        "farm_steps_per_s_median": fm, "ratio_median": rm, "ratios": ratios});
-    row[format!("{key}_steps_per_s_median")] = json!(lm);
+    let fm = median(&mut farms.clone());
+    let mut row = json!({"workers": k, "seconds_per_side": seconds, "reps": reps, "farm_steps_per_s_median": fm});
+    for (i, (b, v)) in baselines.iter().zip(&rates).enumerate() {
+        let mut ratios: Vec<f64> = farms.iter().zip(v).map(|(f, l)| f / l).collect();
+        let (lm, rm) = (median(&mut v.clone()), median(&mut ratios.clone()));
+        let target = b.target.map_or(String::new(), |t| format!(" (target >= {t})"));
+        eprintln!("{task} workers={k}: median farm {fm:.0} steps/s, {} {lm:.0} steps/s, ratio {rm:.3}{target}", b.name);
+        row[format!("{}_steps_per_s_median", b.key)] = json!(lm);
+        row[format!("ratio_vs_{}_median", b.key)] = json!(rm);
+        row[format!("ratios_vs_{}", b.key)] = json!(ratios);
+        if i == 0 {
+            row["ratio_median"] = json!(rm);
+            row["ratios"] = json!(std::mem::take(&mut ratios));
+        }
+    }
     Ok(row)
 }

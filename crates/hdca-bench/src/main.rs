@@ -28,6 +28,16 @@ struct Cli {
     /// Repetitions (the median ratio is reported).
     #[arg(long, default_value_t = 3)]
     reps: usize,
+    /// Also measure a farm of Python workers on the native task's Gymnasium twin.
+    #[arg(long)]
+    python: bool,
+    /// Also measure EnvPool's C++ task: the Python interpreter of a venv with envpool installed
+    /// (scripts/bench --envpool provisions one and passes it).
+    #[arg(long, value_name = "PYTHON")]
+    envpool_python: Option<PathBuf>,
+    /// Env counts of the EnvPool side (one pool each, the worker count as its threads).
+    #[arg(long, value_delimiter = ',', default_value = "2,32")]
+    envpool_envs: Vec<usize>,
 }
 
 #[derive(Subcommand)]
@@ -73,11 +83,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Remote) => remote::run(&farm_exe()?, cli.seconds, cli.reps),
         #[cfg(feature = "remote")]
         Some(Command::RemoteHead { listen, seconds, reps }) => remote::head(&farm_exe()?, &listen, seconds, reps),
+        None if cli.env.starts_with("gym:") && (cli.python || cli.envpool_python.is_some()) => {
+            anyhow::bail!("--python and --envpool compare a native task with its peers; {} is Python-only", cli.env)
+        }
         None if cli.env.starts_with("gym:") => {
             let task = hdca_tasks::TaskRef::resolve(&cli.env)?;
             bench::run_python(&task, &cli.workers, cli.seconds, cli.reps)
         }
-        None => bench::run(&farm_exe()?, cli.env.parse()?, &cli.workers, cli.seconds, cli.reps),
+        None => {
+            let peers = bench::Peers { python: cli.python, envpool: cli.envpool_python.map(|p| (p, cli.envpool_envs)) };
+            bench::run(&farm_exe()?, cli.env.parse()?, &cli.workers, cli.seconds, cli.reps, &peers)
+        }
     }
 }
 
