@@ -20,6 +20,7 @@ The overlay mode needs only the standard library (no matplotlib).
 
 import argparse
 import datetime
+import json
 import os
 import pathlib
 import platform
@@ -49,9 +50,11 @@ def target_of(rows):
             if t is not None:
                 return float(t)
     return None
-TITLE = {"Swimmer": "Swimmer-v5", "Hopper": "Hopper-v5", "HalfCheetah": "HalfCheetah-v5", "Walker2d": "Walker2d-v5",
-         LUNAR: "LunarLanderContinuous-v3"}
-SLUG = {"Swimmer": "swimmer", "Hopper": "hopper", "HalfCheetah": "halfcheetah", "Walker2d": "walker2d", LUNAR: "lunarlander"}
+# Titles (Gymnasium ids) of the native tasks from the registry's list (native_tasks.json, written
+# from crates/hdca-tasks), so a new task needs no line here.
+_NATIVE = json.loads((ROOT / "python" / "hdca_farm" / "native_tasks.json").read_text())["tasks"]
+TITLE = {name: t["gym_id"] for name, t in _NATIVE.items()} | {LUNAR: "LunarLanderContinuous-v3"}
+SLUG = {name: name.lower() for name in _NATIVE} | {LUNAR: "lunarlander"}
 PAPER = {  # average training iterations (paper Tables 1 and 2); None = not in the paper
     "Swimmer": {"hdca": "2.2 ± 0.75", "ars": "25.6 ± 2.65", "gld": "2.2 ± 0.4", "es": None},
     "Hopper": {"hdca": "80.8 ± 30.9", "ars": "121 ± 34.9", "gld": "393 ± 245", "es": None},

@@ -382,6 +382,27 @@ class DryRun(unittest.TestCase):
             self.assertFalse((out / "overlays").exists())
             self.assertFalse((out / "Hopper-hdca-seed1" / "eval-100.json").exists())
 
+    def test_every_registry_task_has_rows(self):
+        # The script's task list is the registry's (native_tasks.json), so a task added there runs
+        # here with no edit: its config is configs/<task>.toml, and without a configs/paper/ file
+        # it has no hdca-paper row. Ant's row has the 30M budget.
+        native = json.loads((ROOT / "python" / "hdca_farm" / "native_tasks.json").read_text())["tasks"]
+        with tempfile.TemporaryDirectory() as tmp:
+            out = pathlib.Path(tmp) / "runs"
+            stdout, _ = self.run_script(out, "--dry-run", TASKS=" ".join(native), METHODS="hdca-paper hdca")
+            starts = [c for c in self.commands(stdout) if "start" in c]
+            for task in native:
+                self.assertTrue((ROOT / "configs" / f"{task.lower()}.toml").exists(), task)
+                rows = {pathlib.Path(c[c.index("--run-dir") + 1]).name for c in starts if c[c.index("--env") + 1] == task}
+                expect = {f"{task}-hdca-seed{s}" for s in ((1, 2, 3, 4, 5) if task in ("Swimmer", "Hopper") else (1, 2, 3))}
+                if (ROOT / "configs" / "paper" / f"{task.lower()}.toml").exists():
+                    expect |= {n.replace("-hdca-", "-hdca-paper-") for n in expect}
+                self.assertEqual(rows, expect, task)
+            ant = next(c for c in starts if c[c.index("--env") + 1] == "Ant")
+            self.assertEqual(ant[ant.index("--max-env-steps") + 1], "30000000")
+            self.assertIn("Humanoid", report.TITLE)
+            self.assertEqual(report.TITLE["Ant"], "Ant-v5")
+
     def test_bad_arguments(self):
         with tempfile.TemporaryDirectory() as tmp:
             out = pathlib.Path(tmp) / "runs"
