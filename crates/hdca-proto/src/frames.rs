@@ -120,6 +120,32 @@ pub fn encode_batch<H: BatchHeader>(messages: &[(H, Vec<u64>)]) -> Vec<u8> {
     out
 }
 
+/// The bytes of one message in a batch (its header, its length word and its payload).
+pub fn message_bytes<H: BatchHeader>(payload_words: usize) -> usize {
+    8 * (H::WORDS + 1 + payload_words)
+}
+
+/// `messages` as batches of at most `cap` bytes each, in order; a message too large for `cap` on
+/// its own is a batch of its own (of `8 + message_bytes` bytes). A receiver that accepts
+/// `8 + max(cap, its largest message)` bytes then takes every batch, which is how a link can
+/// bound what it receives without knowing how many messages a round holds.
+pub fn encode_batches<H: BatchHeader>(messages: &[(H, Vec<u64>)], cap: usize) -> Vec<Vec<u8>> {
+    let mut out = Vec::new();
+    let (mut start, mut bytes) = (0, 8);
+    for (i, (_, payload)) in messages.iter().enumerate() {
+        let m = message_bytes::<H>(payload.len());
+        if i > start && bytes + m > cap {
+            out.push(encode_batch(&messages[start..i]));
+            (start, bytes) = (i, 8);
+        }
+        bytes += m;
+    }
+    if start < messages.len() {
+        out.push(encode_batch(&messages[start..]));
+    }
+    out
+}
+
 /// The messages of a batch; an error names the first thing that does not add up (a length that
 /// is not whole words, a count or payload length past the end).
 pub fn decode_batch<H: BatchHeader>(bytes: &[u8]) -> Result<Vec<(H, Vec<u64>)>, DecodeError> {
@@ -155,6 +181,26 @@ pub fn decode_batch<H: BatchHeader>(bytes: &[u8]) -> Result<Vec<(H, Vec<u64>)>, 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn batches_under_a_cap_keep_every_message_in_order() {
+        let m = |i: u64, n: usize| (OutHeader { job_id: i, ..Default::default() }, vec![i; n]);
+        let msgs: Vec<_> = (0..40).map(|i| m(i, (i as usize * 7) % 30)).chain([m(40, 500), m(41, 1)]).collect();
+        let cap = 1024;
+        let batches = encode_batches(&msgs, cap);
+        let largest = msgs.iter().map(|(_, w)| message_bytes::<OutHeader>(w.len())).max().unwrap();
+        let mut back = Vec::new();
+        for b in &batches {
+            let one = decode_batch::<OutHeader>(b).unwrap();
+            // Within the cap, or one message alone that exceeds it.
+            assert!(b.len() <= cap || (one.len() == 1 && b.len() == 8 + largest), "{} bytes", b.len());
+            back.extend(one);
+        }
+        assert_eq!(back, msgs);
+        assert!(batches.len() > 2);
+        assert_eq!(encode_batches::<OutHeader>(&[], cap), Vec::<Vec<u8>>::new());
+        assert_eq!(encode_batches(&msgs, usize::MAX), vec![encode_batch(&msgs)]);
+    }
 
     #[test]
     fn batches_round_trip_every_field() {

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use hdca_farm::pool::Waker;
 use hdca_farm::{FarmOptions, Held, LocalPool};
-use hdca_proto::frames::{decode_batch, encode_batch};
+use hdca_proto::frames::{decode_batch, encode_batches};
 use hdca_proto::*;
 use hdca_tasks::{TaskId, TaskOptions, TaskRef};
 use zenoh::Wait;
@@ -19,11 +19,11 @@ use zenoh::sample::SampleKind;
 
 use crate::RemoteError;
 use crate::head::{Answer, Description, Hello, MAX_DEPTH, MAX_HANDSHAKE_BYTES};
-use crate::link::{LEASE, Security, config, key};
+use crate::link::{BATCH_BYTES, LEASE, Security, config, key};
 
-/// The most rollouts one job from the head may ask for (hdca-core's `limits::MAX_ROLLOUTS`):
-/// a job past it is dropped here rather than given to a worker.
-const MAX_JOB_ROLLOUTS: u32 = 10_000;
+/// The most rollouts one job from the head may ask for (what a config may ask for): a job past
+/// it is dropped here rather than given to a worker.
+const MAX_JOB_ROLLOUTS: u32 = hdca_core::config::limits::MAX_ROLLOUTS as u32;
 
 /// How to run an agent.
 pub struct AgentOptions {
@@ -79,12 +79,17 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), RemoteError> {
     let task: TaskId = desc.task.parse()?;
     let arch = hdca_farm::worker::parse_arch(&desc.arch)
         .map_err(|e| RemoteError::Protocol(format!("the head's policy shape: {e}")))?;
-    let spec = task.load(&hdca_tasks::models_dir())?.policy_spec(arch);
-    let reference = crate::reference::reference_hash(task, &spec)?;
+    let options = task_options(task, &desc.task_options)?;
+    let spec = task.load_with(&hdca_tasks::models_dir(), &options)?.policy_spec(arch);
+    let reference = crate::reference::reference_hash(&options, &spec)?;
     if reference != desc.reference {
+        let model = match options.changed().any(|(k, _)| k == "xml_file") {
+            true => format!("the model file {} differs from the head's, or ", options.xml_file()),
+            false => String::new(),
+        };
         return Err(RemoteError::Refused(format!(
             "this host's simulator gives different bits for the reference rollout (hash {reference:#018x}, the head's {:#018x}): \
-             another CPU, libc or MuJoCo build would change the results; the head would refuse this host",
+             {model}another CPU, libc or MuJoCo build would change the results; the head would refuse this host",
             desc.reference
         )));
     }
@@ -116,7 +121,7 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), RemoteError> {
         normalize: desc.normalize,
         depth: desc.depth,
         external: opts.external,
-        ..FarmOptions::new(TaskRef::native_with(TaskOptions::defaults(task))?, spec, opts.workers, opts.exe.clone())
+        ..FarmOptions::new(TaskRef::native_with(options)?, spec, opts.workers, opts.exe.clone())
     };
     let mut pool = LocalPool::start(pool_opts)?;
     if opts.external > 0 {
@@ -598,8 +603,9 @@ fn serve(
         }
         failed.extend(lost);
         relay.returned(failed, stale, &mut out);
-        if !out.is_empty() {
-            links.outbox.put(encode_batch(&out)).wait().map_err(RemoteError::zenoh("send results"))?;
+        // In batches the head's link accepts (crate::link::max_inbound_bytes).
+        for batch in encode_batches(&out, BATCH_BYTES) {
+            links.outbox.put(batch).wait().map_err(RemoteError::zenoh("send results"))?;
         }
     };
     // The jobs this session's workers still hold are the head's to re-queue now; their results
@@ -612,7 +618,7 @@ fn serve(
 fn open_session(connect: &str, security: &Security, wait: Duration) -> Result<zenoh::Session, RemoteError> {
     let deadline = Instant::now() + wait;
     loop {
-        match zenoh::open(config("client", None, Some(connect), security)?).wait() {
+        match zenoh::open(config("client", None, Some(connect), security, None)?).wait() {
             Ok(s) => return Ok(s),
             Err(source) if Instant::now() > deadline => {
                 return Err(RemoteError::Unreachable { connect: connect.to_string(), wait, source });
@@ -691,6 +697,26 @@ fn describe(
     }
 }
 
+/// The head's [task] arguments as this host reads them: the same keys and values, and a model
+/// file (`xml_file`) at the same path, which must be here.
+fn task_options(task: TaskId, doc: &serde_json::Value) -> Result<TaskOptions, RemoteError> {
+    let options = match doc {
+        serde_json::Value::Null => TaskOptions::defaults(task),
+        doc => TaskOptions::from_json(task, doc)
+            .map_err(|e| RemoteError::Protocol(format!("the head's [task] arguments: {e}")))?,
+    };
+    if options.changed().any(|(k, _)| k == "xml_file") {
+        let path = hdca_tasks::model_path(options.xml_file(), &hdca_tasks::models_dir());
+        if !path.is_file() {
+            return Err(RemoteError::Setting(format!(
+                "the head's [task] xml_file {} is not on this host: an agent reads the model at the head's path (copy it there)",
+                path.display()
+            )));
+        }
+    }
+    Ok(options)
+}
+
 /// A run's description from a reply on key `k`, or what is wrong with it: small, the farm's
 /// JSON, a run id that is one key chunk, on that run's own `describe` key, with a depth in
 /// bounds.
@@ -742,6 +768,7 @@ mod tests {
             normalize: true,
             depth,
             reference: 7,
+            task_options: serde_json::Value::Null,
         };
         serde_json::to_vec(&d).unwrap()
     }

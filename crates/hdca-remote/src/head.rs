@@ -74,6 +74,10 @@ pub(crate) struct Description {
     pub(crate) normalize: bool,
     pub(crate) depth: usize,
     pub(crate) reference: u64,
+    /// The task's changed arguments ([`hdca_tasks::TaskOptions::changed_json`]); none from a
+    /// head built before remote hosts took them.
+    #[serde(default)]
+    pub(crate) task_options: serde_json::Value,
 }
 
 /// An agent's hello (`join`).
@@ -175,19 +179,15 @@ impl Head {
                 hdca_tasks::TaskId::names().join(", ")
             )));
         };
-        if let Some(t) = opts.task.native_task().filter(|t| !t.options.is_default()) {
-            // Agents build the task from its name alone; a changed argument (or the user's own
-            // model file, absent on the other host) would simulate another task there.
-            let keys: Vec<&str> = t.options.changed().map(|(k, _)| k).collect();
-            return Err(RemoteError::Setting(format!(
-                "{} sets [task] {}: remote hosts serve native tasks with Gymnasium's default arguments only",
-                opts.task,
-                keys.join(", ")
-            )));
-        }
-        let reference = crate::reference::reference_hash(task, &opts.spec)?;
+        // Agents build the task from the description: its name and its changed [task] arguments,
+        // a model file at the same path on their host. The reference hash covers both, so an
+        // agent whose model file differs is refused like one whose simulator does.
+        let options = opts.task.native_task().expect("a native task").options.clone();
+        let reference = crate::reference::reference_hash(&options, &opts.spec)?;
         let run = opts.run_id.clone();
-        let session = zenoh::open(config("peer", Some(&opts.listen), None, &opts.security)?)
+        let max_inbound = crate::link::max_inbound_bytes(opts.spec.obs_dim);
+        tracing::debug!(bytes = max_inbound, "the largest message the head's links take");
+        let session = zenoh::open(config("peer", Some(&opts.listen), None, &opts.security, Some(max_inbound))?)
             .wait()
             .map_err(RemoteError::zenoh(format!("listen on {}", opts.listen)))?;
         let (tx, events) = channel();
@@ -214,8 +214,16 @@ impl Head {
             normalize: opts.normalize,
             depth: opts.depth,
             reference,
+            task_options: options.changed_json(),
         };
         let text = serde_json::to_string(&description).expect("plain data");
+        if text.len() > MAX_HANDSHAKE_BYTES {
+            return Err(RemoteError::Setting(format!(
+                "{}'s [task] arguments make a run description of {} bytes; agents read at most {MAX_HANDSHAKE_BYTES}",
+                opts.task,
+                text.len()
+            )));
+        }
         let describe_key = key(&run, "describe");
         let reply_key = describe_key.clone();
         let describe = session

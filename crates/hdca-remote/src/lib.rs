@@ -14,8 +14,8 @@
 //!
 //! Keys, all under `hdca/<run>/` (the head's run id, so two runs never mix):
 //! - `head`: the head's liveliness token; an agent whose head is gone stops its workers and exits;
-//! - `describe`: the head's queryable; the run an agent serves (task, policy shape, depth, the
-//!   reference rollout's hash);
+//! - `describe`: the head's queryable; the run an agent serves (task and its `[task]` arguments,
+//!   policy shape, depth, the reference rollout's hash);
 //! - `join`: the head's queryable; an agent's hello, answered with acceptance or the reason not;
 //! - `beat`: the head's heartbeat, every 250 ms, listing the sessions it serves: an agent whose
 //!   session it stops listing (the head gave it up: lost, unreachable, past its job deadline)
@@ -26,7 +26,9 @@
 //! - `hosts/<name>/<session>/in` and `.../out`: batches to and from the agent.
 //!
 //! Jobs and results are sent reliably with blocking congestion control: Zenoh's default for puts
-//! drops under congestion, which a farm must never do (only the heartbeat may be dropped).
+//! drops under congestion, which a farm must never do (only the heartbeat may be dropped). The
+//! head's links take messages of a bounded size (`link::max_inbound_bytes`), and agents send
+//! results in batches under it.
 
 pub mod agent;
 mod error;

@@ -21,6 +21,28 @@ pub(crate) const BEAT: Duration = Duration::from_millis(250);
 pub const RUNTIME: &str =
     "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app), app: (worker_threads: 1))";
 
+/// The most bytes an agent puts in one batch of results (several batches when a round holds
+/// more): with it, the head's link can refuse anything much larger ([`max_inbound_bytes`]).
+pub(crate) const BATCH_BYTES: usize = 1 << 20;
+
+/// Room for what Zenoh adds to a message (key, encoding, framing) and for the handshake queries.
+const ZENOH_MARGIN: usize = 64 << 10;
+
+/// The largest message a head accepts on its links (Zenoh's `transport/link/rx/max_message_size`,
+/// 1 GiB by default): an agent's batch of results is at most [`BATCH_BYTES`], or one result alone
+/// when that is larger, and a result of a run with `obs_dim` observations holds at most
+/// [`hdca_core::config::limits::MAX_ROLLOUTS`] returns and step counts and its observation statistics.
+/// Hellos and describe queries are far smaller ([`crate::MAX_HANDSHAKE_BYTES`]). A larger
+/// message (anyone who reaches the head over plain TCP can put one on a host's key) is dropped
+/// by Zenoh as it arrives, before it is whole, so it can make the head hold no more than this
+/// per link. Agents keep Zenoh's default: they connect to the head alone, and what the head
+/// forwards to them from other peers passed this bound on its way in.
+pub fn max_inbound_bytes(obs_dim: usize) -> usize {
+    use hdca_proto::frames::message_bytes;
+    let result = message_bytes::<hdca_proto::OutHeader>(2 * hdca_core::config::limits::MAX_ROLLOUTS + 1 + 2 * obs_dim);
+    8 + BATCH_BYTES.max(result) + ZENOH_MARGIN
+}
+
 /// Make [`RUNTIME`] Zenoh's runtime, unless the user set `ZENOH_RUNTIME` already. Zenoh reads
 /// that variable when it first starts a runtime; call this at the start of `main`, before any
 /// other thread exists.
@@ -73,12 +95,13 @@ pub(crate) fn key(run: &str, rest: &str) -> String {
 }
 
 /// A Zenoh configuration: `mode` ("peer" for the head, "client" for agents) with the given
-/// endpoints.
+/// endpoints, and for the head the largest message its links take ([`max_inbound_bytes`]).
 pub(crate) fn config(
     mode: &str,
     listen: Option<&str>,
     connect: Option<&str>,
     security: &Security,
+    max_inbound: Option<usize>,
 ) -> Result<zenoh::Config, RemoteError> {
     let mut c = zenoh::Config::default();
     let mut set = |k: &str, v: serde_json::Value| {
@@ -95,6 +118,9 @@ pub(crate) fn config(
     set("scouting/gossip/enabled", false.into())?;
     set("transport/link/tx/lease", (LEASE.as_millis() as u64).into())?;
     set("transport/link/tx/keep_alive", 4.into())?;
+    if let Some(bytes) = max_inbound {
+        set("transport/link/rx/max_message_size", bytes.into())?;
+    }
     if let Some(dir) = &security.tls_dir {
         for f in ["ca.pem", "host.pem", "host.key"] {
             if !dir.join(f).is_file() {
@@ -196,12 +222,12 @@ fn parse_auth(text: &str) -> Result<Vec<(String, String)>, String> {
 /// Whether `endpoint` and `security` make a configuration (the flags' check, before anything
 /// starts): an error names what is wrong.
 pub fn check(endpoint: &str, security: &Security) -> Result<(), RemoteError> {
-    config("peer", Some(endpoint), None, security).map(|_| ())
+    config("peer", Some(endpoint), None, security, None).map(|_| ())
 }
 
 /// [`check`] for an agent's `--connect` endpoint and its own credentials.
 pub fn check_agent(endpoint: &str, security: &Security) -> Result<(), RemoteError> {
-    config("client", None, Some(endpoint), security).map(|_| ())
+    config("client", None, Some(endpoint), security, None).map(|_| ())
 }
 
 /// Zenoh access control for the head: default deny; each allowed host may use the keys every
@@ -270,20 +296,45 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_heads_links_take_a_batch_or_one_whole_result_and_little_more() {
+        use hdca_proto::frames::{encode_batch, encode_batches};
+        let hopper = max_inbound_bytes(11);
+        assert!(hopper < 2 << 20, "{hopper}");
+        // The largest result a run may produce: the most rollouts and its statistics.
+        let big = |obs: usize| {
+            let n = hdca_core::config::limits::MAX_ROLLOUTS;
+            let stats = (1, vec![0.0; obs], vec![0.0; obs]);
+            let words = hdca_proto::encode_result(&vec![1.0; n], &vec![1; n], Some((stats.0, &stats.1, &stats.2)));
+            (hdca_proto::OutHeader { n_rollouts: n as u32, obs_dim: obs as u32, ..Default::default() }, words)
+        };
+        for obs in [11, 348, 100_000] {
+            let limit = max_inbound_bytes(obs);
+            let round: Vec<_> =
+                (0..3).map(|_| big(obs)).chain((0..5000).map(|_| (Default::default(), vec![0; 40]))).collect();
+            assert!(encode_batch(&round).len() > limit, "the round must need splitting");
+            for b in encode_batches(&round, BATCH_BYTES) {
+                assert!(b.len() + ZENOH_MARGIN <= limit, "obs {obs}: a batch of {} bytes, limit {limit}", b.len());
+            }
+        }
+        let c = config("peer", Some("tcp/10.0.0.1:7447"), None, &Security::default(), Some(hopper)).unwrap();
+        assert_eq!(c.get_json("transport/link/rx/max_message_size").unwrap(), hopper.to_string());
+    }
+
+    #[test]
     fn endpoints_are_checked_before_zenoh_sees_them() {
         let plain = Security::default();
-        assert!(config("peer", Some("tcp/10.0.0.1:7447"), None, &plain).is_ok());
+        assert!(config("peer", Some("tcp/10.0.0.1:7447"), None, &plain, None).is_ok());
         for (e, says) in [
             ("10.0.0.1:7447", "expected tcp/"),
             ("tcp/10.0.0.1", "HOST:PORT"),
             ("udp/10.0.0.1:7447", "tcp/ and tls/ only"),
             ("tls/10.0.0.1:7447", "--tls-dir"),
         ] {
-            let err = config("peer", Some(e), None, &plain).unwrap_err().to_string();
+            let err = config("peer", Some(e), None, &plain, None).unwrap_err().to_string();
             assert!(err.contains(says), "{e}: {err}");
         }
         let tls = Security { tls_dir: Some("/nonexistent".into()), ..Default::default() };
-        let err = |e: &str, s: &Security| config("peer", Some(e), None, s).unwrap_err().to_string();
+        let err = |e: &str, s: &Security| config("peer", Some(e), None, s, None).unwrap_err().to_string();
         assert!(err("tcp/10.0.0.1:7447", &tls).contains("use tls/"));
         assert!(err("tls/10.0.0.1:7447", &tls).contains("no ca.pem"));
         let allow = Security { allow: vec!["b".into()], ..Default::default() };
@@ -305,11 +356,13 @@ mod tests {
         let two = dir.join("two");
         std::fs::write(&two, "b:x\nc:y\n").unwrap();
         let s = Security { auth_file: Some(two), ..Default::default() };
-        assert!(config("peer", Some("tcp/10.0.0.1:7447"), None, &s).is_ok(), "a head's dictionary");
-        let err = config("client", None, Some("tcp/10.0.0.1:7447"), &s).unwrap_err().to_string();
+        assert!(config("peer", Some("tcp/10.0.0.1:7447"), None, &s, None).is_ok(), "a head's dictionary");
+        let err = config("client", None, Some("tcp/10.0.0.1:7447"), &s, None).unwrap_err().to_string();
         assert!(err.contains("one user:password line"), "{err}");
         let s = Security { auth_file: Some(dir.join("missing")), ..Default::default() };
-        assert!(config("client", None, Some("tcp/10.0.0.1:7447"), &s).unwrap_err().to_string().contains("missing"));
+        assert!(
+            config("client", None, Some("tcp/10.0.0.1:7447"), &s, None).unwrap_err().to_string().contains("missing")
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 
@@ -323,13 +376,13 @@ mod tests {
             Security { auth_file: Some(p), ..Default::default() }
         };
         let head = file("head", "b:x\nc:y\n");
-        let c = config("peer", Some("tcp/10.0.0.1:7447"), None, &head).unwrap();
+        let c = config("peer", Some("tcp/10.0.0.1:7447"), None, &head, None).unwrap();
         let acl: serde_json::Value = serde_json::from_str(&c.get_json("access_control").unwrap()).unwrap();
         assert_eq!(acl["default_permission"], "deny", "{acl}");
         assert_eq!(acl["subjects"][1]["usernames"], serde_json::json!(["c"]), "{acl}");
         let own = acl["rules"].as_array().unwrap().iter().find(|r| r["id"] == "own-1").unwrap();
         assert_eq!(own["key_exprs"], serde_json::json!(["hdca/*/hosts/c/**"]), "{acl}");
-        let err = config("peer", Some("tcp/10.0.0.1:7447"), None, &file("bad", "b:x\nc/d:y\n")).unwrap_err();
+        let err = config("peer", Some("tcp/10.0.0.1:7447"), None, &file("bad", "b:x\nc/d:y\n"), None).unwrap_err();
         assert!(err.to_string().contains("is a host's name"), "{err}");
         assert_eq!(auth_user(&file("agent", "b:x\n")).unwrap().as_deref(), Some("b"));
         assert!(auth_user(&file("star", "*:x\n")).unwrap_err().to_string().contains("is a host's name"));

@@ -3,13 +3,14 @@
 //! different policies from the same seeds, so an agent with a different hash is refused.
 
 use hdca_policy::{PolicySpec, Workspace};
-use hdca_tasks::TaskId;
+use hdca_tasks::TaskOptions;
 
 use crate::RemoteError;
 
-/// The hash of `task`'s reference rollouts with a policy of shape `spec`.
-pub fn reference_hash(task: TaskId, spec: &PolicySpec) -> Result<u64, RemoteError> {
-    let mut sim = task.load(&hdca_tasks::models_dir())?;
+/// The hash of the reference rollouts of the task `options` describe (its arguments and model
+/// file included: another model gives other bits) with a policy of shape `spec`.
+pub fn reference_hash(options: &TaskOptions, spec: &PolicySpec) -> Result<u64, RemoteError> {
+    let mut sim = options.task().load_with(&hdca_tasks::models_dir(), options)?;
     // A small fixed policy that moves every joint (zero actions would test less of the simulator).
     let params: Vec<f64> = (0..spec.num_params()).map(|i| 0.05 * (((i * 7919) % 13) as f64 - 6.0) / 6.0).collect();
     let mut ws = Workspace::new(spec);

@@ -149,19 +149,15 @@ fn wait_showing(what: &str, logs: &[&Path], mut ok: impl FnMut() -> bool) {
 
 /// A plain single-host run's policy bytes: what every spread of the same run must give.
 fn plain_policy(dir: &Path, iterations: &str) -> Vec<u8> {
+    plain_policy_with(dir, iterations, &[])
+}
+
+/// [`plain_policy`] with `more` flags.
+fn plain_policy_with(dir: &Path, iterations: &str, more: &[&str]) -> Vec<u8> {
     let out = bin()
-        .args([
-            "--log-level",
-            "warn",
-            "start",
-            "--env",
-            "Swimmer",
-            "--workers",
-            "2",
-            "--max-iterations",
-            iterations,
-            "--run-dir",
-        ])
+        .args(["--log-level", "warn", "start", "--env", "Swimmer", "--workers", "2", "--max-iterations", iterations])
+        .args(more)
+        .arg("--run-dir")
         .arg(dir)
         .output()
         .unwrap();
@@ -217,20 +213,34 @@ fn remote_workers_give_the_bytes_of_a_single_host_run() {
     let Some(hosts) = Hosts::up(&["head", "b"]) else { return };
     let tmp = Shared::new("bytes");
     let plain = plain_policy(&tmp.0.join("plain"), "4");
+    // The mixed run also changes [task] arguments, the model file among them: agents build the
+    // task the head describes, reading the model at the head's path (here a folder both hosts
+    // see; another host needs a copy there).
+    let model = tmp.0.join("swimmer-viscous.xml");
+    let xml = std::fs::read_to_string(hdca_tasks::models_dir().join("swimmer.xml")).unwrap();
+    std::fs::write(&model, xml.replace("viscosity=\"0.1\"", "viscosity=\"0.2\"")).unwrap();
+    let cfg = tmp.0.join("task.toml");
+    let text =
+        format!("[task]\nname = \"Swimmer\"\nxml_file = {:?}\nctrl_cost_weight = 0.5\n", model.to_str().unwrap());
+    std::fs::write(&cfg, text).unwrap();
+    let cfg = cfg.to_str().unwrap();
+    let plain_args = plain_policy_with(&tmp.0.join("plain-args"), "4", &["--config", cfg]);
+    assert_ne!(plain_args, plain, "the [task] arguments changed nothing");
     let listen = format!("tcp/{}:7447", hosts.ip("head"));
     // All workers remote, then a mix of local and remote ones.
-    for (local, remote) in [("0", "2"), ("1", "1")] {
+    for (local, remote, more, expect) in [("0", "2", vec![], &plain), ("1", "1", vec!["--config", cfg], &plain_args)] {
         let run = tmp.0.join(format!("run-{local}-{remote}"));
         let (head_log, agent_log) = (tmp.0.join(format!("head-{local}.log")), tmp.0.join(format!("agent-{local}.log")));
-        let mut head =
-            hosts.head("head", &run, local, &listen, &["--wait-workers", "2", "--max-iterations", "4"], &head_log);
+        let mut flags = vec!["--wait-workers", "2", "--max-iterations", "4"];
+        flags.extend(more);
+        let mut head = hosts.head("head", &run, local, &listen, &flags, &head_log);
         let mut agent = hosts.agent("b", &listen, remote, &["--name", "b"], &agent_log);
         let st = wait_exit(&mut head, "the head", &head_log);
         assert!(st.success(), "head failed:\n{}\nagent:\n{}", log_of(&head_log), log_of(&agent_log));
         let st = wait_exit(&mut agent, "the agent", &agent_log);
         assert!(st.success(), "agent failed:\n{}", log_of(&agent_log));
         assert!(log_of(&agent_log).contains("the head ended the run"), "{}", log_of(&agent_log));
-        assert_eq!(std::fs::read(run.join("policy.json")).unwrap(), plain, "{local} local + {remote} remote workers");
+        assert!(std::fs::read(run.join("policy.json")).unwrap() == *expect, "{local} local + {remote} remote workers");
         assert!(hosts.procs("b").is_empty(), "host b keeps processes: {:?}", hosts.procs("b"));
     }
 }
@@ -823,6 +833,13 @@ mod client {
                     })
                     .wait()
                     .unwrap();
+                // First, while the run is surely on: batches far past what the head's links take
+                // (crates/hdca-remote, max_inbound_bytes), which Zenoh must drop as they arrive.
+                let oversized = 2u64;
+                for _ in 0..oversized {
+                    put(&s, &format!("{host}/out"), vec![0xab; super::OVERSIZED_BYTES]);
+                }
+                say(&format!("oversized sent={oversized}"));
                 let rounds: u64 = std::env::var("HDCA_TEST_ROUNDS").map_or(20, |r| r.parse().unwrap());
                 let (mut junk, mut forged, mut inbox, mut other, mut tokens) = (0u64, 0u64, 0u64, 0u64, 0u64);
                 for _ in 0..rounds {
@@ -1033,10 +1050,35 @@ fn a_host_the_head_gives_up_on_learns_it_and_rejoins() {
     assert!(agent.contains("the head no longer serves this session"), "{agent}");
 }
 
+/// The rogue's batches past the head's limit: 192 MiB each, which a head holding them whole
+/// (Zenoh's default limit is 1 GiB) would show in its peak memory at least once, and twice with
+/// the copy it decodes.
+const OVERSIZED_BYTES: usize = 192 << 20;
+
+/// The peak resident memory (VmHWM, KiB) of the hdca-farm process below `child` (a namespace
+/// host's nsenter, whose child it is), while it runs.
+fn farm_peak_kib(child: &Child) -> Option<u64> {
+    let mut pid = child.id();
+    for _ in 0..3 {
+        let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+        if status.lines().next().is_some_and(|l| l.contains("hdca-farm")) {
+            return status
+                .lines()
+                .find_map(|l| l.strip_prefix("VmHWM:"))
+                .and_then(|v| v.split_whitespace().next()?.parse().ok());
+        }
+        let kids = std::fs::read_to_string(format!("/proc/{pid}/task/{pid}/children")).ok()?;
+        pid = kids.split_whitespace().next()?.parse().ok()?;
+    }
+    None
+}
+
 /// A rogue client on the network puts what is not the farm's on an honest host's keys: junk and
 /// bad messages for the very jobs the host holds on its results key, junk on its inbox, its
-/// session under another name, a token of its session under another name. Every one is dropped
-/// and counted; the host keeps its place, and the run gives the single-host bytes.
+/// session under another name, a token of its session under another name, and batches far past
+/// the head's message limit. Every one is dropped (and counted, those that arrive whole); the
+/// oversized ones never make the head hold them; the host keeps its place, and the run gives the
+/// single-host bytes.
 #[test]
 fn rogue_messages_on_a_hosts_keys_cost_it_nothing() {
     let Some(hosts) = Hosts::up(&["head", "b", "c"]) else { return };
@@ -1052,6 +1094,12 @@ fn rogue_messages_on_a_hosts_keys_cost_it_nothing() {
     let logs = [head_log.as_path(), agent_log.as_path(), rogue_log.as_path()];
     wait_showing("an iteration", &logs, || metrics_lines(&run) >= 1);
     let mut rogue = hosts.client("c", "rogue", &listen, &[], &rogue_log);
+    // The head's peak memory, read until the rogue is done (VmHWM only grows).
+    let mut head_peak = None;
+    while rogue.try_wait().unwrap().is_none() {
+        head_peak = farm_peak_kib(&head).or(head_peak);
+        std::thread::sleep(Duration::from_millis(100));
+    }
     let st = wait_exit(&mut rogue, "the rogue client", &rogue_log);
     assert!(st.success(), "{}", log_of(&rogue_log));
     let during = head.try_wait().unwrap().is_none();
@@ -1073,6 +1121,11 @@ fn rogue_messages_on_a_hosts_keys_cost_it_nothing() {
          name, {} tokens; the head dropped {dropped}, the agent {agent_dropped}; bytes matched",
         n("tokens")
     );
+    // The oversized batches came first, while the run was on (an iteration had passed and 30
+    // are asked for): had the head held one whole, its peak would be past 192 MiB.
+    let peak = head_peak.expect("the head's peak memory was read while it ran");
+    eprintln!("{} oversized batches of {} MiB; the head's peak RSS {peak} KiB", n("sent"), OVERSIZED_BYTES >> 20);
+    assert!(peak < (OVERSIZED_BYTES as u64 >> 10) / 2, "the head held an oversized batch: peak RSS {peak} KiB");
     if during {
         // Everything came while the run was on: each junk batch and each one under another
         // name is counted (a bad message for a job answered since is stale, not counted).
