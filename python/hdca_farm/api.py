@@ -63,6 +63,14 @@ class LoadedPolicy:
             raise ValueError(f"{path}: unknown task {self.task!r} (expected a native task or gym:<id>)")
         self._reset: Optional[Callable[[Any, int], np.ndarray]] = native_reset(native["reset"]) if native else None
 
+    def use_reset(self, rule: dict) -> None:
+        """Start episodes by ``rule`` (the run description's ``reset``, as Rust writes it for a
+        task with changed arguments, e.g. another ``reset_noise_scale``) instead of the task's
+        default rule. Raises ValueError on a policy of a task without a Rust twin."""
+        if self._reset is None:
+            raise ValueError(f"{self.task} has no native reset rule to replace")
+        self._reset = native_reset(rule)
+
     def __call__(self, obs: Any) -> np.ndarray:
         obs = np.asarray(obs, dtype=np.float64)
         if obs.shape != (self.obs_dim,):

@@ -26,12 +26,12 @@ def log(msg: str) -> None:
     print(f"hdca_farm.video: {msg}", file=sys.stderr, flush=True)
 
 
-def make_env(gym_id: str, width: int | None, height: int | None) -> Any:
+def make_env(gym_id: str, width: int | None, height: int | None, task_kwargs: dict | None = None) -> Any:
     import gymnasium as gym
 
     spec = gym.spec(gym_id)
     mujoco = "mujoco" in str(spec.entry_point)
-    kwargs: dict = {"render_mode": "rgb_array"}
+    kwargs: dict = {"render_mode": "rgb_array", **(task_kwargs or {})}
     if width is not None or height is not None:
         if not mujoco:
             raise ValueError(f"{gym_id} renders at its own size; --width and --height are for MuJoCo tasks")
@@ -57,6 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--width", type=int)
     ap.add_argument("--height", type=int)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--task-kwargs", help="a native task's changed [task] arguments, as JSON (hdca-farm eval passes them)")
+    ap.add_argument("--reset", help="the native task's reset rule with those arguments, as JSON (from hdca-farm eval)")
     args = ap.parse_args(argv)
     if args.episodes < 1:
         log("--episodes must be at least 1")
@@ -71,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     import numpy as np
 
     from .api import eval_seeds, load_policy
+    from .envs import task_kwargs
 
     try:
         policy = load_policy(args.policy)
@@ -78,7 +81,10 @@ def main(argv: list[str] | None = None) -> int:
         log(str(e))
         return 2
     try:
-        env = make_env(policy.gym_id, args.width, args.height)
+        kwargs = task_kwargs(json.loads(args.task_kwargs)) if args.task_kwargs else None
+        if args.reset:
+            policy.use_reset(json.loads(args.reset))
+        env = make_env(policy.gym_id, args.width, args.height, kwargs)
     except ValueError as e:
         log(str(e))
         return 2

@@ -141,16 +141,13 @@ pub fn run_video(
     v: &Video,
 ) -> anyhow::Result<()> {
     let (task_ref, _) = checked(task, policy, episodes)?;
-    if let Some(t) = task_ref.native_task().filter(|t| !t.options.is_default()) {
-        // The renderer builds the task from the policy file alone, with Gymnasium's defaults.
-        let keys: Vec<&str> = t.options.changed().map(|(k, _)| k).collect();
-        return Err(UserError(format!(
-            "--video renders {} with Gymnasium's default arguments only, and this task sets {};              evaluate without --video",
-            task_ref.name(),
-            keys.join(", ")
-        ))
-        .into());
-    }
+    // The renderer builds the task with gymnasium.make: a native task's changed [task] arguments
+    // go to it as keywords, and its reset rule (which arguments such as reset_noise_scale change)
+    // as the Python workers of a run get it, so the episodes are eval's.
+    let native = task_ref
+        .native_task()
+        .filter(|t| !t.options.is_default())
+        .map(|t| (t.options.changed_json().to_string(), t.reset.to_string()));
     for (name, px) in [("--width", v.width), ("--height", v.height)] {
         if let Some(px) = px
             && (!(16..=4096).contains(&px) || px % 2 == 1)
@@ -173,6 +170,9 @@ pub fn run_video(
         let mut cmd = std::process::Command::new(hdca_tasks::python_exe());
         cmd.args(["-m", "hdca_farm.video", "--policy"]).arg(policy).arg("--out").arg(&v.out);
         cmd.args(["--episodes", &episodes.to_string(), "--seed", &seed.to_string()]);
+        if let Some((kwargs, reset)) = &native {
+            cmd.args(["--task-kwargs", kwargs, "--reset", reset]);
+        }
         if let Some(w) = v.width {
             cmd.args(["--width", &w.to_string()]);
         }

@@ -226,6 +226,34 @@ fn eval_renders_a_video_of_its_episodes() {
     assert_eq!((v["width"].as_u64().unwrap(), v["height"].as_u64().unwrap()), (64, 48), "{v}");
     assert!(v["distinct"].as_u64().unwrap() > steps / 2, "the frames hardly change: {v}");
 
+    // A run with changed [task] arguments (another reset noise, which the renderer's reset must
+    // follow, and another cost): the video's episodes are still eval's.
+    let args = dir.join("args.toml");
+    std::fs::write(&args, "[task]\nname = \"Hopper\"\nreset_noise_scale = 0.05\nctrl_cost_weight = 0.01\n").unwrap();
+    let run2 = dir.join("args-run");
+    let o = bin()
+        .args(["train", "--env", "Hopper", "--max-iterations", "1", "--candidates", "4", "--config"])
+        .arg(&args)
+        .arg("--run-dir")
+        .arg(&run2)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = bin()
+        .arg("eval")
+        .arg(&run2)
+        .args(["--json", "--episodes", "2", "--width", "32", "--height", "32", "--video"])
+        .arg(dir.join("args.mp4"))
+        .env_remove("MUJOCO_GL")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let video: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let o = bin().arg("eval").arg(&run2).args(["--json", "--episodes", "2"]).output().unwrap();
+    let plain2: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(video["returns"], plain2["returns"], "{video}\n{plain2}");
+    assert_ne!(plain2["returns"], plain["returns"], "the arguments changed nothing");
+
     // No usable GL: exit 1 and one line saying what to install.
     let o = bin()
         .arg("eval")
