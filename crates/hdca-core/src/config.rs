@@ -357,7 +357,23 @@ section! {
         pub episodes: usize = 0,
         /// At most one verification per this many iterations.
         pub interval: u64 = 5,
+        /// What starts a verification: `mean-minus-std` of the current policy's rollouts
+        /// reaching the target (the paper's stop rule), or their `mean`. The mean is for tasks
+        /// whose episodes differ by their draw, as Reacher's random goals do: there even a good
+        /// policy's mean − std stays far below the target that the verification asks of a mean.
+        pub screen: Screen = Screen::MeanMinusStd,
     }
+}
+
+/// What the verified stop screens on ([`VerifyConfig::screen`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Screen {
+    /// Mean − std of the current policy's rollouts (the paper's rule).
+    #[default]
+    MeanMinusStd,
+    /// Their mean (only with `verify.episodes` > 0: the verification then decides).
+    Mean,
 }
 
 /// Multiple-comparison correction.
@@ -513,6 +529,12 @@ impl HdcaConfig {
         }
         if self.verify.episodes > 0 && self.verify.episodes < 2 {
             return bad("verify.episodes", "must be 0 (no verification) or at least 2".into());
+        }
+        if self.verify.screen == Screen::Mean && self.verify.episodes == 0 {
+            return bad(
+                "verify.screen",
+                "\"mean\" needs verify.episodes > 0: without a verification a mean alone would stop the run".into(),
+            );
         }
         if self.verify.episodes > 0 && !self.reevaluate_current {
             return bad("verify.episodes", "needs reevaluate-current = true (it verifies a fresh measurement)".into());

@@ -68,7 +68,7 @@ pub mod state;
 pub use chain::ChainState;
 pub use config::{
     Algorithm, ArsConfig, ChainConfig, Correction, EsConfig, Evaluation, FirstLayer, Geometry, GldConfig, HdcaConfig,
-    Objective, ScreenConfig, Termination, VerifyConfig,
+    Objective, Screen, ScreenConfig, Termination, VerifyConfig,
 };
 pub use dense::{DenseNoise, dense_noise};
 pub use error::CoreError;

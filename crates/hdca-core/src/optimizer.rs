@@ -15,7 +15,7 @@
 //! the iteration, so the proposal of iteration i is a pure function of (config, seed, θ^i), and a
 //! serialised [`OptimizerState`] restores an optimizer that continues bit for bit.
 
-use crate::config::{Algorithm, HdcaConfig, Termination};
+use crate::config::{Algorithm, HdcaConfig, Screen, Termination};
 use crate::draws::{derive, kind};
 use crate::error::CoreError;
 use crate::method::{Ctx, FirstRound, Method, Next};
@@ -380,7 +380,10 @@ impl Hdca {
         }
 
         if let Some(target) = cfg.termination.target.filter(|_| !current_failed && !screened) {
-            let score = report.current.mean - report.current.std();
+            let score = match cfg.verify.screen {
+                Screen::MeanMinusStd => report.current.mean - report.current.std(),
+                Screen::Mean => report.current.mean,
+            };
             if score >= target {
                 if cfg.verify.episodes == 0 {
                     return self.stop_at_target(report, None);

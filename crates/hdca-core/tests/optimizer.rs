@@ -2,7 +2,7 @@
 
 use hdca_core::{
     Algorithm, ArsConfig, ChainConfig, ChainState, CoreError, EvalResult, Evaluation, Geometry, Hdca, HdcaConfig,
-    IterationReport, MethodState, Objective, Optimizer, OptimizerState, Proposal, RunningStats, ScreenConfig,
+    IterationReport, MethodState, Objective, Optimizer, OptimizerState, Proposal, RunningStats, Screen, ScreenConfig,
     ScreenState, StopReason, Termination, VerifyConfig, candidate_params, draws::Stream,
 };
 
@@ -304,7 +304,7 @@ fn sequential(seed: u64) -> HdcaConfig {
             gradient_memory: 0.0,
         },
         objective: Objective { shift_per_step: 0.5 },
-        verify: VerifyConfig { episodes: 12, interval: 3 },
+        verify: VerifyConfig { episodes: 12, interval: 3, ..Default::default() },
         termination: Termination { max_iterations: Some(25), target: Some(8.0), ..Default::default() },
         ..config(Algorithm::Hdca, seed)
     }
@@ -503,7 +503,7 @@ fn chained(seed: u64) -> HdcaConfig {
         chain: ChainConfig { steps: 3, ..Default::default() },
         ars: ArsConfig { step_size: 0.05, noise: 0.05, directions: 4, top: 2, reward_shift: 0.0 },
         objective: Objective { shift_per_step: 0.5 },
-        verify: VerifyConfig { episodes: 12, interval: 3 },
+        verify: VerifyConfig { episodes: 12, interval: 3, ..Default::default() },
         termination: Termination { max_iterations: Some(25), target: Some(9.5), ..Default::default() },
         ..config(Algorithm::Hdca, seed)
     }
@@ -821,4 +821,33 @@ fn failed_verification_continues_the_iteration_and_is_rate_limited() {
     }
     assert!(verified_at.len() >= 2, "{verified_at:?}");
     assert!(verified_at.windows(2).all(|w| w[1] - w[0] >= 4), "at most one check per 4 iterations: {verified_at:?}");
+}
+
+#[test]
+fn the_verified_stop_can_screen_on_the_mean() {
+    // The current policy's rollouts alternate 0 and 10: mean 5, mean − std below 0. Against a
+    // target of 1 only the mean screen asks for a verification.
+    let next_after_first = |screen| {
+        let mut cfg = sequential(6);
+        cfg.verify.screen = screen;
+        cfg.termination.target = Some(1.0);
+        let mut opt = Hdca::new(cfg, vec![0.0; 6], None).unwrap();
+        let p = opt.ask().unwrap();
+        let mut results = evaluate(&opt, &p, 0.3);
+        let n = results[0].returns.len();
+        results[0].returns = (0..n).map(|m| if m % 2 == 0 { 0.0 } else { 10.0 }).collect();
+        opt.tell(&results).unwrap();
+        opt.ask().unwrap()
+    };
+    let is_verification = |p: &Proposal| {
+        p.evals.iter().all(|e| e.index == 0 && e.deltas.is_empty())
+            && p.evals.iter().map(|e| e.seeds.len()).sum::<usize>() == 12
+    };
+    assert!(is_verification(&next_after_first(Screen::Mean)), "mean 5 >= 1: a verification");
+    assert!(!is_verification(&next_after_first(Screen::MeanMinusStd)), "mean − std < 1: no verification");
+    // Without verification episodes a mean alone would stop the run: refused.
+    let mut cfg = sequential(6);
+    cfg.verify = VerifyConfig { episodes: 0, screen: Screen::Mean, ..Default::default() };
+    let err = Hdca::new(cfg, vec![0.0; 6], None).unwrap_err().to_string();
+    assert!(err.contains("verify.screen"), "{err}");
 }

@@ -77,7 +77,7 @@ fn scenarios() -> Vec<Scenario> {
                     gradient_memory: 0.8,
                 },
                 objective: Objective { shift_per_step: 0.5 },
-                verify: VerifyConfig { episodes: 12, interval: 3 },
+                verify: VerifyConfig { episodes: 12, interval: 3, ..Default::default() },
                 termination: Termination { max_iterations: Some(12), target: Some(9.0), ..Default::default() },
                 ..base(Algorithm::Hdca, 22)
             },
