@@ -11,7 +11,6 @@ import argparse
 import json
 import statistics
 
-import gymnasium as gym
 import hdca_farm
 
 
@@ -24,7 +23,7 @@ def main() -> None:
     args = ap.parse_args()
 
     policy = hdca_farm.load_policy(args.policy)
-    env = gym.make(policy.gym_id)
+    env = policy.make_env()  # the task it was trained on, its own [task] arguments included
     returns, steps = [], []
     for seed in hdca_farm.eval_seeds(args.seed, args.episodes):
         obs = policy.reset(env, seed)

@@ -1,10 +1,9 @@
 """The public Python API: trained policies in your own loop, and a run's metrics as dicts.
 
-    import gymnasium as gym
     import hdca_farm
 
     policy = hdca_farm.load_policy("runs/swimmer")        # a run directory or a policy file
-    env = gym.make(policy.gym_id)                          # "Swimmer-v5"
+    env = policy.make_env()                                # gym.make("Swimmer-v5", **policy.task_kwargs)
     for seed in hdca_farm.eval_seeds(0, episodes=10):      # the episodes of `hdca-farm eval --seed 0`
         obs = policy.reset(env, seed)                      # where hdca-farm starts that episode
         done = False
@@ -33,6 +32,7 @@ from typing import Any, Callable, Optional, Union
 import numpy as np
 
 from .draws import derive
+from .envs import task_kwargs
 from .policy import Policy
 from .rollout import native_reset
 
@@ -62,6 +62,21 @@ class LoadedPolicy:
         else:
             raise ValueError(f"{path}: unknown task {self.task!r} (expected a native task or gym:<id>)")
         self._reset: Optional[Callable[[Any, int], np.ndarray]] = native_reset(native["reset"]) if native else None
+        # A policy trained with changed [task] arguments records them, and the reset rule they give.
+        options = doc.get("task_options") or {}
+        #: ``gymnasium.make`` keywords of the task the policy was trained on (its changed
+        #: ``[task]`` arguments: ``xml_file``, ``ctrl_cost_weight``, ...); empty for the defaults.
+        self.task_kwargs: dict = task_kwargs(options.get("kwargs"))
+        if options.get("reset") is not None and native is not None:
+            self._reset = native_reset(options["reset"])
+
+    def make_env(self, **kwargs: Any) -> Any:
+        """``gymnasium.make`` of the task the policy was trained on: its id with the recorded
+        ``task_kwargs`` (so a policy of your own model gets that model), plus ``kwargs`` (e.g.
+        ``render_mode``)."""
+        import gymnasium as gym
+
+        return gym.make(self.gym_id, **{**self.task_kwargs, **kwargs})
 
     def use_reset(self, rule: dict) -> None:
         """Start episodes by ``rule`` (the run description's ``reset``, as Rust writes it for a

@@ -31,6 +31,24 @@ fn checked(task: &TaskSection, policy: &Path, episodes: usize) -> anyhow::Result
         ))
         .into());
     }
+    // A policy trained with changed [task] arguments (its own model, say) belongs to that task:
+    // evaluated on another one it would score a different simulation, or not fit at all.
+    if let Some(trained) = doc.task_options.as_ref().map(|o| o.get("kwargs").cloned().unwrap_or_default()) {
+        let asked = task_ref.native_task().map(|t| t.options.changed_json()).unwrap_or_default();
+        if trained != asked {
+            return Err(UserError(format!(
+                "policy file {} was trained with the [task] arguments {trained}, and this evaluation's task has {}: \
+                 evaluate its run directory, or give the same arguments in a [task] table (--config)",
+                policy.display(),
+                if asked.as_object().is_some_and(|m| m.is_empty()) {
+                    "Gymnasium's defaults".to_string()
+                } else {
+                    asked.to_string()
+                }
+            ))
+            .into());
+        }
+    }
     Ok((task_ref, doc))
 }
 

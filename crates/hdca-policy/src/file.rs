@@ -7,6 +7,7 @@
 //!   "obs_norm": {"mean": [...], "std": [...], "count": 123456} | null,
 //!   "action_low": [-1, -1, -1], "action_high": [1, 1, 1] }
 //! ```
+//! A policy trained with changed `[task]` arguments also carries them (`task_options`).
 //! Hidden layers (all but the last) are followed by tanh; `obs_norm.std` is the divisor actually
 //! used (1 where the statistics gave none). Floats are written with enough digits to round-trip.
 
@@ -71,6 +72,12 @@ pub struct PolicyFile {
     pub action_low: Vec<f64>,
     /// Upper action bounds.
     pub action_high: Vec<f64>,
+    /// A native task's `[task]` arguments that differ from Gymnasium's defaults, and its reset
+    /// rule with them: `{"kwargs": {"xml_file": "/x/ant.xml", ...}, "reset": {...}}` (the forms
+    /// Python workers read in a run's description). Absent when the policy was trained with the
+    /// defaults, as in every file before this field.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub task_options: Option<serde_json::Value>,
 }
 
 /// Why a policy file could not be used.
@@ -133,7 +140,13 @@ impl PolicyFile {
             obs_norm: norm.map(|(n, count)| StoredNorm { mean: n.mean.clone(), std: n.std.clone(), count }),
             action_low: spec.act_low.clone(),
             action_high: spec.act_high.clone(),
+            task_options: None,
         }
+    }
+
+    /// The same document recording the task's changed arguments ([`Self::task_options`]).
+    pub fn with_task_options(self, task_options: Option<serde_json::Value>) -> Self {
+        PolicyFile { task_options, ..self }
     }
 
     /// Pretty JSON text.

@@ -211,8 +211,7 @@ pub fn fresh_session(settings: &Settings, spec: &PolicySpec, run_dir: &Path) -> 
     let obs_dim = settings.normalize.then_some(spec.obs_dim);
     let opt = Hdca::new(settings.hdca.clone(), spec.initial_params(settings.hdca.seed), obs_dim)
         .map_err(|e| crate::UserError(e.to_string()))?;
-    PolicyFile::from_params(&settings.task.to_string(), spec, opt.params(), None)
-        .write(&RunDir::at(run_dir).policy())?;
+    PolicyTask::of(settings).file(spec, opt.params(), None).write(&RunDir::at(run_dir).policy())?;
     Ok(Session { opt, best_score: None, elapsed_before: 0.0, restarts_before: 0, requeued_before: 0 })
 }
 
@@ -294,6 +293,7 @@ pub fn run(
     evaluator: &mut dyn Evaluator,
 ) -> anyhow::Result<Summary> {
     let task_name = settings.task.to_string();
+    let policy_task = PolicyTask::of(settings);
     let started = Instant::now();
     let identity = RunDirIdentity::of(run_dir).context("the run directory's lock file is gone")?;
     let metrics_path = RunDir::at(run_dir).metrics();
@@ -358,10 +358,11 @@ pub fn run(
         // θ^i (the policy just measured) is what the score belongs to.
         if s.best_score.is_none_or(|b| score > b) {
             s.best_score = Some(score);
-            PolicyFile::from_params(&task_name, spec, &params_before, norm.as_ref().map(|n| (n, count_before)))
+            policy_task
+                .file(spec, &params_before, norm.as_ref().map(|n| (n, count_before)))
                 .write(&RunDir::at(run_dir).best())?;
         }
-        write_policy(&task_name, spec, &s.opt, run_dir)?;
+        write_policy(&policy_task, spec, &s.opt, run_dir)?;
         let (restarts, requeued) = fault_counters(evaluator);
         let line = MetricsLine {
             rollouts_per_s: rollouts_this / eval_secs.max(1e-9),
@@ -465,12 +466,34 @@ fn write_stopped(
     write_atomic(&RunDir::at(run_dir).status(), format!("{status:#}\n").as_bytes())
 }
 
+/// What a run's policy files say of its task: its name, and a native task's changed arguments
+/// with the reset rule they give ([`PolicyFile::task_options`]), so that a policy file alone
+/// rebuilds the task it was trained on (`hdca_farm.load_policy(...).make_env()`).
+struct PolicyTask {
+    name: String,
+    options: Option<serde_json::Value>,
+}
+
+impl PolicyTask {
+    fn of(settings: &Settings) -> Self {
+        let options = settings
+            .task
+            .native_task()
+            .filter(|t| !t.options.is_default())
+            .map(|t| json!({"kwargs": t.options.changed_json(), "reset": t.reset}));
+        PolicyTask { name: settings.task.to_string(), options }
+    }
+
+    fn file(&self, spec: &PolicySpec, params: &[f64], norm: Option<(&Normalizer, u64)>) -> PolicyFile {
+        PolicyFile::from_params(&self.name, spec, params, norm).with_task_options(self.options.clone())
+    }
+}
+
 /// policy.json: θ after the iteration, with its normalisation.
-fn write_policy(task_name: &str, spec: &PolicySpec, opt: &Hdca, run_dir: &Path) -> anyhow::Result<()> {
+fn write_policy(task: &PolicyTask, spec: &PolicySpec, opt: &Hdca, run_dir: &Path) -> anyhow::Result<()> {
     let norm = opt.obs_stats().map(Normalizer::from_stats);
     let count = opt.obs_stats().map_or(0, |st| st.count);
-    PolicyFile::from_params(task_name, spec, opt.params(), norm.as_ref().map(|n| (n, count)))
-        .write(&RunDir::at(run_dir).policy())?;
+    task.file(spec, opt.params(), norm.as_ref().map(|n| (n, count))).write(&RunDir::at(run_dir).policy())?;
     Ok(())
 }
 

@@ -219,13 +219,33 @@ fn a_run_trains_and_evaluates_on_the_users_own_model() {
     assert!(o.status.success(), "{}", stderr(&o));
     let policy = json(&run.join("policy.json"));
     assert_eq!(policy["act_dim"], 6, "{policy}");
+    // The policy file records the model it was trained on.
+    let xml = policy["task_options"]["kwargs"]["xml_file"].as_str().unwrap_or_else(|| panic!("{policy}"));
+    assert!(xml.ends_with("models/six.xml"), "{xml}");
     let o = bin().args(["eval", "--episodes", "2", "--json"]).arg(&run).output().unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
-    // Without the run's model the same policy does not fit Ant's 8 actions.
+    let eval: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    // The Python API rebuilds that task from the policy file alone (make_env), with the same
+    // episodes, bit for bit.
+    let o = python()
+        .arg(root().join("python/examples/evaluate_in_gymnasium.py"))
+        .arg(run.join("policy.json"))
+        .args(["--episodes", "2", "--json"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let py: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(py["returns"], eval["returns"], "python {py}\neval {eval}");
+    // On Gymnasium's own Ant the policy is refused, naming the arguments it was trained with.
     let o = bin()
         .args(["eval", "--env", "Ant", "--episodes", "1", "--policy"])
         .arg(run.join("policy.json"))
         .output()
         .unwrap();
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("was trained with the [task] arguments") && stderr(&o).contains("six.xml"),
+        "{}",
+        stderr(&o)
+    );
 }
