@@ -11,6 +11,7 @@ is finished, so it is skipped and reported exactly as if it had run here. The fo
 described in research/README.md.
 
     python -m hdca_research.runs_archive save [--missing] PATH...   # a run folder or a file below runs/
+    python -m hdca_research.runs_archive park RUN...                # an unfinished run, to resume later
     python -m hdca_research.runs_archive restore PATH...            # a folder below runs/ (its subtree)
     python -m hdca_research.runs_archive pack OLD_DIR               # convert a format-1 archive (docs/runs)
 
@@ -25,6 +26,11 @@ What a run keeps (everything the reports read, nothing they do not):
 - when it was saved and from which commit of this repository.
 Any other file below runs/ (a study's overlay.toml, reproduce's commands/ and overlays/) is kept
 as its exact text. Stdlib only (scripts/reproduce runs it with the system python3).
+
+A run longer than a session (a machine's session ends what it started) is **parked** instead:
+its files as they are, its whole metrics.jsonl and its newest checkpoint, so that the next
+checkout restores it unfinished and the study or reproduction resumes it from that checkpoint
+(bit for bit, as any resume). When it finishes there, saving it replaces the parked entry.
 """
 
 import argparse
@@ -189,6 +195,45 @@ def run_entry(d, rel):
     return {"path": rel, "kind": "run", "files": files, "metrics": metrics}
 
 
+def newest_checkpoint(d):
+    """The newest checkpoint file of run folder d (hdca-farm names them iter-NNNNNN.json), or None."""
+    found = sorted((pathlib.Path(d) / "checkpoints").glob("iter-*.json"))
+    return found[-1] if found else None
+
+
+def parked_entry(d, rel):
+    """The archive entry of unfinished run folder d: its files, its whole metrics.jsonl and its
+    newest checkpoint, what `hdca-farm resume` needs to go on."""
+    d = pathlib.Path(d)
+    if is_finished(d):
+        raise ArchiveError(f"{d} is finished: save it (runs_archive save), parking is for unfinished runs")
+    if (d / "live.json").is_file() and (d / "lock").is_file() and is_locked(d / "lock"):
+        raise ArchiveError(f"{d} is running: stop it first (its supervisor writes a checkpoint as it stops)")
+    ckpt = newest_checkpoint(d)
+    if ckpt is None:
+        raise ArchiveError(f"{d} has no checkpoint to resume from: not parked")
+    files = {name: read_text(d / name) for name in RUN_FILES if (d / name).is_file()}
+    metrics = read_text(d / "metrics.jsonl") if (d / "metrics.jsonl").is_file() else ""
+    return {"path": rel, "kind": "parked", "files": files, "metrics_text": metrics,
+            "checkpoint": {"name": ckpt.name, "text": read_text(ckpt)}}
+
+
+def is_locked(lock):
+    """Whether a live supervisor holds the run's lock (flock), without taking it for long."""
+    import fcntl
+
+    try:
+        with open(lock, "rb") as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return True
+            fcntl.flock(f, fcntl.LOCK_UN)
+            return False
+    except OSError:
+        return False
+
+
 def file_entry(p, rel):
     return {"path": rel, "kind": "file", "text": read_text(p)}
 
@@ -210,17 +255,19 @@ def git_commit():
 
 def stamped(entry, saved=None, commit=None):
     """The entry with when it was saved and from which commit, in the order a reader wants them."""
-    if entry["kind"] != "run":
+    if entry["kind"] not in ("run", "parked"):
         return entry
     saved = saved or datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-    return {"path": entry["path"], "kind": "run", "saved": saved, "commit": commit, "files": entry["files"],
-            "metrics": entry["metrics"]}
+    rest = {k: v for k, v in entry.items() if k not in ("path", "kind")}
+    return {"path": entry["path"], "kind": entry["kind"], "saved": saved, "commit": commit, **rest}
 
 
 def wanted(old, new, missing):
     """Whether new replaces old (None: not archived yet) in the archive."""
     if old is None:
         return True
+    if old["kind"] == "parked" or new["kind"] == "parked":
+        return content(old) != content(new)  # the run went on: the newer state replaces it
     if content(old) == content(new):
         return False  # the same run: keep when it was first saved
     if missing:
@@ -228,15 +275,20 @@ def wanted(old, new, missing):
     return True
 
 
-def save_paths(paths, missing=False):
-    """Archive run folders (thinned) and files (as they are); returns [(path, archive file,
-    whether it changed)]. An entry equal to the archived one is left as it is (so is its date)."""
+def save_paths(paths, missing=False, park=False):
+    """Archive run folders (thinned; with `park`, unfinished ones as they are, to resume) and
+    files (as they are); returns [(path, archive file, whether it changed)]. An entry equal to the
+    archived one is left as it is (so is its date)."""
     todo = {}
     for p in paths:
         p = pathlib.Path(p)
         rel = below_runs(p)
         f = archive_file(p)
-        if p.is_dir():
+        if park:
+            if not p.is_dir():
+                raise ArchiveError(f"{p} is not a run folder: nothing to park")
+            entry = parked_entry(p, rel)
+        elif p.is_dir():
             entry = run_entry(p, rel)
         elif p.is_file():
             entry = file_entry(p, rel)
@@ -280,6 +332,15 @@ def write_run(entry, target, source):
     tmp.mkdir(parents=True)
     for name, text in entry["files"].items():
         (tmp / name).write_bytes(text.encode("utf-8"))
+    if entry["kind"] == "parked":
+        # As it was left: hdca-farm resumes it from its checkpoint (no archive.json: it is not a
+        # finished run to report, but one to go on with).
+        (tmp / "metrics.jsonl").write_bytes(entry["metrics_text"].encode("utf-8"))
+        (tmp / "checkpoints").mkdir()
+        ckpt = entry["checkpoint"]
+        (tmp / "checkpoints" / ckpt["name"]).write_bytes(ckpt["text"].encode("utf-8"))
+        tmp.rename(target)
+        return
     metrics = entry.get("metrics")
     if metrics is not None:
         (tmp / "metrics.jsonl").write_text(metrics_text(metrics))
@@ -316,9 +377,9 @@ def restore(path, log=sys.stderr):
         chosen = [entries[p] for p in sorted(entries) if is_below(p, top)]
         for e in chosen:
             target = RUNS / e["path"]
-            if e["kind"] == "run":
+            if e["kind"] in ("run", "parked"):
                 if target.exists():
-                    if not is_finished(target):
+                    if e["kind"] == "run" and not is_finished(target):
                         print(f"runs_archive: {target} exists here unfinished; the archive has it finished "
                               f"({show(f)}): move it away to use the archived run", file=log)
                     continue
@@ -382,13 +443,22 @@ def main(argv=None):
     s.add_argument("--missing", action="store_true",
                    help="only what the archive lacks (a run: or one of its files, e.g. a new eval-100.json)")
     s.add_argument("paths", nargs="+", metavar="PATH")
+    k = sub.add_parser("park", help="archive unfinished run folders with their newest checkpoint, to resume later")
+    k.add_argument("paths", nargs="+", metavar="RUN")
     r = sub.add_parser("restore", help="recreate the archived runs below a folder of runs/ that runs/ lacks")
     r.add_argument("paths", nargs="+", metavar="PATH")
     p = sub.add_parser("pack", help="convert a format-1 archive (one folder per run, e.g. docs/runs)")
     p.add_argument("old_dir", metavar="OLD_DIR")
     args = ap.parse_args(argv)
     try:
-        if args.cmd == "save":
+        if args.cmd == "park":
+            # A study run's variant overlay goes with it (resume reads the run's own config.toml,
+            # but the study reports the variant from its overlay).
+            overlays = [o for o in {pathlib.Path(p).parent / "overlay.toml" for p in args.paths} if o.is_file()]
+            for path, f, changed in save_paths(args.paths, park=True) + save_paths(overlays, missing=True):
+                if changed:
+                    print(f"runs_archive: parked {path} in {show(f)}", file=sys.stderr)
+        elif args.cmd == "save":
             for path, f, changed in save_paths(args.paths, args.missing):
                 if changed:
                     print(f"runs_archive: saved {path} in {show(f)}", file=sys.stderr)
@@ -397,7 +467,7 @@ def main(argv=None):
                 n = restore(path)
                 if n:
                     names = ", ".join(str(show(f)) for f in archive_files_for(below_runs(path)))
-                    print(f"runs_archive: restored {n} finished run(s) below {path} from {names}", file=sys.stderr)
+                    print(f"runs_archive: restored {n} run(s) below {path} from {names}", file=sys.stderr)
         else:
             for f, n in pack(args.old_dir).items():
                 print(f"runs_archive: packed {n} entries into {show(f)}", file=sys.stderr)

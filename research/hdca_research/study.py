@@ -415,7 +415,7 @@ def restore_archived(plan):
     if archived(plan):
         n = runs_archive.restore(plan.out)
         if n:
-            print(f"study: {n} finished run(s) restored from {runs_archive.show(runs_archive.archive_file(plan.out))}",
+            print(f"study: {n} run(s) restored from {runs_archive.show(runs_archive.archive_file(plan.out))}",
                   file=sys.stderr)
 
 

@@ -196,3 +196,77 @@ class MetricKeys(unittest.TestCase):
         written = json.loads((root / "tests/data/metrics_keys.json").read_text())["keys"]
         self.assertEqual([k for k in runs_archive.METRIC_KEYS if k not in written], [])
 
+
+
+class Parked(unittest.TestCase):
+    """An unfinished run parked with its newest checkpoint comes back unfinished, as it was left,
+    so that the study resumes it; once it finishes there, saving it replaces the parked entry."""
+
+    def setUp(self):
+        self.tmp = tempfile.TemporaryDirectory()
+        base = pathlib.Path(self.tmp.name)
+        self.saved = (runs_archive.ROOT, runs_archive.RUNS, runs_archive.ARCHIVE)
+        runs_archive.ROOT, runs_archive.RUNS, runs_archive.ARCHIVE = base, base / "runs", base / "research" / "archive"
+        self.run = base / "runs" / "study" / "long" / "Humanoid" / "ars" / "seed1"
+        (self.run / "checkpoints").mkdir(parents=True)
+        (self.run / "status.json").write_text('{\n  "state": "interrupted"\n}\n')
+        (self.run / "config.toml").write_text('task = "Humanoid"\n')
+        (self.run / "policy.json").write_text(POLICY)
+        self.metrics = "".join(json.dumps(m) + "\n" for m in METRICS)  # every key, as written
+        (self.run / "metrics.jsonl").write_text(self.metrics)
+        (self.run / "checkpoints" / "iter-000001.json").write_text('{"old": 1}')
+        (self.run / "checkpoints" / "iter-000002.json").write_text('{"new": 2}')
+        (self.run.parent / "overlay.toml").write_text("[ars]\ndirections = 230\n")
+        self.file = runs_archive.ARCHIVE / "study" / "long.jsonl"
+
+    def tearDown(self):
+        runs_archive.ROOT, runs_archive.RUNS, runs_archive.ARCHIVE = self.saved
+        self.tmp.cleanup()
+
+    def test_park_restore_and_finish(self):
+        self.assertEqual(runs_archive.main(["park", str(self.run)]), 0)
+        entries = runs_archive.read_archive(self.file)[1]
+        e = entries["study/long/Humanoid/ars/seed1"]
+        self.assertEqual(e["kind"], "parked")
+        self.assertEqual(e["checkpoint"], {"name": "iter-000002.json", "text": '{"new": 2}'})
+        self.assertIn("study/long/Humanoid/ars/overlay.toml", entries)
+        # A new checkout: the run comes back as it was left, its whole metrics and the checkpoint.
+        import shutil
+
+        shutil.rmtree(runs_archive.RUNS)
+        self.assertEqual(runs_archive.restore(runs_archive.RUNS / "study" / "long"), 1)
+        self.assertEqual((self.run / "metrics.jsonl").read_text(), self.metrics)
+        self.assertEqual(sorted(p.name for p in (self.run / "checkpoints").iterdir()), ["iter-000002.json"])
+        self.assertEqual((self.run / "policy.json").read_text(), POLICY)
+        self.assertFalse((self.run / "archive.json").exists(), "a parked run is not a finished one to report")
+        self.assertFalse(runs_archive.is_finished(self.run))
+        self.assertTrue((self.run.parent / "overlay.toml").is_file())
+        # A restored folder is never overwritten by a later restore.
+        (self.run / "metrics.jsonl").write_text(self.metrics + '{"iteration": 2}\n')
+        self.assertEqual(runs_archive.restore(runs_archive.RUNS / "study" / "long"), 0)
+        # It finishes here: saving it (as the study does, --missing) replaces the parked entry.
+        (self.run / "status.json").write_text(STATUS)
+        runs_archive.save_paths([self.run], missing=True)
+        e = runs_archive.read_archive(self.file)[1]["study/long/Humanoid/ars/seed1"]
+        self.assertEqual(e["kind"], "run")
+        self.assertEqual(len(e["metrics"]["rows"]), 3)
+
+    def test_what_cannot_be_parked_is_named(self):
+        (self.run / "status.json").write_text(STATUS)
+        with self.assertRaisesRegex(runs_archive.ArchiveError, "is finished"):
+            runs_archive.save_paths([self.run], park=True)
+        (self.run / "status.json").write_text('{"state": "interrupted"}')
+        for c in (self.run / "checkpoints").iterdir():
+            c.unlink()
+        with self.assertRaisesRegex(runs_archive.ArchiveError, "no checkpoint"):
+            runs_archive.save_paths([self.run], park=True)
+        # A live supervisor holds the lock: refused until it stops.
+        import fcntl
+
+        (self.run / "checkpoints" / "iter-000003.json").write_text("{}")
+        (self.run / "live.json").write_text("{}")
+        with open(self.run / "lock", "wb") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            with self.assertRaisesRegex(runs_archive.ArchiveError, "is running"):
+                runs_archive.save_paths([self.run], park=True)
+        runs_archive.save_paths([self.run], park=True)  # stopped: parked
