@@ -456,7 +456,9 @@ fn main() -> ExitCode {
                 || e.downcast_ref::<hdca_tasks::TaskError>().is_some_and(|t| {
                     use hdca_tasks::TaskError::*;
                     matches!(t, Unknown(_) | UnknownOption { .. } | BadOption { .. } | Fit { .. })
-                });
+                })
+                || e.downcast_ref::<hdca_farm::FarmError>()
+                    .is_some_and(|f| matches!(f, hdca_farm::FarmError::SharedMemory { .. }));
             let interrupted = e
                 .downcast_ref::<hdca_farm::FarmError>()
                 .is_some_and(|f| matches!(f, hdca_farm::FarmError::Interrupted));

@@ -42,6 +42,21 @@ pub enum FarmError {
     /// [`hdca_proto::ensure_iox_root`]).
     #[error("{0}")]
     Namespace(String),
+    /// /dev/shm has less room than the run's shared memory needs.
+    #[error(
+        "/dev/shm is too small for this run: its shared memory needs {needed} more (of {reserved} reserved), and /dev/shm has {free} free. \
+         Give it more room (Docker or Podman: run with --shm-size, e.g. --shm-size=1g; Kubernetes: mount an emptyDir with \
+         medium: Memory at /dev/shm), or run fewer workers or a smaller policy",
+        needed = mib(*.needed), reserved = mib(*.reserved), free = mib(*.free)
+    )]
+    SharedMemory {
+        /// Bytes the run's segments reserve.
+        reserved: u64,
+        /// Bytes of them not backed yet, which /dev/shm must still give.
+        needed: u64,
+        /// Bytes free in /dev/shm.
+        free: u64,
+    },
     /// A worker could not be started.
     #[error("cannot start worker: {0}")]
     Spawn(String),
@@ -102,4 +117,9 @@ pub(crate) fn send_words<H: std::fmt::Debug + ZeroCopySend + Default + Copy>(
         return Err(FarmError::Undelivered);
     }
     Ok(())
+}
+
+/// Bytes as MiB for messages.
+fn mib(bytes: u64) -> String {
+    format!("{:.1} MiB", bytes as f64 / (1 << 20) as f64)
 }

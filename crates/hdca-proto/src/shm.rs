@@ -175,6 +175,38 @@ pub fn check_run_files(run_id: &str) -> Result<usize, String> {
     Ok(n)
 }
 
+/// The shared memory run `run_id`'s files in [`SHM_DIR`] reserve, and how much of it is not
+/// backed by memory yet, in bytes. iceoryx2 sizes a segment for every sample it may hold and
+/// the kernel backs its pages only as they are first written, so a /dev/shm too small for the
+/// run is not seen when the segments are made but when a message fills a page past the end: the
+/// process writing it dies of SIGBUS. Files that vanish while this looks are skipped.
+pub fn run_files_bytes(run_id: &str) -> Result<(u64, u64), String> {
+    let prefix = crate::shm_prefix(run_id);
+    let entries = std::fs::read_dir(SHM_DIR).map_err(|e| format!("cannot list {SHM_DIR}: {e}"))?;
+    let (mut reserved, mut unbacked) = (0u64, 0u64);
+    for e in entries.flatten() {
+        if !e.file_name().to_string_lossy().starts_with(&prefix) {
+            continue;
+        }
+        match std::fs::symlink_metadata(e.path()) {
+            Ok(m) => {
+                reserved += m.size();
+                unbacked += m.size().saturating_sub(m.blocks() * 512);
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(err) => return Err(format!("cannot inspect {}: {err}", e.path().display())),
+        }
+    }
+    Ok((reserved, unbacked))
+}
+
+/// Bytes free in [`SHM_DIR`] for this user.
+pub fn free_bytes() -> Result<u64, String> {
+    let st =
+        nix::sys::statvfs::statvfs(SHM_DIR).map_err(|e| format!("cannot read the free space of {SHM_DIR}: {e}"))?;
+    Ok(st.blocks_available() as u64 * st.fragment_size() as u64)
+}
+
 /// Check every file of run `run_id` this process has mapped (`/proc/self/maps`): each must still
 /// be at its name (same inode), and be this user's, closed to group and others. A mapped file
 /// that was deleted since is refused too: who owns it cannot be told any more. Returns how many

@@ -415,6 +415,47 @@ fn a_full_disk_stops_the_run_with_one_clear_message_naming_the_file() {
     assert_eq!(error.matches("No space left on device").count(), 1, "{error}");
 }
 
+/// A container's /dev/shm (Docker's default is 64 MiB) too small for the run: `start` refuses
+/// with exit 2, saying what the run needs, what there is and how to give more, and leaves nothing
+/// in /dev/shm; a run that fits starts in the same /dev/shm. Here an 8 MiB tmpfs mounted on
+/// /dev/shm in a private mount namespace (root only).
+#[test]
+fn a_dev_shm_too_small_for_the_run_is_refused_before_it_starts() {
+    if !nix::unistd::geteuid().is_root() || Command::new("unshare").arg("--version").output().is_err() {
+        eprintln!("skipping: needs root and unshare to mount a small /dev/shm");
+        return;
+    }
+    let d = tmp!("small-shm");
+    std::fs::create_dir_all(&*d).unwrap();
+    // A 300,000-parameter MLP: its policy messages alone reserve about 2.4 MB per sample.
+    std::fs::write(d.join("big.toml"), "[policy]\nkind = \"mlp\"\nhidden = 20000\n").unwrap();
+    let script = format!(
+        "mount -t tmpfs -o size=8m tmpfs /dev/shm || exit 97
+         {bin} --log-level warn start --env Hopper --workers 2 --config {d}/big.toml --max-iterations 1 --run-dir {d}/big
+         echo \"big=$?\"; echo \"left=$(ls /dev/shm | wc -l)\"
+         {bin} --log-level warn start --env Hopper --workers 2 --max-iterations 1 --run-dir {d}/small > /dev/null
+         echo \"small=$?\"",
+        d = d.display(),
+        bin = env!("CARGO_BIN_EXE_hdca-farm")
+    );
+    let o =
+        Command::new("unshare").args(["--mount", "--propagation", "private", "sh", "-c", &script]).output().unwrap();
+    let (out, err) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    if o.status.code() == Some(97) {
+        eprintln!("skipping: this machine does not allow mounting here: {err}");
+        return;
+    }
+    assert!(out.contains("big=2"), "{out}\n{err}");
+    let error = err.lines().find(|l| l.starts_with("error:")).unwrap_or_else(|| panic!("no error line: {err}"));
+    for part in ["/dev/shm is too small", "needs", "MiB free", "--shm-size", "emptyDir"] {
+        assert!(error.contains(part), "{part:?} missing: {error}");
+    }
+    assert!(out.contains("left=0"), "the refused run left files in /dev/shm: {out}");
+    assert!(!d.join("big").join("metrics.jsonl").exists() || metrics_lines(&d.join("big")) == 0);
+    assert!(out.contains("small=0"), "a run that fits did not run: {out}\n{err}");
+    assert_eq!(metrics_lines(&d.join("small")), 1);
+}
+
 #[test]
 fn ctrl_c_stops_in_process_training_cleanly_and_it_resumes() {
     let dir = tmp!("train-int");

@@ -245,7 +245,22 @@ impl LocalPool {
         let listener = results_ev.listener_builder().create().map_err(ipc("listen for result events"))?;
         let mut slots = Vec::with_capacity(n);
         for id in 0..n as u32 {
-            slots.push(create_slot(&opts, &run_id, &node, id)?);
+            slots.push(create_slot(&opts, &node, id)?);
+        }
+        // The supervisor's segments (the inboxes, sized for the policy, and the results) exist
+        // now, before any worker: they must fit. A segment's pages are backed only when first
+        // written, so a /dev/shm too small (a container's 64 MiB default) would kill a process
+        // with SIGBUS mid-run. Refused here instead, with nothing started.
+        let (reserved, needed) = shm::run_files_bytes(&run_id).map_err(FarmError::Namespace)?;
+        let free = shm::free_bytes().map_err(FarmError::Namespace)?;
+        tracing::debug!(reserved, needed, free, "the run's shared memory against /dev/shm's free space");
+        if needed > free {
+            return Err(FarmError::SharedMemory { reserved, needed, free });
+        }
+        for slot in slots.iter_mut().filter(|s| !external_slots(&opts).contains(&s.id)) {
+            let child = spawn_worker(&opts, &run_id, slot.id)?;
+            slot.pid = Some(child.id());
+            slot.child = Some(child);
         }
         let mut pool = LocalPool {
             task_code: task_code(&opts.task.name()),
@@ -354,7 +369,8 @@ pub(crate) fn external_slots(opts: &FarmOptions) -> std::ops::Range<u32> {
     opts.workers as u32..(opts.workers + opts.external) as u32
 }
 
-fn create_slot(opts: &FarmOptions, run_id: &str, node: &Node<ipc::Service>, id: u32) -> Result<Slot, FarmError> {
+/// Slot `id`'s services and ports, without its worker (started by the caller).
+fn create_slot(opts: &FarmOptions, node: &Node<ipc::Service>, id: u32) -> Result<Slot, FarmError> {
     let name = ServiceName::new(&inbox_service(id)).map_err(ipc("name an inbox service"))?;
     let inbox = node
         .service_builder(&name)
@@ -397,12 +413,11 @@ fn create_slot(opts: &FarmOptions, run_id: &str, node: &Node<ipc::Service>, id: 
         .map_err(ipc("publish to an inbox"))?;
     let notifier =
         inbox_ev.notifier_builder().default_event_id(EVENT_INBOX).create().map_err(ipc("notify an inbox"))?;
-    let child = if external_slots(opts).contains(&id) { None } else { Some(spawn_worker(opts, run_id, id)?) };
     Ok(Slot {
         id,
-        pid: child.as_ref().map(|c| c.id()),
+        pid: None,
         start_time: None,
-        child,
+        child: None,
         publisher,
         inbox,
         notifier,
