@@ -359,8 +359,9 @@ section! {
         pub interval: u64 = 5,
         /// What starts a verification: `mean-minus-std` of the current policy's rollouts
         /// reaching the target (the paper's stop rule), or their `mean`. The mean is for tasks
-        /// whose episodes differ by their draw, as Reacher's random goals do: there even a good
-        /// policy's mean − std stays far below the target that the verification asks of a mean.
+        /// whose episodes differ by their draw, as Reacher's random goals do: there a policy whose
+        /// mean is at the target has a mean − std below it, so the screen waits for a better one
+        /// than the verification asks for (on Reacher itself it changed nothing: reacher-tuning).
         pub screen: Screen = Screen::MeanMinusStd,
     }
 }
