@@ -58,7 +58,10 @@ def check_run_id(run_id, source: str) -> str:
 
 
 def log(msg: str) -> None:
-    print(f"hdca_farm.worker[{os.getpid()}]: {msg}", file=sys.stderr, flush=True)
+    # One write with its newline: unbuffered (PYTHONUNBUFFERED), print() writes the text and the
+    # newline separately, and two workers stopping together then share a line.
+    sys.stderr.write(f"hdca_farm.worker[{os.getpid()}]: {msg}\n")
+    sys.stderr.flush()
 
 
 def other_user(path: str) -> Optional[str]:
