@@ -387,11 +387,20 @@ fn a_version_2_chain_checkpoint_resumes_bit_for_bit() {
     assert_eq!(metrics_lines(&dir), 4);
 }
 
+/// Whether this process can mount filesystems in a private mount namespace (root and `unshare`);
+/// if not, says that the test mounting `what` skips.
+fn can_mount_privately(what: &str) -> bool {
+    let can = nix::unistd::geteuid().is_root() && Command::new("unshare").arg("--version").output().is_ok();
+    if !can {
+        eprintln!("skipping: needs root and unshare to mount {what}");
+    }
+    can
+}
+
 #[test]
 fn a_full_disk_stops_the_run_with_one_clear_message_naming_the_file() {
     // A 32 KiB tmpfs in a private mount namespace (it vanishes with the process): root only.
-    if !nix::unistd::geteuid().is_root() || Command::new("unshare").arg("--version").output().is_err() {
-        eprintln!("skipping: needs root and unshare to mount a tiny filesystem");
+    if !can_mount_privately("a tiny filesystem") {
         return;
     }
     let mnt = tmp!("full");
@@ -421,8 +430,7 @@ fn a_full_disk_stops_the_run_with_one_clear_message_naming_the_file() {
 /// /dev/shm in a private mount namespace (root only).
 #[test]
 fn a_dev_shm_too_small_for_the_run_is_refused_before_it_starts() {
-    if !nix::unistd::geteuid().is_root() || Command::new("unshare").arg("--version").output().is_err() {
-        eprintln!("skipping: needs root and unshare to mount a small /dev/shm");
+    if !can_mount_privately("a small /dev/shm") {
         return;
     }
     let d = tmp!("small-shm");
