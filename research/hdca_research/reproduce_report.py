@@ -5,7 +5,7 @@ and write the merged --config overlays scripts/reproduce passes to its "paper" r
     python -m hdca_research.reproduce_report --overlay OUT.toml --base A.toml [--base B.toml] [--set KEY=VALUE]
 
 Runs are the folders RUNS_DIR/<Task>-<method>-seed<S> (method: hdca-paper, hdca, ars-paper, ars,
-es, gld, or a variant name starting with the algorithm, e.g. ars-n32). A run SUCCEEDS iff its
+es, gld, cmaes, or a variant name starting with the algorithm, e.g. ars-n32). A run SUCCEEDS iff its
 status.json `verified` is an object, a verified stop (the current policy's mean - std over its M
 rollouts reached the target and V fresh episodes then averaged >= the target), within its budget
 (config.toml [stop] max-env-steps): study.verified_within_budget, the study's own rule. Its env
@@ -62,11 +62,11 @@ PAPER = {  # average training iterations (paper Tables 1 and 2); None = not in t
     LUNAR: {"hdca": "4.4 ± 0.80 (HDCA-10)", "ars": "20.8", "es": "18.4", "gld": None},
 }
 LABEL = {"hdca-paper": "HDCA (paper)", "hdca": "HDCA (ours)", "ars-paper": "ARS (paper)", "ars": "ARS", "es": "ES",
-         "gld": "GLD", "abca": "ABCA"}
-ORDER = ["hdca-paper", "hdca", "abca", "ars-paper", "ars", "es", "gld"]
+         "gld": "GLD", "cmaes": "CMA-ES", "abca": "ABCA"}
+ORDER = ["hdca-paper", "hdca", "abca", "ars-paper", "ars", "es", "gld", "cmaes"]
 # The rows scripts/reproduce runs by default (for the "not run yet" list).
-STANDARD = {t: ["hdca-paper", "hdca", "ars", "es", "gld"] for t in TASKS}
-STANDARD[LUNAR] = ["hdca-paper", "hdca", "ars-paper", "ars", "es", "gld"]
+STANDARD = {t: ["hdca-paper", "hdca", "ars", "es", "gld", "cmaes"] for t in TASKS}
+STANDARD[LUNAR] = ["hdca-paper", "hdca", "ars-paper", "ars", "es", "gld", "cmaes"]
 NAME_RE = re.compile(r"^(?P<task>[A-Za-z0-9]+)-(?P<method>.+)-seed(?P<seed>\d+)$")
 
 
@@ -513,6 +513,11 @@ def method_settings(run):
     elif algo == "gld":
         parts.append(f"{_g(cfg, 'hdca', 'candidates')} candidates, R = {_g(cfg, 'gld', 'max-radius')}, "
                      f"K = {_g(cfg, 'gld', 'radii')} radii")
+    elif algo == "cmaes":
+        pop = _g(cfg, "cmaes", "population", 0)
+        parts.append(f"population {pop or '4 + ⌊3 ln d⌋'}, σ₀ = {_g(cfg, 'cmaes', 'sigma')}, "
+                     f"{_g(cfg, 'cmaes', 'covariance', 'full')} covariance, "
+                     f"{_g(cfg, 'cmaes', 'rollouts', 1)} rollout(s) per candidate")
     shift = _g(cfg, "objective", "shift-per-step", 0.0)
     if shift:
         parts.append(f"training returns shifted by −{shift:g} per step")

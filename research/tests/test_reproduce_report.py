@@ -322,9 +322,9 @@ class DryRun(unittest.TestCase):
             self.assertFalse((out.parent / "docs").exists())
             starts = [c for c in self.commands(stdout) if "start" in c]
             dirs = {pathlib.Path(c[c.index("--run-dir") + 1]).name: c for c in starts}
-            expect = {f"Hopper-{m}-seed{s}" for m in ("hdca-paper", "hdca", "ars", "es", "gld") for s in range(1, 6)}
+            expect = {f"Hopper-{m}-seed{s}" for m in ("hdca-paper", "hdca", "ars", "es", "gld", "cmaes") for s in range(1, 6)}
             expect |= {"LunarLander-hdca-paper-seed1", "LunarLander-ars-paper-seed1"}
-            expect |= {f"LunarLander-{m}-seed{s}" for m in ("hdca", "ars", "es", "gld") for s in range(1, 4)}
+            expect |= {f"LunarLander-{m}-seed{s}" for m in ("hdca", "ars", "es", "gld", "cmaes") for s in range(1, 4)}
             self.assertEqual(set(dirs), expect)
             paper = dirs["Hopper-hdca-paper-seed2"]
             self.assertEqual(paper[paper.index("--config") + 1], str(out / "overlays" / "Hopper-hdca-paper.toml"))
@@ -332,6 +332,7 @@ class DryRun(unittest.TestCase):
             self.assertEqual(paper[paper.index("--max-env-steps") + 1], "5000000")
             self.assertNotIn("--config", dirs["Hopper-hdca-seed1"])
             self.assertNotIn("--config", dirs["Hopper-ars-seed1"])
+            self.assertEqual(dirs["Hopper-cmaes-seed1"][dirs["Hopper-cmaes-seed1"].index("--algo") + 1], "cmaes")
             lp = dirs["LunarLander-hdca-paper-seed1"]
             self.assertEqual(lp[lp.index("--candidates") + 1], "5000")
             self.assertEqual(lp[lp.index("--max-env-steps") + 1], "40000000")

@@ -63,7 +63,7 @@ struct RunArgs {
     /// Rollouts per evaluation (M >= 2).
     #[arg(long)]
     rollouts: Option<usize>,
-    /// Method: hdca, abca, or the baselines ars, es, gld.
+    /// Method: hdca, abca, or the baselines ars, es, gld, cmaes.
     #[arg(long, value_parser = algo_parser(), ignore_case = true)]
     algo: Option<Algorithm>,
 }

@@ -6,7 +6,6 @@ use crate::draws::{derive, kind};
 use crate::method::{Ctx, FirstRound};
 use crate::proposal::{EvalRequest, EvalResult, Proposal, shaped};
 use crate::report::IterationReport;
-use crate::welch::SampleStats;
 
 /// The current policy's request of a dense-method iteration (M rollouts, for reporting and the
 /// stop rule; the methods' updates do not use it).
@@ -80,7 +79,7 @@ pub(crate) fn baseline_round(
     update(ctx, &proposal, used, &mut report);
     if let Some(j) = report.best_candidate {
         // Reports carry true returns.
-        report.best_mean = SampleStats::of(&results[j as usize].returns).mean;
+        report.best_mean = mean(&results[j as usize].returns);
     }
     report
 }

@@ -21,15 +21,18 @@ pub enum Algorithm {
     Es,
     /// Gradientless descent with ball sampling (baseline).
     Gld,
+    /// CMA-ES, the covariance matrix adaptation evolution strategy (baseline).
+    Cmaes,
 }
 
 impl Algorithm {
     /// Every method, in the order the help lists them.
-    pub const ALL: [Algorithm; 5] = [Algorithm::Hdca, Algorithm::Abca, Algorithm::Ars, Algorithm::Es, Algorithm::Gld];
+    pub const ALL: [Algorithm; 6] =
+        [Algorithm::Hdca, Algorithm::Abca, Algorithm::Ars, Algorithm::Es, Algorithm::Gld, Algorithm::Cmaes];
 
     /// One of the comparison methods rather than HDCA/ABCA.
     pub fn is_baseline(self) -> bool {
-        matches!(self, Algorithm::Ars | Algorithm::Es | Algorithm::Gld)
+        matches!(self, Algorithm::Ars | Algorithm::Es | Algorithm::Gld | Algorithm::Cmaes)
     }
 
     /// The name configs, flags and run-directory names use (the serde name; a test checks).
@@ -40,6 +43,7 @@ impl Algorithm {
             Algorithm::Ars => "ars",
             Algorithm::Es => "es",
             Algorithm::Gld => "gld",
+            Algorithm::Cmaes => "cmaes",
         }
     }
 }
@@ -99,7 +103,7 @@ section! {
     #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
     #[serde(default)]
     pub struct HdcaConfig {
-        /// The method: hdca | abca | ars | es | gld.
+        /// The method: hdca | abca | ars | es | gld | cmaes.
         pub algorithm: Algorithm = Algorithm::Hdca,
         /// Search range s: perturbations are drawn from Uniform(−s, s).
         pub search_range: f64 = 0.1,
@@ -133,6 +137,8 @@ section! {
         @nested pub es: EsConfig = EsConfig::default(),
         /// GLD's hyperparameters (`algo = "gld"`; its candidates and rollouts are `[hdca]`'s).
         @nested pub gld: GldConfig = GldConfig::default(),
+        /// CMA-ES's hyperparameters (`algo = "cmaes"`).
+        @nested pub cmaes: CmaesConfig = CmaesConfig::default(),
         /// How HDCA evaluates an iteration's candidates: fixed (the paper's) | screen-confirm |
         /// chain-confirm.
         pub evaluation: Evaluation = Evaluation::Fixed,
@@ -335,6 +341,42 @@ section! {
 }
 
 section! {
+    /// `[cmaes]`: CMA-ES (Hansen 2016's tutorial defaults; [`crate::cmaes`]).
+    #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(default)]
+    pub struct CmaesConfig {
+        /// The initial step size σ₀: the first candidates are θ + σ₀·N(0, I).
+        pub sigma: f64 = 0.1,
+        /// Candidates per iteration λ; 0: the default 4 + ⌊3 ln d⌋ for d parameters.
+        pub population: usize = 0,
+        /// full (d² entries, an eigendecomposition every few iterations; at most 2,000
+        /// parameters) | diagonal (separable CMA-ES, Ros and Hansen 2008: d entries, for large
+        /// policies such as Humanoid's).
+        pub covariance: Covariance = Covariance::Full,
+        /// Rollouts per candidate, averaged into its fitness.
+        pub rollouts: usize = 1,
+    }
+}
+
+/// The covariance CMA-ES learns ([`CmaesConfig::covariance`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Covariance {
+    /// A full d × d matrix.
+    #[default]
+    Full,
+    /// Its diagonal only (separable CMA-ES).
+    Diagonal,
+}
+
+impl CmaesConfig {
+    /// The population λ for `d` parameters.
+    pub fn population_for(&self, d: usize) -> usize {
+        if self.population > 0 { self.population } else { 4 + (3.0 * (d.max(1) as f64).ln()) as usize }
+    }
+}
+
+section! {
     /// `[objective]`: the training objective, what tests and updates see. Reports always use the
     /// true return.
     #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -438,6 +480,28 @@ impl HdcaConfig {
         }
         if self.algorithm == Algorithm::Gld && (g.radii == 0 || g.max_radius <= 0.0) {
             return bad("gld.radii", "GLD needs at least one radius and max-radius > 0".into());
+        }
+        let cm = &self.cmaes;
+        if self.algorithm == Algorithm::Cmaes {
+            if !(cm.sigma.is_finite() && cm.sigma > 0.0) {
+                return bad("cmaes.sigma", format!("must be a positive number, got {}", cm.sigma));
+            }
+            if cm.population_for(dim) < 2 {
+                return bad("cmaes.population", "must be at least 2 (the best half is recombined)".into());
+            }
+            if cm.rollouts == 0 {
+                return bad("cmaes.rollouts", "must be at least 1".into());
+            }
+            if cm.covariance == Covariance::Full && dim > limits::MAX_FULL_COVARIANCE {
+                return bad(
+                    "cmaes.covariance",
+                    format!(
+                        "\"full\" keeps a {dim} × {dim} matrix for this policy; the limit is {} parameters: \
+                         use covariance = \"diagonal\" (separable CMA-ES)",
+                        limits::MAX_FULL_COVARIANCE
+                    ),
+                );
+            }
         }
         // Screen-confirm and its geometry are HDCA's; the other methods ignore them, so one task
         // config serves every `--algo`.
@@ -561,7 +625,7 @@ impl HdcaConfig {
     /// before a run starts, rather than an allocation failure or an overflow inside one.
     fn check_sizes(&self) -> Result<(), CoreError> {
         use limits::*;
-        let sizes: [(&'static str, usize, usize); 11] = [
+        let sizes: [(&'static str, usize, usize); 13] = [
             ("candidates", self.candidates, MAX_CANDIDATES),
             ("rollouts", self.rollouts, MAX_ROLLOUTS),
             ("screen.rollouts", self.screen.rollouts, MAX_ROLLOUTS),
@@ -572,6 +636,8 @@ impl HdcaConfig {
             ("ars.directions", self.ars.directions, MAX_CANDIDATES),
             ("es.pairs", self.es.pairs, MAX_CANDIDATES),
             ("gld.radii", self.gld.radii, MAX_RADII),
+            ("cmaes.population", self.cmaes.population, MAX_CANDIDATES),
+            ("cmaes.rollouts", self.cmaes.rollouts, MAX_ROLLOUTS),
             ("block-size", self.block_size, MAX_PARAMS),
         ];
         for (key, value, max) in sizes {
@@ -584,6 +650,7 @@ impl HdcaConfig {
             self.candidates.saturating_add(1).saturating_mul(self.rollouts),
             self.ars.directions.saturating_mul(2).saturating_mul(self.rollouts),
             self.es.pairs.saturating_mul(2).saturating_mul(self.rollouts),
+            self.cmaes.population.saturating_mul(self.cmaes.rollouts),
         ];
         if let Some(&n) = per_round.iter().find(|&&n| n > MAX_ROLLOUTS_PER_ITERATION) {
             return Err(CoreError::Config {
@@ -615,4 +682,7 @@ pub mod limits {
     pub const MAX_ROLLOUTS_PER_ITERATION: usize = 10_000_000;
     /// Policy parameters.
     pub const MAX_PARAMS: usize = 10_000_000;
+    /// Policy parameters of CMA-ES with a full covariance (its matrix and the decomposed copy a
+    /// checkpoint holds are d² numbers; 2,000 parameters make 4 million).
+    pub const MAX_FULL_COVARIANCE: usize = 2_000;
 }

@@ -1,5 +1,5 @@
 //! The pure core of hdca-farm: the HDCA and ABCA optimizers (the paper's fixed evaluation, and the
-//! screen-confirm and chain-confirm modes), the baselines ARS, ES and GLD, the Welch and paired
+//! screen-confirm and chain-confirm modes), the baselines ARS, ES, GLD and CMA-ES, the Welch and paired
 //! tests they rest on, counter-based seeding and mergeable observation statistics.
 //!
 //! This crate does no IO, starts no processes and reads no clock; it knows nothing of MuJoCo or
@@ -53,6 +53,7 @@ mod method;
 pub mod ars;
 mod baseline;
 pub mod chain;
+pub mod cmaes;
 pub mod confirm;
 pub mod es;
 pub mod gld;
@@ -66,9 +67,10 @@ pub mod optimizer;
 pub mod state;
 
 pub use chain::ChainState;
+pub use cmaes::CmaesState;
 pub use config::{
-    Algorithm, ArsConfig, ChainConfig, Correction, EsConfig, Evaluation, FirstLayer, Geometry, GldConfig, HdcaConfig,
-    Objective, Screen, ScreenConfig, Termination, VerifyConfig,
+    Algorithm, ArsConfig, ChainConfig, CmaesConfig, Correction, Covariance, EsConfig, Evaluation, FirstLayer, Geometry,
+    GldConfig, HdcaConfig, Objective, Screen, ScreenConfig, Termination, VerifyConfig,
 };
 pub use dense::{DenseNoise, dense_noise};
 pub use error::CoreError;

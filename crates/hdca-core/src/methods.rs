@@ -4,6 +4,7 @@
 
 use crate::ars::Ars;
 use crate::chain::ChainConfirm;
+use crate::cmaes::Cmaes;
 use crate::config::{Algorithm, HdcaConfig};
 use crate::error::CoreError;
 use crate::es::Es;
@@ -23,6 +24,7 @@ pub(crate) enum AnyMethod {
     Ars(Ars),
     Es(Es),
     Gld(Gld),
+    Cmaes(Cmaes),
 }
 
 /// `$body` with `$m` bound to the method, whichever it is.
@@ -35,6 +37,7 @@ macro_rules! each {
             AnyMethod::Ars($m) => $body,
             AnyMethod::Es($m) => $body,
             AnyMethod::Gld($m) => $body,
+            AnyMethod::Cmaes($m) => $body,
         }
     };
 }
@@ -51,6 +54,7 @@ impl AnyMethod {
             MethodState::Ars if config.algorithm == Algorithm::Ars => AnyMethod::Ars(Ars::new(config)),
             MethodState::Es(s) if config.algorithm == Algorithm::Es => AnyMethod::Es(Es::new(config, s)),
             MethodState::Gld if config.algorithm == Algorithm::Gld => AnyMethod::Gld(Gld::new(config)),
+            MethodState::Cmaes(s) if config.algorithm == Algorithm::Cmaes => AnyMethod::Cmaes(Cmaes::new(config, s)),
             other => {
                 return Err(CoreError::State(format!(
                     "the state holds a {} method's state, and its config runs {}",
@@ -77,6 +81,7 @@ impl HdcaConfig {
             Algorithm::Ars => &[Ars::READS],
             Algorithm::Es => &[Es::READS],
             Algorithm::Gld => &[Gld::READS],
+            Algorithm::Cmaes => &[Cmaes::READS],
             Algorithm::Abca => &[Search::READS, Fixed::READS],
             Algorithm::Hdca if self.screening() => &[Search::READS, ScreenConfirm::READS],
             Algorithm::Hdca if self.chaining() => &[ChainConfirm::READS],
@@ -126,6 +131,7 @@ impl Method for AnyMethod {
             AnyMethod::Ars(_) => MethodState::Ars,
             AnyMethod::Es(m) => MethodState::Es(m.state()),
             AnyMethod::Gld(_) => MethodState::Gld,
+            AnyMethod::Cmaes(m) => MethodState::Cmaes(m.state()),
         }
     }
 }

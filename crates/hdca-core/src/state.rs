@@ -11,6 +11,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::chain::ChainState;
+use crate::cmaes::CmaesState;
 use crate::config::{Algorithm, HdcaConfig};
 use crate::es::{AdamState, EsState};
 use crate::hdca::FixedState;
@@ -79,6 +80,8 @@ pub enum MethodState {
     Es(EsState),
     /// GLD: nothing.
     Gld,
+    /// CMA-ES: σ, the evolution paths and the covariance.
+    Cmaes(CmaesState),
 }
 
 impl MethodState {
@@ -91,6 +94,7 @@ impl MethodState {
             Algorithm::Ars => "ars",
             Algorithm::Es => "es",
             Algorithm::Gld => "gld",
+            Algorithm::Cmaes => "cmaes",
         }
     }
 
@@ -108,6 +112,7 @@ impl MethodState {
             MethodState::Ars => "ars",
             MethodState::Es(_) => "es",
             MethodState::Gld => "gld",
+            MethodState::Cmaes(_) => "cmaes",
         }
     }
 
@@ -123,6 +128,7 @@ impl MethodState {
             "fixed" => MethodState::Fixed(FixedState { radius, last_step, carried_returns }),
             "ars" => MethodState::Ars,
             "es" => MethodState::Es(EsState { adam }),
+            "cmaes" => MethodState::Cmaes(CmaesState::default()),
             _ => MethodState::Gld,
         }
     }

@@ -1,4 +1,4 @@
-//! The baselines (ARS, ES, GLD) improve the synthetic quadratic, and stay reproducible.
+//! The baselines (ARS, ES, GLD, CMA-ES) improve the synthetic quadratic, and stay reproducible.
 
 use hdca_core::synthetic::NoisyQuadratic;
 use hdca_core::{Algorithm, Hdca, HdcaConfig, Optimizer, Termination};
@@ -43,7 +43,7 @@ fn run(algorithm: Algorithm, seed: u64) -> (f64, f64, Vec<u64>) {
 
 #[test]
 fn every_baseline_improves_the_quadratic_reproducibly() {
-    for algo in [Algorithm::Ars, Algorithm::Es, Algorithm::Gld] {
+    for algo in [Algorithm::Ars, Algorithm::Es, Algorithm::Gld, Algorithm::Cmaes] {
         let (start, end, bits) = run(algo, 3);
         eprintln!("{algo}: f from {start:.3} to {end:.3}");
         assert!(end > start * 0.25, "{algo} went from {start} to {end}");

@@ -731,6 +731,7 @@ fn unread(hdca: &HdcaConfig, user: Option<&Layer>, flags: &Layer, below: &toml::
         "ars" => Some(Algorithm::Ars),
         "es" => Some(Algorithm::Es),
         "gld" => Some(Algorithm::Gld),
+        "cmaes" => Some(Algorithm::Cmaes),
         "hdca" | "screen" | "chain" | "geometry" => Some(Algorithm::Hdca),
         _ => None,
     };

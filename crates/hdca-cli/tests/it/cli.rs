@@ -147,7 +147,7 @@ fn every_method_improves_swimmer_from_zero_in_a_test_sized_run() {
     let d = tmp_dir!("methods");
     let ars = d.join("ars.toml");
     std::fs::write(&ars, "[ars]\ndirections = 8\ntop = 4\nnoise = 0.03\nstep-size = 0.02\n[es]\npairs = 8\n").unwrap();
-    for algo in ["hdca", "abca", "ars", "es", "gld"] {
+    for algo in ["hdca", "abca", "ars", "es", "gld", "cmaes"] {
         let dir = d.join(algo);
         let mut c = bin();
         c.args(["--log-level", "warn", "train", "--env", "Swimmer", "--algo", algo, "--max-iterations", "10"]);

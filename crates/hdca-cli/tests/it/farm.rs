@@ -173,8 +173,9 @@ fn corrected_variants_run_on_the_farm_with_identical_bytes() {
 
 #[test]
 fn dense_baseline_jobs_give_identical_bytes_on_the_farm() {
-    // ES and GLD send dense perturbations as (seed, scale): the workers regenerate them.
-    for algo in ["es", "gld"] {
+    // ES and GLD send dense perturbations as (seed, scale): the workers regenerate them. CMA-ES
+    // sends each candidate's σ·B·D·z as deltas of every coordinate.
+    for algo in ["es", "gld", "cmaes"] {
         let mut out = Vec::new();
         for (cmd, name) in [(vec!["start", "--workers", "2"], "w2"), (vec!["train"], "inproc")] {
             let dir = tmp!(&format!("dense-{algo}-{name}"));
