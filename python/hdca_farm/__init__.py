@@ -2,7 +2,8 @@
 
 The API (``api``): ``load_policy(path)`` gives a callable numpy policy (``.obs_dim``,
 ``.act_dim``, ``.task``, ``.gym_id``, ``.reset(env, seed)``), ``eval_seeds(seed, episodes)`` the
-episodes ``hdca-farm eval`` runs, and ``read_metrics(run_dir)`` a run's iterations as dicts. See
+episodes ``hdca-farm eval`` runs, ``read_metrics(run_dir)`` a run's iterations as dicts, and
+``export_onnx(run_or_policy, out)`` the policy as an ONNX model (through ``hdca-farm export``). See
 python/examples/evaluate_in_gymnasium.py.
 
 A worker attaches to a running supervisor over iceoryx2 and evaluates jobs (policy
@@ -13,8 +14,8 @@ Modules: ``proto`` (messages, byte for byte the Rust ones), ``policy`` (the nump
 of the policy file), ``envs`` (building and describing environments), ``worker`` (the loop).
 """
 
-from .api import LoadedPolicy, eval_seeds, load_policy, read_metrics
+from .api import LoadedPolicy, eval_seeds, export_onnx, load_policy, read_metrics
 
-__all__ = ["LoadedPolicy", "eval_seeds", "load_policy", "read_metrics"]
+__all__ = ["LoadedPolicy", "eval_seeds", "export_onnx", "load_policy", "read_metrics"]
 
 __version__ = "0.1.0"

@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
+import subprocess
 from pathlib import Path
 from typing import Any, Callable, Optional, Union
 
@@ -120,6 +122,32 @@ def load_policy(path: PathLike) -> LoadedPolicy:
         return LoadedPolicy(doc, p)
     except (KeyError, TypeError) as e:
         raise ValueError(f"{p}: a malformed policy file ({type(e).__name__}: {e})") from None
+
+
+def _binary(binary: Optional[PathLike]) -> str:
+    """The hdca-farm binary: ``binary``, else $HDCA_FARM_BIN, else ``hdca-farm`` on PATH, else
+    this checkout's release build (what ``scripts/hdca-farm`` builds)."""
+    repo_build = Path(__file__).resolve().parents[2] / "target" / "release" / "hdca-farm"
+    for candidate in (binary, os.environ.get("HDCA_FARM_BIN"), shutil.which("hdca-farm"), repo_build):
+        if candidate and Path(candidate).is_file():
+            return str(candidate)
+    raise FileNotFoundError(
+        "no hdca-farm binary: pass binary=..., set HDCA_FARM_BIN, put hdca-farm on PATH, "
+        f"or build this checkout's ({repo_build}: cargo build --release -p hdca-cli)"
+    )
+
+
+def export_onnx(source: PathLike, out: PathLike, *, best: bool = False, binary: Optional[PathLike] = None) -> Path:
+    """Write the policy of ``source`` (a run directory, or a policy file) as an ONNX model at
+    ``out``, through ``hdca-farm export SOURCE --onnx OUT``: input ``obs`` [batch, obs_dim], output
+    ``action`` [batch, act_dim], both float64, with the observation normalisation, the layers,
+    the tanh and the clipping to the action bounds in the graph. ``best`` exports a run's
+    best.json. Returns ``out``; a refusal raises ValueError with hdca-farm's message."""
+    cmd = [_binary(binary), "export", str(source), "--onnx", str(out)] + (["--best"] if best else [])
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise ValueError(done.stderr.strip() or f"hdca-farm export exited with {done.returncode}")
+    return Path(out)
 
 
 def eval_seeds(seed: int, episodes: int) -> list[int]:

@@ -1,8 +1,10 @@
-"""The public Python API (python/hdca_farm/api.py): load_policy, eval_seeds, read_metrics. The
+"""The public Python API (python/hdca_farm/api.py): load_policy, eval_seeds, read_metrics,
+export_onnx. The
 end-to-end check that the example gets `hdca-farm eval`'s returns bit for bit is in
 crates/hdca-cli/tests/it/results.rs."""
 
 import json
+import os
 import pathlib
 import tempfile
 import unittest
@@ -12,6 +14,11 @@ import numpy as np
 from hdca_farm.draws import derive
 
 LUNAR = "gym:LunarLanderContinuous-v3"
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+# The binary export_onnx runs: $HDCA_FARM_BIN, else the build scripts/test has just made.
+BINARY = os.environ.get("HDCA_FARM_BIN") or next(
+    (str(p) for p in (ROOT / "target/debug/hdca-farm", ROOT / "target/release/hdca-farm") if p.is_file()), None
+)
 
 
 def policy_doc(task: str, obs: int, act: int, norm: bool = False) -> dict:
@@ -120,3 +127,27 @@ class MetricsKeys(unittest.TestCase):
         table = doc[doc.index("## metrics.jsonl") :].split("\n## ")[0]
         missing = [k for k in keys if f"`{k}`" not in table]
         self.assertEqual(missing, [], "keys of metrics.jsonl that docs/formats.md does not document")
+
+
+@unittest.skipIf(BINARY is None, "no hdca-farm binary built (scripts/test builds target/debug/hdca-farm first)")
+class ExportOnnx(unittest.TestCase):
+    def test_the_onnx_model_computes_the_numpy_policy(self):
+        import onnxruntime as ort
+
+        with tempfile.TemporaryDirectory() as tmp:
+            doc = policy_doc("Hopper", 11, 3, norm=True)
+            (pathlib.Path(tmp) / "p.json").write_text(json.dumps(doc))
+            out = hdca_farm.export_onnx(pathlib.Path(tmp) / "p.json", pathlib.Path(tmp) / "p.onnx", binary=BINARY)
+            obs = np.random.default_rng(1).normal(size=(500, 11)) * 5
+            actions = ort.InferenceSession(str(out)).run(None, {"obs": obs})[0]
+            policy = hdca_farm.load_policy(pathlib.Path(tmp) / "p.json")
+            expected = np.stack([policy(o) for o in obs])
+            self.assertLess(np.max(np.abs(actions - expected)), 1e-12)
+            self.assertTrue(np.any(np.abs(expected) == 1.0), "some actions are clipped")
+
+    def test_a_refusal_raises_with_the_binarys_message(self):
+        with tempfile.TemporaryDirectory() as tmp:
+            bad = pathlib.Path(tmp) / "bad.json"
+            bad.write_text("{}")
+            with self.assertRaisesRegex(ValueError, "bad.json"):
+                hdca_farm.export_onnx(bad, pathlib.Path(tmp) / "x.onnx", binary=BINARY)

@@ -177,13 +177,18 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Write a run's current policy (or its best with --best) to a policy file.
+    /// Write a run's current policy (or its best with --best) to a policy file (--out), or as
+    /// an ONNX model (--onnx): float64 observations to actions, normalisation and clipping
+    /// included.
     Export {
-        /// The run directory.
+        /// The run directory, or a policy file.
         run_dir: PathBuf,
-        /// Output file.
+        /// Output policy file.
+        #[arg(long, required_unless_present = "onnx")]
+        out: Option<PathBuf>,
+        /// Output ONNX model (input `obs` [batch, obs_dim], output `action` [batch, act_dim]).
         #[arg(long)]
-        out: PathBuf,
+        onnx: Option<PathBuf>,
         /// Export best.json instead of policy.json.
         #[arg(long)]
         best: bool,
@@ -363,12 +368,35 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             quiet_broken_pipe();
             runs::run(&dir, json)
         }
-        Command::Export { run_dir, out, best } => {
-            let dir = RunDir::at(&run_dir);
-            let src = if best { dir.best() } else { dir.policy() };
+        Command::Export { run_dir, out, onnx, best } => {
+            let src = if run_dir.is_file() {
+                if best {
+                    return Err(
+                        UserError(format!("--best picks a run's best.json; {} is a file", run_dir.display())).into()
+                    );
+                }
+                run_dir.clone()
+            } else {
+                let dir = RunDir::at(&run_dir);
+                if best { dir.best() } else { dir.policy() }
+            };
             let doc = hdca_policy::PolicyFile::read(&src).map_err(|e| UserError(e.to_string()))?;
-            doc.write(&out)?;
-            eprintln!("wrote {} ({} policy for {})", out.display(), if best { "best" } else { "current" }, doc.task);
+            let which = if best { "best" } else { "current" };
+            if let Some(out) = out {
+                doc.write(&out)?;
+                eprintln!("wrote {} ({which} policy for {})", out.display(), doc.task);
+            }
+            if let Some(path) = onnx {
+                let model = hdca_policy::onnx::to_onnx(&doc);
+                hdca_run::write_atomic(&path, &model)?;
+                eprintln!(
+                    "wrote {} (ONNX, {which} policy for {}: obs [batch, {}] -> action [batch, {}], float64)",
+                    path.display(),
+                    doc.task,
+                    doc.obs_dim,
+                    doc.act_dim
+                );
+            }
             Ok(())
         }
         Command::Plot { run_dirs, out, x, group } => plot::run(&run_dirs, &out, &x, group),

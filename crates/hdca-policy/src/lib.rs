@@ -1,6 +1,6 @@
 //! Policies for hdca-farm: a linear map or a one-hidden-layer tanh MLP over (optionally
 //! normalised) observations, with actions clipped to the task's bounds, plus the JSON policy
-//! file format.
+//! file format and its export to ONNX ([`onnx`]).
 //!
 //! Parameters live in one flat `Vec<f64>` (that is what the optimizer perturbs). Layout, each
 //! matrix row-major (row = output unit):
@@ -21,6 +21,7 @@
 //! ```
 
 mod file;
+pub mod onnx;
 
 pub use file::{
     MAX_POLICY_FILE_BYTES, POLICY_FORMAT, POLICY_FORMAT_VERSION, PolicyFile, PolicyFileError, PolicyLayer, StoredNorm,

@@ -1,16 +1,6 @@
 //! The hdca-farm binary end to end: training, eval, and clear errors for bad input.
 
-use std::process::{Command, Output};
-
 use crate::common::*;
-
-fn run(cmd: &mut Command) -> Output {
-    cmd.output().expect("spawn hdca-farm")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
 
 #[test]
 fn hdca_improves_swimmer_from_zero_in_a_few_small_iterations() {
@@ -85,14 +75,6 @@ fn config_prints_what_a_run_writes() {
     let o = run(bin().args(["config", "--explain", "--env", "Hopper"]));
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(String::from_utf8(o.stdout).unwrap().contains("| `hdca.candidates` | integer | `64` |"));
-}
-
-fn assert_user_error(o: &Output, needles: &[&str]) {
-    assert_eq!(o.status.code(), Some(2), "expected exit 2, got {:?}: {}", o.status.code(), stderr(o));
-    let e = stderr(o);
-    for n in needles {
-        assert!(e.contains(n), "error should mention {n:?}: {e}");
-    }
 }
 
 #[test]

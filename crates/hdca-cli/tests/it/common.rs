@@ -3,7 +3,7 @@
 use std::ffi::OsStr;
 use std::ops::Deref;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command};
+use std::process::{Child, Command, Output};
 use std::time::{Duration, Instant};
 
 /// The hdca-farm binary under test.
@@ -157,4 +157,23 @@ pub fn cpu_seconds(pid: u32) -> f64 {
     let ticks: f64 = fields[11].parse::<f64>().unwrap() + fields[12].parse::<f64>().unwrap();
     // SAFETY: sysconf has no preconditions.
     ticks / unsafe { nix::libc::sysconf(nix::libc::_SC_CLK_TCK) } as f64
+}
+
+/// The output of `cmd` (a binary that could not start fails the test).
+pub fn run(cmd: &mut Command) -> Output {
+    cmd.output().expect("spawn hdca-farm")
+}
+
+/// A command's stderr as text.
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// `o` is a user error: exit 2, and a message that mentions each of `needles`.
+pub fn assert_user_error(o: &Output, needles: &[&str]) {
+    assert_eq!(o.status.code(), Some(2), "expected exit 2, got {:?}: {}", o.status.code(), stderr(o));
+    let e = stderr(o);
+    for n in needles {
+        assert!(e.contains(n), "error should mention {n:?}: {e}");
+    }
 }

@@ -6,6 +6,7 @@
 mod common;
 
 mod cli;
+mod export;
 mod farm;
 mod faults;
 mod hostile;

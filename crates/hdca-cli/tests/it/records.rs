@@ -4,14 +4,10 @@
 //! moment of startup.
 
 use std::path::Path;
-use std::process::{Output, Stdio};
+use std::process::Stdio;
 use std::time::Duration;
 
 use crate::common::*;
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
 
 /// The bytes of every file in a run directory (checkpoints included), by name.
 fn snapshot(dir: &Path) -> Vec<(String, Vec<u8>)> {

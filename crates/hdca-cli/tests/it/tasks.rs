@@ -4,23 +4,11 @@
 //! by a Rust and a Python worker (the Python twin gets the same keywords), and resumed.
 
 use std::path::Path;
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Child, Command, Stdio};
 
 use hdca_tasks::TaskId;
 
 use crate::common::*;
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn assert_user_error(o: &Output, needles: &[&str]) {
-    assert_eq!(o.status.code(), Some(2), "expected exit 2, got {:?}: {}", o.status.code(), stderr(o));
-    let e = stderr(o);
-    for n in needles {
-        assert!(e.contains(n), "error should mention {n:?}: {e}");
-    }
-}
 
 /// The registry is the one list: a task missing from `--help`, the README's task list or
 /// native_tasks.json (whose full content hdca-farm's own test checks) fails here.
