@@ -122,24 +122,52 @@ fn policy_of_wrong_dimensions_or_format_is_refused() {
     assert_user_error(&run(bin().args(["eval", "--env", "Swimmer", "--policy"]).arg(&junk)), &["layer 0 weight"]);
 }
 
-#[test]
-fn every_method_improves_swimmer_from_zero_in_a_test_sized_run() {
-    // ARS's published Swimmer setting (N = 1, b = 1) is too noisy for 10 iterations; the test
-    // uses a test-sized N = 8, b = 4, 8 ES pairs and 8 candidates. The rest is the default config.
-    let d = tmp_dir!("methods");
+/// `algo` improves Swimmer from a zero policy in 10 iterations. ARS's published Swimmer setting
+/// (N = 1, b = 1) is too noisy for that; the test uses a test-sized N = 8, b = 4, 8 ES pairs and
+/// 8 candidates. The rest is the default config. One test per method, so they run in parallel.
+fn improves_swimmer_from_zero_in_a_test_sized_run(algo: &str) {
+    let d = tmp_dir!(&format!("methods-{algo}"));
     let ars = d.join("ars.toml");
     std::fs::write(&ars, "[ars]\ndirections = 8\ntop = 4\nnoise = 0.03\nstep-size = 0.02\n[es]\npairs = 8\n").unwrap();
-    for algo in ["hdca", "abca", "ars", "es", "gld", "cmaes"] {
-        let dir = d.join(algo);
-        let mut c = bin();
-        c.args(["--log-level", "warn", "train", "--env", "Swimmer", "--algo", algo, "--max-iterations", "10"]);
-        c.args(["--candidates", "8", "--config"]).arg(&ars);
-        let o = run(c.arg("--run-dir").arg(&dir));
-        assert!(o.status.success(), "{algo}: {}", stderr(&o));
-        let m = metrics(&dir);
-        let (first, last) = (m[0]["mean"].as_f64().unwrap(), m.last().unwrap()["mean"].as_f64().unwrap());
-        assert!(last > first + 20.0, "{algo}: Swimmer went from {first} to {last}");
-    }
+    let dir = d.join(algo);
+    let mut c = bin();
+    c.args(["--log-level", "warn", "train", "--env", "Swimmer", "--algo", algo, "--max-iterations", "10"]);
+    c.args(["--candidates", "8", "--config"]).arg(&ars);
+    let o = run(c.arg("--run-dir").arg(&dir));
+    assert!(o.status.success(), "{algo}: {}", stderr(&o));
+    let m = metrics(&dir);
+    let (first, last) = (m[0]["mean"].as_f64().unwrap(), m.last().unwrap()["mean"].as_f64().unwrap());
+    assert!(last > first + 20.0, "{algo}: Swimmer went from {first} to {last}");
+}
+
+#[test]
+fn hdca_improves_swimmer_from_zero_in_a_test_sized_run() {
+    improves_swimmer_from_zero_in_a_test_sized_run("hdca");
+}
+
+#[test]
+fn abca_improves_swimmer_from_zero_in_a_test_sized_run() {
+    improves_swimmer_from_zero_in_a_test_sized_run("abca");
+}
+
+#[test]
+fn ars_improves_swimmer_from_zero_in_a_test_sized_run() {
+    improves_swimmer_from_zero_in_a_test_sized_run("ars");
+}
+
+#[test]
+fn es_improves_swimmer_from_zero_in_a_test_sized_run() {
+    improves_swimmer_from_zero_in_a_test_sized_run("es");
+}
+
+#[test]
+fn gld_improves_swimmer_from_zero_in_a_test_sized_run() {
+    improves_swimmer_from_zero_in_a_test_sized_run("gld");
+}
+
+#[test]
+fn cmaes_improves_swimmer_from_zero_in_a_test_sized_run() {
+    improves_swimmer_from_zero_in_a_test_sized_run("cmaes");
 }
 
 #[test]
