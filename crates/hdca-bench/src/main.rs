@@ -2,6 +2,7 @@
 //! same invocation. The farm's workers are the `hdca-farm` binary next to this one (its hidden
 //! `worker` subcommand); the no-IPC loops are this binary's hidden `loop` subcommand.
 
+mod api;
 mod bench;
 #[cfg(feature = "remote")]
 mod remote;
@@ -52,6 +53,24 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         offset: u64,
     },
+    /// The Rust side of `scripts/bench --python-api`: `Farm::evaluate` on the jobs of a Python
+    /// `hdca_farm.Farm.evaluate` loop (started by python/hdca_farm/bench_api.py).
+    #[command(hide = true)]
+    ApiJobs {
+        #[arg(long)]
+        env: String,
+        #[arg(long)]
+        workers: usize,
+        /// MLP hidden units; 0: a linear policy.
+        #[arg(long, default_value_t = 0)]
+        hidden: usize,
+        #[arg(long)]
+        thetas: PathBuf,
+        #[arg(long)]
+        seeds: PathBuf,
+        #[arg(long)]
+        batches: usize,
+    },
     /// Across hosts: latency, jobs/s and scaling of a head and an agent in two namespace hosts
     /// (the `remote` build; needs root).
     #[cfg(feature = "remote")]
@@ -79,6 +98,9 @@ fn farm_exe() -> anyhow::Result<PathBuf> {
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Some(Command::Loop { env, seconds, offset }) => bench::run_loop(env.parse()?, seconds, offset),
+        Some(Command::ApiJobs { env, workers, hidden, thetas, seeds, batches }) => {
+            api::run(&farm_exe()?, &env, workers, hidden, &thetas, &seeds, batches)
+        }
         #[cfg(feature = "remote")]
         Some(Command::Remote) => remote::run(&farm_exe()?, cli.seconds, cli.reps),
         #[cfg(feature = "remote")]
