@@ -33,19 +33,21 @@ _native: Any = None
 
 
 def _load_native() -> Any:
-    """Import hdca_farm_native, with the provisioned libmujoco loaded first (the module links it,
-    and its installed copy has no path to it)."""
+    """Import hdca_farm_native. A wheel of it carries libmujoco; the editable build of
+    ``scripts/provision --python-api`` links the checkout's, which is loaded first when the
+    module cannot find it on its own."""
     global _native
     if _native is None:
-        if _MUJOCO.is_file():
-            ctypes.CDLL(str(_MUJOCO), mode=ctypes.RTLD_GLOBAL)
         try:
             import hdca_farm_native
-        except ImportError as e:
-            raise ImportError(
-                f"hdca_farm.Farm needs its native module ({e}): build it into this venv with "
-                "`scripts/provision --python-api`"
-            ) from None
+        except ImportError as first:
+            if "libmujoco" not in str(first) or not _MUJOCO.is_file():
+                raise ImportError(
+                    f"hdca_farm.Farm needs its native module ({first}): build it into this venv with "
+                    "`scripts/provision --python-api`"
+                ) from None
+            ctypes.CDLL(str(_MUJOCO), mode=ctypes.RTLD_GLOBAL)
+            import hdca_farm_native
         _native = hdca_farm_native
     return _native
 
@@ -290,5 +292,5 @@ class Farm:
         self.close()
 
     def __repr__(self) -> str:
-        state = "closed" if self.closed else f"{self.workers} workers"
+        state = "closed" if self.closed else f"{self.workers} worker{'' if self.workers == 1 else 's'}"
         return f"Farm(task={self.task!r}, dim={self.dim}, {state})"
