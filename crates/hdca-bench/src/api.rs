@@ -5,7 +5,7 @@
 use std::path::Path;
 use std::time::Instant;
 
-use hdca_core::{EvalRequest, Proposal};
+use hdca_core::Proposal;
 use hdca_farm::{Farm, FarmOptions};
 use hdca_policy::Architecture;
 use hdca_tasks::TaskRef;
@@ -43,22 +43,12 @@ pub fn run(
         "{} seeds do not split among {n} policies",
         seeds.len()
     );
-    let rollouts = seeds.len() / n;
     let opts = FarmOptions { min_ready: workers, ..FarmOptions::new(task, spec, workers, exe.to_path_buf()) };
     let mut farm = Farm::start(opts)?;
     farm.wait_for_workers()?;
     let (mut steps, start) = (0u64, Instant::now());
     for b in 0..batches {
-        let evals = (0..n)
-            .map(|k| EvalRequest {
-                index: k as u32,
-                deltas: values[k * d..(k + 1) * d].to_vec(),
-                seeds: seeds[k * rollouts..(k + 1) * rollouts].to_vec(),
-                noise: None,
-                block: vec![],
-            })
-            .collect();
-        let p = Proposal { iteration: b as u64, block: (0..d as u32).collect(), evals, confirmation: false };
+        let p = Proposal::of_policies(b as u64, d, &values, &seeds);
         let results = farm.evaluate(&p, &vec![0.0; d], None)?;
         steps += results.iter().flat_map(|r| &r.steps).sum::<u64>();
     }

@@ -50,6 +50,30 @@ pub struct Proposal {
     pub confirmation: bool,
 }
 
+impl Proposal {
+    /// The evaluation of whole policies rather than perturbations: policy k is `thetas[k·dim ..
+    /// (k+1)·dim]`, rolled out on `seeds[k·r .. (k+1)·r]` (r = seeds per policy), as a full-block
+    /// delta from θ = 0. Evaluate it with base parameters of zeros: 0 + x is x exactly, so the
+    /// workers run the given parameters bit for bit (`hdca_farm.Farm`, `hdca-bench api-jobs`).
+    /// Panics unless `thetas` holds whole policies and `seeds` splits evenly among them.
+    pub fn of_policies(iteration: u64, dim: usize, thetas: &[f64], seeds: &[u64]) -> Proposal {
+        assert!(dim > 0 && thetas.len().is_multiple_of(dim), "thetas must hold whole {dim}-parameter policies");
+        let n = thetas.len() / dim;
+        assert!(n > 0 && seeds.len().is_multiple_of(n), "seeds must split evenly among the policies");
+        let r = seeds.len() / n;
+        let evals = (0..n)
+            .map(|k| EvalRequest {
+                index: k as u32,
+                deltas: thetas[k * dim..(k + 1) * dim].to_vec(),
+                seeds: seeds[k * r..(k + 1) * r].to_vec(),
+                noise: None,
+                block: vec![],
+            })
+            .collect();
+        Proposal { iteration, block: (0..dim as u32).collect(), evals, confirmation: false }
+    }
+}
+
 /// The outcome of one [`EvalRequest`].
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct EvalResult {

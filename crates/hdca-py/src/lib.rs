@@ -11,7 +11,7 @@
 
 use std::path::PathBuf;
 
-use hdca_core::{EvalRequest, Proposal, RunningStats};
+use hdca_core::{Proposal, RunningStats};
 use hdca_farm::{Farm as NativeFarm, FarmError, FarmOptions};
 use hdca_policy::{Architecture, Normalizer, PolicyFile, PolicySpec};
 use hdca_tasks::{TaskId, TaskOptions, TaskRef};
@@ -210,18 +210,7 @@ impl Farm {
         }
         let norm = self.normalizer();
         let farm = self.farm.as_mut().ok_or_else(|| PyRuntimeError::new_err("the farm is closed"))?;
-        // Every policy is a full-block delta from θ = 0: 0 + x is x exactly, so the workers run
-        // the given parameters bit for bit.
-        let evals = (0..n)
-            .map(|k| EvalRequest {
-                index: k as u32,
-                deltas: values[k * d..(k + 1) * d].to_vec(),
-                seeds: seeds[k * rollouts..(k + 1) * rollouts].to_vec(),
-                noise: None,
-                block: vec![],
-            })
-            .collect();
-        let proposal = Proposal { iteration: self.calls, block: (0..d as u32).collect(), evals, confirmation: false };
+        let proposal = Proposal::of_policies(self.calls, d, &values, &seeds);
         self.calls += 1;
         let results = farm.evaluate(&proposal, &vec![0.0; d], norm.as_ref()).map_err(farm_error)?;
         if self.normalize == "update"
