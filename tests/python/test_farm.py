@@ -3,8 +3,9 @@ processes as a Python evaluator. Its results do not depend on the worker count, 
 killed mid-evaluation, equal `hdca-farm eval`'s bytes for the same policy and seeds, and every bad
 input raises with a message that names it, leaving nothing in /dev/shm.
 
-Needs the native module (scripts/test builds it: `scripts/provision --python-api`, and sets
-HDCA_FARM_REQUIRE_NATIVE=1 so that its absence fails) and an hdca-farm binary (the test build's
+Needs the native module (scripts/test builds it with cargo and puts it on PYTHONPATH; users run
+`scripts/provision --python-api`; scripts/test sets HDCA_FARM_REQUIRE_NATIVE=1 so that its absence
+fails) and an hdca-farm binary (the test build's
 target/debug/hdca-farm, or $HDCA_FARM_BIN)."""
 
 import json
