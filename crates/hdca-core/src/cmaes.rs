@@ -13,6 +13,8 @@
 //! covariance as of that decomposition beside the current one, and a restored run decomposes it
 //! again to the same B and D: the decomposition is a pure function of its input.
 
+use std::cell::OnceCell;
+
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
 use serde::{Deserialize, Serialize};
 
@@ -32,7 +34,9 @@ pub(crate) struct Cmaes {
     /// Rollouts of the current policy's measurement (reports and the stop rule only).
     rollouts: usize,
     state: CmaesState,
-    eig: Option<Eigen>,
+    /// B and D of the state's decomposed covariance, computed once per decomposition: propose and
+    /// update of an iteration share them, and a full one is renewed only every few iterations.
+    eig: OnceCell<Eigen>,
 }
 
 /// What CMA-ES carries between iterations. Empty vectors stand for the initial values (zero
@@ -108,7 +112,7 @@ impl Params {
 
 impl Cmaes {
     pub(crate) fn new(cfg: &HdcaConfig, state: CmaesState) -> Self {
-        Self { cfg: cfg.cmaes.clone(), rollouts: cfg.rollouts, state, eig: None }
+        Self { cfg: cfg.cmaes.clone(), rollouts: cfg.rollouts, state, eig: OnceCell::new() }
     }
 
     /// The settings CMA-ES reads, beside those every method reads ([`HdcaConfig::reads`]).
@@ -119,11 +123,8 @@ impl Cmaes {
     }
 
     /// B and D of the state's decomposed covariance.
-    fn eigen(&self, d: usize) -> Eigen {
-        if let Some(e) = &self.eig {
-            return e.clone();
-        }
-        match self.cfg.covariance {
+    fn eigen(&self, d: usize) -> &Eigen {
+        self.eig.get_or_init(|| match self.cfg.covariance {
             Covariance::Diagonal if self.state.cov.is_empty() => Eigen { b: None, d: DVector::from_element(d, 1.0) },
             Covariance::Diagonal => {
                 Eigen { b: None, d: DVector::from_iterator(d, self.state.cov.iter().map(|c| c.sqrt())) }
@@ -132,7 +133,7 @@ impl Cmaes {
                 Eigen { b: Some(DMatrix::identity(d, d)), d: DVector::from_element(d, 1.0) }
             }
             Covariance::Full => decompose(&unpack(&self.state.decomposed, d)),
-        }
+        })
     }
 
     /// y = B·D·z for candidate `k` of iteration `i` (σ not applied).
@@ -157,7 +158,7 @@ impl Method for Cmaes {
         let block: Vec<u32> = (0..d as u32).collect();
         let mut evals = vec![current_request(ctx, self.rollouts)];
         for k in 0..lambda as u64 {
-            let y = self.direction(&eig, ctx.seed, i, k);
+            let y = self.direction(eig, ctx.seed, i, k);
             evals.push(EvalRequest {
                 index: k as u32 + 1,
                 deltas: y.iter().map(|y| sigma * y).collect(),
@@ -209,7 +210,7 @@ impl Cmaes {
         let eig = self.eigen(d);
         let sigma = self.sigma();
         let ys: Vec<DVector<f64>> =
-            order[..mu].iter().map(|&k| self.direction(&eig, ctx.seed, proposal.iteration, k as u64)).collect();
+            order[..mu].iter().map(|&k| self.direction(eig, ctx.seed, proposal.iteration, k as u64)).collect();
         let y_w: DVector<f64> = ys.iter().zip(&p.weights).fold(DVector::zeros(d), |acc, (y, w)| acc + y * *w);
         ctx.accept_dense((&y_w * sigma).as_slice());
         report.accepted = true;
@@ -268,14 +269,15 @@ impl Cmaes {
         let step = (p.c_sigma / p.d_sigma) * (ps_norm / p.chi_n - 1.0);
         st.sigma = Some(sigma * step.exp());
         st.generation = g + 1;
-        self.eig = None;
         match self.cfg.covariance {
-            Covariance::Diagonal => {}
+            // D is the square root of C's diagonal, which changed.
+            Covariance::Diagonal => self.eig = OnceCell::new(),
             Covariance::Full => {
                 let since = (st.generation - st.decomposed_at) as f64;
                 if since > 1.0 / ((p.c_1 + p.c_mu) * d as f64 * 10.0) {
                     st.decomposed = st.cov.clone();
                     st.decomposed_at = st.generation;
+                    self.eig = OnceCell::new();
                 }
             }
         }
