@@ -34,7 +34,9 @@ checkout restores it unfinished and the study or reproduction resumes it from th
 """
 
 import argparse
+import contextlib
 import datetime
+import fcntl
 import json
 import os
 import pathlib
@@ -220,8 +222,6 @@ def parked_entry(d, rel):
 
 def is_locked(lock):
     """Whether a live supervisor holds the run's lock (flock), without taking it for long."""
-    import fcntl
-
     try:
         with open(lock, "rb") as f:
             try:
@@ -275,10 +275,28 @@ def wanted(old, new, missing):
     return True
 
 
+@contextlib.contextmanager
+def locked():
+    """Hold the archive's lock (an flock on research/archive/.lock): the tasks of a Slurm job
+    array save and restore runs at the same time, and each save rewrites a whole archive file."""
+    ARCHIVE.mkdir(parents=True, exist_ok=True)
+    with open(ARCHIVE / ".lock", "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def save_paths(paths, missing=False, park=False):
     """Archive run folders (thinned; with `park`, unfinished ones as they are, to resume) and
     files (as they are); returns [(path, archive file, whether it changed)]. An entry equal to the
     archived one is left as it is (so is its date)."""
+    with locked():
+        return _save_paths(paths, missing, park)
+
+
+def _save_paths(paths, missing, park):
     todo = {}
     for p in paths:
         p = pathlib.Path(p)
@@ -370,6 +388,11 @@ def restore(path, log=sys.stderr):
     """Recreate every archived run folder and file below path (a folder below runs/) that runs/
     lacks. A run folder is restored whole or not at all: one that exists here (finished or not) is
     left alone, so local work is never overwritten. Returns the number of run folders restored."""
+    with locked():
+        return _restore(path, log)
+
+
+def _restore(path, log):
     top = below_runs(path)
     restored = 0
     for f in archive_files_for(top):

@@ -2,6 +2,8 @@
 another on the farm, then a Markdown section with tables and learning curves in a report.
 
     python -m hdca_research.study PLAN.toml [--report-only] [--dry-run]   # research/ on PYTHONPATH
+    python -m hdca_research.study PLAN.toml --count        # how many runs the plan has
+    python -m hdca_research.study PLAN.toml --only K       # run the K-th (0-based) alone, no report
 
 Use it through scripts/study, which provisions and builds first. The plans are in
 research/plans/, their format in docs/formats.md ("Study plan"). A run succeeds iff it stopped
@@ -517,7 +519,9 @@ def try_reuse_from(plan, task, v, spec, seed, d, sources):
     return rel
 
 
-def execute(plan, dry_run):
+def execute(plan, dry_run, only=None):
+    """Run the plan's runs in order (with `only`, just the one at that 0-based index: one task of
+    a Slurm job array, scripts/slurm/study.sbatch); returns the heads of the runs that failed."""
     if dry_run and archived(plan):
         print(f"# restore the finished runs archived in {runs_archive.archive_file(plan.out)} that {plan.out} lacks")
     runs = plan_runs(plan)
@@ -526,7 +530,11 @@ def execute(plan, dry_run):
     log_path = plan.out / "log.txt"
     if not dry_run:
         plan.out.mkdir(parents=True, exist_ok=True)
+    if only is not None and not 0 <= only < len(runs):
+        raise SystemExit(f"study: --only {only}: the plan has runs 0 to {len(runs) - 1}")
     for k, (task, v, seed, d, action, argv) in enumerate(runs, 1):
+        if only is not None and k - 1 != only:
+            continue
         head = f"study: [{k}/{len(runs)}] {task} {v.name} seed {seed}"
         if action == "skip":
             print(f"{head} finished, skipped", file=sys.stderr)
@@ -830,13 +838,22 @@ def main(argv=None):
     ap.add_argument("plan")
     ap.add_argument("--report-only", action="store_true", help="only regenerate the report from the runs that exist")
     ap.add_argument("--dry-run", action="store_true", help="print the commands it would run")
+    ap.add_argument("--count", action="store_true", help="print how many runs the plan has (a job array's size)")
+    ap.add_argument("--only", type=int, metavar="K",
+                    help="run only the plan's K-th run (0-based, in --dry-run's order) and write no report: "
+                         "one task of a job array (scripts/slurm/study.sbatch)")
     args = ap.parse_args(argv)
+    if args.only is not None and args.report_only:
+        ap.error("--only runs one run; --report-only runs none")
     # A study started in the background (`... &`, nohup) inherits an ignored SIGINT; take it back,
     # and stop on SIGTERM the same way: the running hdca-farm gets SIGINT, checkpoints and stops,
     # and the next `scripts/study PLAN` resumes it.
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, _interrupt)
     plan = load_plan(args.plan)
+    if args.count:
+        print(len(plan.tasks) * len(plan.variants) * len(plan.seeds))
+        return 0
     failed = []
     if not args.dry_run:
         restore_archived(plan)
@@ -845,12 +862,14 @@ def main(argv=None):
             raise SystemExit(f"study: {BIN} missing (scripts/study builds it)")
         start = time.monotonic()
         try:
-            failed = execute(plan, args.dry_run)
+            failed = execute(plan, args.dry_run, args.only)
         except KeyboardInterrupt:
             print(f"\nstudy: interrupted; `scripts/study {args.plan}` resumes where it stopped", file=sys.stderr)
             return 130
         if args.dry_run:
             return 0
+        if args.only is not None:
+            return 1 if failed else 0
         print(f"study: runs done in {fmt_secs(time.monotonic() - start)}", file=sys.stderr)
     print(f"study: report section written to {write_report(plan)}", file=sys.stderr)
     if failed:

@@ -4,6 +4,7 @@ overwritten; a format-1 archive (one folder per run) packs into the same archive
 
 import json
 import pathlib
+import shutil
 import tempfile
 import unittest
 
@@ -44,6 +45,25 @@ class Archive(unittest.TestCase):
 
     def entries(self, f=None):
         return runs_archive.read_archive(f or self.file)[1]
+
+    def test_saves_at_the_same_time_lose_no_entry(self):
+        # The tasks of a Slurm job array save their runs to one archive file at once; each save
+        # rewrites the whole file, so without the lock the last writer would drop the others' runs.
+        import multiprocessing
+
+        runs = []
+        for seed in range(2, 10):
+            d = self.run.parent / f"seed{seed}"
+            shutil.copytree(self.run, d)
+            runs.append(d)
+        ctx = multiprocessing.get_context("fork")
+        procs = [ctx.Process(target=runs_archive.save, args=(d,)) for d in runs]
+        for p in procs:
+            p.start()
+        for p in procs:
+            p.join()
+            self.assertEqual(p.exitcode, 0)
+        self.assertEqual(sorted(self.entries()), sorted(f"study/plan/Hopper/v/seed{s}" for s in range(2, 10)))
 
     def test_save_keeps_what_reports_read_and_drops_the_rest(self):
         f, changed = runs_archive.save(self.run)
@@ -231,8 +251,6 @@ class Parked(unittest.TestCase):
         self.assertEqual(e["checkpoint"], {"name": "iter-000002.json", "text": '{"new": 2}'})
         self.assertIn("study/long/Humanoid/ars/overlay.toml", entries)
         # A new checkout: the run comes back as it was left, its whole metrics and the checkpoint.
-        import shutil
-
         shutil.rmtree(runs_archive.RUNS)
         self.assertEqual(runs_archive.restore(runs_archive.RUNS / "study" / "long"), 1)
         self.assertEqual((self.run / "metrics.jsonl").read_text(), self.metrics)

@@ -1,5 +1,7 @@
 """Tests of hdca_research.study (stdlib only: runs under plain python3, without the venv)."""
 
+import contextlib
+import io
 import json
 import math
 import os
@@ -138,6 +140,27 @@ set = {{ "geometry.momentum" = false }}
         overlay = tomllib.loads((self.dir / "runs/Hopper/new/overlay.toml").read_text())
         self.assertIs(overlay["geometry"]["momentum"], False)
         self.assertEqual(overlay["screen"]["confirm-rollouts"], 6)
+
+    def test_count_and_only(self):
+        # --count: the job array's size; --only K: the K-th run of --dry-run's order, alone.
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            self.assertEqual(study.main([str(self.dir / "fake.toml"), "--count"]), 0)
+        self.assertEqual(out.getvalue(), "4\n")
+        for k, (variant, seed) in enumerate([("ars", 1), ("ars", 2), ("new", 1), ("new", 2)]):
+            out, err = io.StringIO(), io.StringIO()
+            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+                self.assertEqual(study.main([str(self.dir / "fake.toml"), "--dry-run", "--only", str(k)]), 0)
+            said = out.getvalue() + err.getvalue()
+            runs = {f"{v}/seed{s}" for v in ("ars", "new") for s in (1, 2) if f"Hopper/{v}/seed{s}" in said}
+            if seed == 1:  # both finished: skipped, nothing to run
+                self.assertIn(f"Hopper {variant} seed 1 finished, skipped", said)
+                self.assertEqual(runs, set(), said)
+            else:
+                self.assertEqual(runs, {f"{variant}/seed{seed}"}, said)
+        with self.assertRaises(SystemExit) as e:
+            study.main([str(self.dir / "fake.toml"), "--dry-run", "--only", "4"])
+        self.assertIn("the plan has runs 0 to 3", str(e.exception))
 
     def test_report(self):
         report = study.write_report(self.plan, plots=False)

@@ -16,4 +16,6 @@ mod records;
 #[cfg(feature = "remote")]
 mod remote;
 mod results;
+#[cfg(feature = "remote")]
+mod slurm;
 mod tasks;

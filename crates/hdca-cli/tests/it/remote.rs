@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use crate::common::*;
 
 /// A set of namespace hosts, removed when dropped.
-struct Hosts {
+pub(crate) struct Hosts {
     env: Vec<(String, String)>,
 }
 
@@ -21,7 +21,7 @@ static NEXT: AtomicU32 = AtomicU32::new(0);
 impl Hosts {
     /// Hosts `names` on a bridge of their own (None, with the reason printed, when this machine
     /// cannot make them).
-    fn up(names: &[&str]) -> Option<Hosts> {
+    pub(crate) fn up(names: &[&str]) -> Option<Hosts> {
         if !nix::unistd::geteuid().is_root() {
             eprintln!("skipped: multi-host tests make network namespaces, which needs root");
             return None;
@@ -40,13 +40,13 @@ impl Hosts {
         Some(hosts)
     }
 
-    fn script(&self, args: &[&str]) -> Command {
+    pub(crate) fn script(&self, args: &[&str]) -> Command {
         let mut c = Command::new(root().join("tests/netns-hosts.sh"));
         c.args(args).envs(self.env.iter().map(|(k, v)| (k, v)));
         c
     }
 
-    fn ip(&self, host: &str) -> String {
+    pub(crate) fn ip(&self, host: &str) -> String {
         let out = self.script(&["ip", host]).output().unwrap();
         String::from_utf8(out.stdout).unwrap().trim().to_string()
     }
@@ -104,10 +104,10 @@ impl Drop for Hosts {
 
 /// A folder every host sees (the tests' temporary folder is under /tmp, which each host has its
 /// own of), removed when the test passes.
-struct Shared(PathBuf);
+pub(crate) struct Shared(pub(crate) PathBuf);
 
 impl Shared {
-    fn new(name: &str) -> Shared {
+    pub(crate) fn new(name: &str) -> Shared {
         let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("remote-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&d);
         std::fs::create_dir_all(&d).unwrap();
@@ -153,7 +153,7 @@ fn plain_policy(dir: &Path, iterations: &str) -> Vec<u8> {
 }
 
 /// [`plain_policy`] with `more` flags.
-fn plain_policy_with(dir: &Path, iterations: &str, more: &[&str]) -> Vec<u8> {
+pub(crate) fn plain_policy_with(dir: &Path, iterations: &str, more: &[&str]) -> Vec<u8> {
     let out = bin()
         .args(["--log-level", "warn", "start", "--env", "Swimmer", "--workers", "2", "--max-iterations", iterations])
         .args(more)
@@ -200,11 +200,11 @@ fn log_time(log: &str, what: &str) -> Option<std::time::SystemTime> {
 }
 
 /// Whether `tool` is installed.
-fn has(tool: &str) -> bool {
+pub(crate) fn has(tool: &str) -> bool {
     Command::new("sh").args(["-c", &format!("command -v {tool}")]).output().is_ok_and(|o| o.status.success())
 }
 
-fn log_of(p: &Path) -> String {
+pub(crate) fn log_of(p: &Path) -> String {
     std::fs::read_to_string(p).unwrap_or_default()
 }
 

@@ -1,0 +1,149 @@
+#!/usr/bin/env bash
+# One hdca-farm run across the nodes of a Slurm allocation (docs/remote.md, "Slurm"). Submit it
+# from the hdca-farm checkout (or set HDCA_FARM_ROOT), with Slurm's options and then the run:
+#
+#   sbatch --nodes=4 --cpus-per-task=32 scripts/slurm/run.sbatch RUN_DIR --env Humanoid --seed 1
+#
+# The batch step (on the allocation's first node) runs the head, `hdca-farm start --run-dir
+# RUN_DIR ...` with no workers of its own, listening on that node's Slurm address (NodeAddr); one
+# `srun` step starts a `host-agent` on every node, the first included, each with
+# $SLURM_CPUS_PER_TASK workers. A run directory with a checkpoint is resumed instead (the flags
+# after RUN_DIR are then the ones it was started with, already in its config.toml), so the same
+# command serves a requeued job; a finished run exits 0 at once.
+#
+# Stopping: on SIGTERM (scancel, preemption's grace period, `scontrol requeue`, the time limit)
+# the head checkpoints and stops, and the script exits 75 (EX_TEMPFAIL: "stopped before its end,
+# resumable"; a cluster with RequeueExit=75 requeues it). On SIGUSR1, which `--signal=B:USR1@120`
+# below sends 2 minutes before the time limit, it does the same and then requeues itself
+# (`scontrol requeue`), so a run longer than the time limit goes on in the next job.
+#
+# Environment (all optional):
+#   HDCA_FARM_ROOT     the checkout [default: $SLURM_SUBMIT_DIR]
+#   HDCA_FARM_BIN      the hdca-farm binary with remote hosts [default: build target/remote/ once]
+#   HDCA_FARM_PORT     the head's TCP port [default: 20000 + job id mod 20000]
+#   HDCA_FARM_WORKERS  workers per node [default: $SLURM_CPUS_PER_TASK, else $SLURM_CPUS_ON_NODE]
+#   HDCA_FARM_TLS_DIR  mutual TLS: a folder with one certificate folder per node, named as
+#                      Slurm names the node (scripts/certs DIR host NODE ADDR); the first node's
+#                      certificate must name its NodeAddr
+#   HDCA_FARM_AUTH_DIR passwords: head.auth (the head's user:password lines) and NODE.auth (each
+#                      node's own line, its user the node's name)
+#SBATCH --job-name=hdca-farm
+#SBATCH --ntasks-per-node=1
+#SBATCH --requeue
+#SBATCH --open-mode=append
+#SBATCH --signal=B:USR1@120
+set -euo pipefail
+
+die() { echo "run.sbatch: $*" >&2; exit 2; }
+
+[[ -n "${SLURM_JOB_ID:-}" ]] || die "not inside a Slurm job: submit it with sbatch"
+[[ $# -ge 1 ]] || die "usage: sbatch [SBATCH OPTIONS] scripts/slurm/run.sbatch RUN_DIR [start flags...]"
+run_dir="$1"
+shift
+root="${HDCA_FARM_ROOT:-${SLURM_SUBMIT_DIR:-$PWD}}"
+[[ -x "$root/scripts/hdca-farm" ]] \
+    || die "$root is not an hdca-farm checkout (no scripts/hdca-farm): submit from it or set HDCA_FARM_ROOT"
+
+# An assignment, not `eval "$(...)"`: eval of a failed substitution would return 0.
+provision_env="$("$root/scripts/provision" --env)" || die "scripts/provision --env failed"
+eval "$provision_env"
+if [[ -n "${HDCA_FARM_BIN:-}" ]]; then
+    bin="$HDCA_FARM_BIN"
+else
+    # Built once here, before any agent starts, rather than by every node at the same time.
+    "$root/scripts/hdca-farm" host-agent --help >/dev/null
+    bin="$root/target/remote/release/hdca-farm"
+fi
+[[ -x "$bin" ]] || die "$bin is not an executable"
+
+node="${SLURMD_NODENAME:-$(hostname -s)}"
+addr="$(scontrol show node "$node" -o | tr ' ' '\n' | sed -n 's/^NodeAddr=//p')"
+[[ -n "$addr" ]] || die "scontrol gives no NodeAddr for node $node"
+port="${HDCA_FARM_PORT:-$(( 20000 + SLURM_JOB_ID % 20000 ))}"
+nodes="${SLURM_JOB_NUM_NODES:-1}"
+workers="${HDCA_FARM_WORKERS:-${SLURM_CPUS_PER_TASK:-${SLURM_CPUS_ON_NODE:-2}}}"
+
+scheme=tcp
+head_flags=()
+if [[ -n "${HDCA_FARM_TLS_DIR:-}" ]]; then
+    scheme=tls
+    head_flags+=(--tls-dir "$HDCA_FARM_TLS_DIR/$node")
+fi
+endpoint="$scheme/$addr:$port"
+if [[ -n "${HDCA_FARM_AUTH_DIR:-}" ]]; then
+    head_flags+=(--auth-file "$HDCA_FARM_AUTH_DIR/head.auth")
+fi
+
+if [[ -f "$run_dir/status.json" ]] && grep -q '"state": *"finished"' "$run_dir/status.json"; then
+    echo "run.sbatch: $run_dir is finished; nothing to do"
+    exit 0
+fi
+if compgen -G "$run_dir/checkpoints/iter-*.json" >/dev/null; then
+    what=resume
+    head_cmd=("$bin" resume "$run_dir")
+else
+    what=start
+    head_cmd=("$bin" start --run-dir "$run_dir" "$@")
+fi
+echo "run.sbatch: job $SLURM_JOB_ID (restart ${SLURM_RESTART_COUNT:-0}): $what $run_dir; head on $node at $endpoint," \
+    "$nodes agent(s) x $workers workers"
+
+stop_signal=""
+on_signal() {
+    stop_signal="$1"
+    echo "run.sbatch: SIG$1: stopping the run at a checkpoint"
+    [[ -n "${head_pid:-}" ]] && kill -TERM "$head_pid" 2>/dev/null || true
+}
+trap 'on_signal TERM' TERM
+trap 'on_signal USR1' USR1
+trap 'on_signal INT' INT
+
+# Each agent's own TLS folder and password file are named after its node, which only the node
+# knows: hence the small shell around it.
+agent_script='
+args=(host-agent --connect "$1" --workers "$2" --wait 300)
+n="${SLURMD_NODENAME:-$(hostname -s)}"
+[[ -n "${HDCA_FARM_TLS_DIR:-}" ]] && args+=(--tls-dir "$HDCA_FARM_TLS_DIR/$n")
+[[ -n "${HDCA_FARM_AUTH_DIR:-}" ]] && args+=(--auth-file "$HDCA_FARM_AUTH_DIR/$n.auth")
+exec "$0" "${args[@]}"'
+srun --overlap --nodes="$nodes" --ntasks="$nodes" --ntasks-per-node=1 --kill-on-bad-exit=0 \
+    bash -c "$agent_script" "$bin" "$endpoint" "$workers" &
+agents_pid=$!
+
+"${head_cmd[@]}" --workers 0 --listen "$endpoint" --wait-workers $(( nodes * workers )) "${head_flags[@]}" &
+head_pid=$!
+
+# Wait for the head; should every agent end first (a bad binary, a refused join), the head would
+# wait for workers forever, so stop it.
+while kill -0 "$head_pid" 2>/dev/null; do
+    if [[ -z "$stop_signal" ]] && ! kill -0 "$agents_pid" 2>/dev/null; then
+        echo "run.sbatch: every host agent has ended; stopping the head (see the agents' lines above)" >&2
+        kill -TERM "$head_pid" 2>/dev/null || true
+        stop_signal=agents
+    fi
+    sleep 1 &
+    wait $! 2>/dev/null || true
+done
+rc=0
+wait "$head_pid" || rc=$?
+
+# The agents leave by themselves once the head is gone (host-agent --rejoin); do not wait long.
+for _ in $(seq 30); do kill -0 "$agents_pid" 2>/dev/null || break; sleep 1; done
+kill -TERM "$agents_pid" 2>/dev/null || true
+wait "$agents_pid" 2>/dev/null || true
+
+if [[ "$rc" == 0 ]]; then
+    echo "run.sbatch: $run_dir: $what ended"
+    exit 0
+fi
+if [[ "$rc" == 130 ]]; then
+    if [[ "$stop_signal" == USR1 ]]; then
+        echo "run.sbatch: requeueing job $SLURM_JOB_ID to go on from the checkpoint"
+        scontrol requeue "$SLURM_JOB_ID" || echo "run.sbatch: scontrol requeue failed; resubmit to resume" >&2
+    fi
+    [[ "$stop_signal" == agents ]] && exit 1
+    echo "run.sbatch: $run_dir stopped at a checkpoint; the same command (or a requeue) resumes it"
+    exit 75
+fi
+echo "run.sbatch: the head exited $rc" >&2
+exit "$rc"
