@@ -67,14 +67,39 @@ def describe(env: Any) -> dict:
     }
 
 
+def reference_hash(env: Any, d: dict, arch: dict) -> int:
+    """The reference rollouts of ``env`` (described by ``d``): two episodes, seeds 11 and 12, of
+    a fixed ``arch`` policy that moves every action, their returns' bits and step counts hashed
+    (FNV-1a, as crates/hdca-remote/src/reference.rs hashes a native task's). A host agent and its
+    head compare them: another Gymnasium, NumPy or environment code gives other bits, and would
+    train another policy from the same seeds."""
+    import struct
+
+    from .policy import Policy
+    from .rollout import run_episode
+
+    policy = Policy(arch, d["obs_dim"], d["act_dim"], d["act_low"], d["act_high"])
+    params = np.array([0.05 * (((i * 7919) % 13) - 6.0) / 6.0 for i in range(policy.num_params())])
+    views = policy.views(params)
+    h = 0xCBF29CE484222325
+    for seed in (11, 12):
+        ret, steps = run_episode(env, policy, views, None, seed, max_steps=d["max_steps"] or 1000)
+        for x in (struct.unpack("<Q", struct.pack("<d", ret))[0], steps):
+            for b in x.to_bytes(8, "little"):
+                h = ((h ^ b) * 0x100000001B3) & 0xFFFFFFFFFFFFFFFF
+    return h
+
+
 def probe_main(argv):
-    """``python -m hdca_farm.probe ID``: print the description as JSON (the supervisor reads it).
+    """``python -m hdca_farm.probe ID [--reference ARCH_JSON]``: print the description as JSON
+    (the supervisor reads it); with ``--reference``, also the reference rollouts' hash of an
+    ``ARCH_JSON`` policy (farm.json's ``arch``), as ``"reference"``, a hex string.
 
     Stdout carries that JSON line only: whatever the environment prints while it is imported,
     made or closed (Python's print() or a C library's own writes to file descriptor 1) goes to
     stderr instead."""
-    if len(argv) != 1:
-        print("usage: python -m hdca_farm.probe ENV_ID", file=sys.stderr)
+    if len(argv) not in (1, 3) or (len(argv) == 3 and argv[1] != "--reference"):
+        print("usage: python -m hdca_farm.probe ENV_ID [--reference ARCH_JSON]", file=sys.stderr)
         return 2
     sys.stdout.flush()
     out = os.fdopen(os.dup(1), "w")
@@ -82,6 +107,8 @@ def probe_main(argv):
     try:
         env = make(argv[0])
         d = describe(env)
+        if len(argv) == 3:
+            d["reference"] = f"{reference_hash(env, d, json.loads(argv[2])):016x}"
         env.close()
     except Exception as e:  # noqa: BLE001 - any failure is reported to the user as is
         print(f"{argv[0]}: {type(e).__name__}: {e}", file=sys.stderr)

@@ -210,3 +210,38 @@ class Stats(unittest.TestCase):
 
 if __name__ == "__main__":
     unittest.main()
+
+
+class ReferenceRollout(unittest.TestCase):
+    """The reference rollouts a head and its host agents compare for a `gym:` task."""
+
+    def setUp(self):
+        from hdca_farm import envs
+
+        self.envs = envs
+        self.env = envs.make("Pendulum-v1")
+        self.d = envs.describe(self.env)
+
+    def tearDown(self):
+        self.env.close()
+
+    def test_the_same_env_gives_the_same_bits_and_another_policy_others(self):
+        h = self.envs.reference_hash(self.env, self.d, {"kind": "linear", "bias": False})
+        self.assertEqual(self.envs.reference_hash(self.env, self.d, {"kind": "linear", "bias": False}), h)
+        self.assertNotEqual(self.envs.reference_hash(self.env, self.d, {"kind": "mlp", "hidden": 4}), h)
+        self.assertTrue(0 <= h < 2**64)
+
+    def test_the_probe_prints_it_as_hex(self):
+        import contextlib
+        import io
+        import subprocess
+        import sys
+
+        out = subprocess.run([sys.executable, "-m", "hdca_farm.probe", "Pendulum-v1", "--reference", '{"kind": "linear", "bias": false}'],
+                             capture_output=True, text=True, check=True).stdout
+        doc = json.loads(out)
+        self.assertEqual(int(doc["reference"], 16), self.envs.reference_hash(self.env, self.d, {"kind": "linear", "bias": False}))
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err):
+            self.assertEqual(self.envs.probe_main(["Pendulum-v1", "--referenc", "{}"]), 2)
+        self.assertIn("usage", err.getvalue())

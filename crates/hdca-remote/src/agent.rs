@@ -76,23 +76,12 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), RemoteError> {
             desc.protocol
         )));
     }
-    let task: TaskId = desc.task.parse()?;
     let arch = hdca_farm::worker::parse_arch(&desc.arch)
         .map_err(|e| RemoteError::Protocol(format!("the head's policy shape: {e}")))?;
-    let options = task_options(task, &desc.task_options)?;
-    let spec = task.load_with(&hdca_tasks::models_dir(), &options)?.policy_spec(arch);
-    let reference = crate::reference::reference_hash(&options, &spec)?;
-    if reference != desc.reference {
-        let model = match options.changed().any(|(k, _)| k == "xml_file") {
-            true => format!("the model file {} differs from the head's, or ", options.xml_file()),
-            false => String::new(),
-        };
-        return Err(RemoteError::Refused(format!(
-            "this host's simulator gives different bits for the reference rollout (hash {reference:#018x}, the head's {:#018x}): \
-             {model}another CPU, libc or MuJoCo build would change the results; the head would refuse this host",
-            desc.reference
-        )));
-    }
+    let (task, spec, reference) = match desc.task.strip_prefix("gym:") {
+        Some(env) => gym_task(env, &desc, arch)?,
+        None => native_task(&desc, arch)?,
+    };
     // A head that knows hosts by name (their users with --auth-file, their certificates with
     // --tls-allow) lets each use only keys with its own name in them. With a password the
     // default name is its user; with TLS the certificate folder's (scripts/certs names it after
@@ -121,7 +110,7 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), RemoteError> {
         normalize: desc.normalize,
         depth: desc.depth,
         external: opts.external,
-        ..FarmOptions::new(TaskRef::native_with(options)?, spec, opts.workers, opts.exe.clone())
+        ..FarmOptions::new(task.clone(), spec, opts.workers, opts.exe.clone())
     };
     let mut pool = LocalPool::start(pool_opts)?;
     if opts.external > 0 {
@@ -139,7 +128,7 @@ pub fn run_agent(opts: AgentOptions) -> Result<(), RemoteError> {
         // Slots for attaching workers count too: until one attaches, their jobs wait here for
         // a spawned worker, so the head's credits are never lost, only slower to come back.
         workers: opts.workers + opts.external,
-        task: task.to_string(),
+        task: task.name(),
         reference,
     };
     let mut stale: HashSet<u64> = HashSet::new();
@@ -697,6 +686,80 @@ fn describe(
     }
 }
 
+/// The head's native task as this host builds it: its [task] arguments and this host's model
+/// and simulator, which must give the head's reference bits. Returns the task, the policy shape
+/// and the reference hash.
+fn native_task(
+    desc: &Description,
+    arch: hdca_policy::Architecture,
+) -> Result<(TaskRef, hdca_policy::PolicySpec, u64), RemoteError> {
+    let task: TaskId = desc.task.parse()?;
+    let options = task_options(task, &desc.task_options)?;
+    let spec = task.load_with(&hdca_tasks::models_dir(), &options)?.policy_spec(arch);
+    let reference = crate::reference::reference_hash(&options, &spec)?;
+    if reference != desc.reference {
+        let model = match options.changed().any(|(k, _)| k == "xml_file") {
+            true => format!("the model file {} differs from the head's, or ", options.xml_file()),
+            false => String::new(),
+        };
+        return Err(RemoteError::Refused(format!(
+            "this host's simulator gives different bits for the reference rollout (hash {reference:#018x}, the head's {:#018x}): \
+             {model}another CPU, libc or MuJoCo build would change the results; the head would refuse this host",
+            desc.reference
+        )));
+    }
+    Ok((TaskRef::native_with(options)?, spec, reference))
+}
+
+/// The head's `gym:` task on this host: this host's Python must make `env` (a Gymnasium id, or a
+/// user's `module:Class` importable here), describe it as the head's probe did and give the
+/// head's reference bits. Its workers are then Python ones, spawned here.
+fn gym_task(
+    env: &str,
+    desc: &Description,
+    arch: hdca_policy::Architecture,
+) -> Result<(TaskRef, hdca_policy::PolicySpec, u64), RemoteError> {
+    let theirs = desc
+        .gym
+        .as_ref()
+        .ok_or_else(|| RemoteError::Protocol(format!("the head describes gym:{env} without its sizes")))?
+        .task(env);
+    let python = hdca_tasks::python_exe();
+    let mine = hdca_tasks::GymTask::probe(env).map_err(|e| {
+        RemoteError::Refused(format!(
+            "the head's task gym:{env} cannot be made on this host ({}): {e}; install the environment (for module:Class, \
+             its module on this host's PYTHONPATH) or set HDCA_FARM_PYTHON",
+            python.display()
+        ))
+    })?;
+    if mine != theirs {
+        return Err(RemoteError::Refused(format!(
+            "gym:{env} on this host is not the head's: here observations {}, actions {} in [{:?}, {:?}], {} steps; the head's \
+             {}, {} in [{:?}, {:?}], {} steps",
+            mine.obs_dim,
+            mine.act_dim,
+            mine.act_low,
+            mine.act_high,
+            mine.max_steps,
+            theirs.obs_dim,
+            theirs.act_dim,
+            theirs.act_low,
+            theirs.act_high,
+            theirs.max_steps
+        )));
+    }
+    let spec = theirs.policy_spec(arch);
+    let reference = theirs.reference_hash(arch)?;
+    if reference != desc.reference {
+        return Err(RemoteError::Refused(format!(
+            "this host's Python gives different bits for gym:{env}'s reference rollout (hash {reference:#018x}, the head's \
+             {:#018x}): another Gymnasium, NumPy or environment code would change the results; the head would refuse this host",
+            desc.reference
+        )));
+    }
+    Ok((TaskRef::Gym(theirs), spec, reference))
+}
+
 /// The head's [task] arguments as this host reads them: the same keys and values, and a model
 /// file (`xml_file`) at the same path, which must be here.
 fn task_options(task: TaskId, doc: &serde_json::Value) -> Result<TaskOptions, RemoteError> {
@@ -769,6 +832,7 @@ mod tests {
             depth,
             reference: 7,
             task_options: serde_json::Value::Null,
+            gym: None,
         };
         serde_json::to_vec(&d).unwrap()
     }

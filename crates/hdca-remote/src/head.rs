@@ -78,6 +78,48 @@ pub(crate) struct Description {
     /// head built before remote hosts took them.
     #[serde(default)]
     pub(crate) task_options: serde_json::Value,
+    /// A Python-only (`gym:`) task as the head's probe described it; none for a native task.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub(crate) gym: Option<GymWire>,
+}
+
+/// A [`hdca_tasks::GymTask`] on the wire: JSON has no infinity, so an unbounded action end is
+/// `null`.
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+pub(crate) struct GymWire {
+    pub(crate) obs_dim: usize,
+    pub(crate) act_dim: usize,
+    pub(crate) act_low: Vec<Option<f64>>,
+    pub(crate) act_high: Vec<Option<f64>>,
+    pub(crate) max_steps: u32,
+    pub(crate) threshold: Option<f64>,
+}
+
+impl GymWire {
+    pub(crate) fn of(g: &hdca_tasks::GymTask) -> GymWire {
+        let wire = |v: &[f64]| v.iter().map(|&x| x.is_finite().then_some(x)).collect();
+        GymWire {
+            obs_dim: g.obs_dim,
+            act_dim: g.act_dim,
+            act_low: wire(&g.act_low),
+            act_high: wire(&g.act_high),
+            max_steps: g.max_steps,
+            threshold: g.threshold,
+        }
+    }
+
+    pub(crate) fn task(&self, env: &str) -> hdca_tasks::GymTask {
+        let ends = |v: &[Option<f64>], inf: f64| v.iter().map(|x| x.unwrap_or(inf)).collect();
+        hdca_tasks::GymTask {
+            env: env.to_string(),
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            act_low: ends(&self.act_low, f64::NEG_INFINITY),
+            act_high: ends(&self.act_high, f64::INFINITY),
+            max_steps: self.max_steps,
+            threshold: self.threshold,
+        }
+    }
 }
 
 /// An agent's hello (`join`).
@@ -172,18 +214,20 @@ pub struct Head {
 impl Head {
     /// Listen for agents of this run.
     pub fn listen(opts: HeadOptions) -> Result<Head, RemoteError> {
-        let Some(task) = opts.task.native() else {
-            return Err(RemoteError::Setting(format!(
-                "{} runs on Python workers: remote hosts serve native tasks only ({})",
-                opts.task,
-                hdca_tasks::TaskId::names().join(", ")
-            )));
+        // Agents build the task from the description: a native task from its name and its
+        // changed [task] arguments, with a model file at the same path on their host; a `gym:`
+        // one with their own Python, which must describe it as the head's did. The reference
+        // hash covers all of it, so an agent whose model file, simulator or Python environment
+        // differs is refused.
+        let task = opts.task.name();
+        let (reference, task_options, gym) = match &opts.task {
+            hdca_tasks::TaskRef::Native(t) => {
+                (crate::reference::reference_hash(&t.options, &opts.spec)?, t.options.changed_json(), None)
+            }
+            hdca_tasks::TaskRef::Gym(g) => {
+                (g.reference_hash(opts.spec.arch)?, serde_json::Value::Null, Some(GymWire::of(g)))
+            }
         };
-        // Agents build the task from the description: its name and its changed [task] arguments,
-        // a model file at the same path on their host. The reference hash covers both, so an
-        // agent whose model file differs is refused like one whose simulator does.
-        let options = opts.task.native_task().expect("a native task").options.clone();
-        let reference = crate::reference::reference_hash(&options, &opts.spec)?;
         let run = opts.run_id.clone();
         let max_inbound = crate::link::max_inbound_bytes(opts.spec.obs_dim);
         tracing::debug!(bytes = max_inbound, "the largest message the head's links take");
@@ -214,7 +258,8 @@ impl Head {
             normalize: opts.normalize,
             depth: opts.depth,
             reference,
-            task_options: options.changed_json(),
+            task_options,
+            gym,
         };
         let text = serde_json::to_string(&description).expect("plain data");
         if text.len() > MAX_HANDSHAKE_BYTES {

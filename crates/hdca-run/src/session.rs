@@ -60,9 +60,10 @@ impl Shape {
         Ok(())
     }
 
-    /// In-process training exists only for native tasks.
+    /// In-process training exists only for native tasks (a head with remote hosts and no
+    /// workers of its own trains on theirs).
     pub fn check_task(&self, task: &TaskRef) -> Result<(), UserError> {
-        if self.workers + self.external == 0 && task.native().is_none() {
+        if self.workers + self.external == 0 && self.remote.is_none() && task.native().is_none() {
             return Err(UserError(format!(
                 "{task} runs only on Python workers: use `start` (with --workers or --external), not in-process training"
             )));

@@ -184,21 +184,39 @@ impl std::fmt::Display for TaskRef {
     }
 }
 
+/// `python -m hdca_farm.probe env [more]`'s JSON; an error gives the probe's last line.
+fn run_probe(env: &str, more: &[&str]) -> Result<serde_json::Value, TaskError> {
+    let py = python_exe();
+    let bad = |why: String| TaskError::Gym { env: env.to_string(), why };
+    let out = Command::new(&py).args(["-m", "hdca_farm.probe", env]).args(more).output().map_err(|e| {
+        bad(format!("cannot run {} ({e}); run scripts/provision or set HDCA_FARM_PYTHON", py.display()))
+    })?;
+    if !out.status.success() {
+        let msg = String::from_utf8_lossy(&out.stderr);
+        let last = msg.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("probe failed");
+        return Err(bad(last.trim().to_string()));
+    }
+    serde_json::from_slice(&out.stdout).map_err(|e| bad(format!("unreadable probe output: {e}")))
+}
+
 impl GymTask {
+    /// The hash of the task's reference rollouts with an `arch` policy, as this host's Python
+    /// gives them (`python -m hdca_farm.probe ID --reference ARCH`): two episodes of a fixed
+    /// policy. Hosts whose Gymnasium, NumPy or environment code differ give other bits.
+    pub fn reference_hash(&self, arch: hdca_policy::Architecture) -> Result<u64, TaskError> {
+        let bad = |why: String| TaskError::Gym { env: self.env.clone(), why };
+        let arch = serde_json::to_string(&arch).map_err(|e| bad(format!("the policy shape: {e}")))?;
+        let doc = run_probe(&self.env, &["--reference", &arch])?;
+        doc["reference"]
+            .as_str()
+            .and_then(|h| u64::from_str_radix(h, 16).ok())
+            .ok_or_else(|| bad("the probe gave no reference hash".into()))
+    }
+
     /// Ask the provisioned Python what `env` is (`python -m hdca_farm.probe`).
     pub fn probe(env: &str) -> Result<GymTask, TaskError> {
-        let py = python_exe();
         let bad = |why: String| TaskError::Gym { env: env.to_string(), why };
-        let out = Command::new(&py).args(["-m", "hdca_farm.probe", env]).output().map_err(|e| {
-            bad(format!("cannot run {} ({e}); run scripts/provision or set HDCA_FARM_PYTHON", py.display()))
-        })?;
-        if !out.status.success() {
-            let msg = String::from_utf8_lossy(&out.stderr);
-            let last = msg.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("probe failed");
-            return Err(bad(last.trim().to_string()));
-        }
-        let doc: serde_json::Value =
-            serde_json::from_slice(&out.stdout).map_err(|e| bad(format!("unreadable probe output: {e}")))?;
+        let doc = run_probe(env, &[])?;
         let dim = |k: &str| doc[k].as_u64().map(|x| x as usize).ok_or_else(|| bad(format!("probe gave no {k}")));
         let bounds = |k: &str, inf: f64| -> Result<Vec<f64>, TaskError> {
             doc[k]

@@ -594,6 +594,114 @@ fn a_python_worker_attaches_on_an_agents_host() {
     assert!(attached > 0, "the attached Python worker took part:\n{log}\n{}", log_of(&py_log));
 }
 
+/// A user's own Gymnasium class, for the `gym:module:Class` tests: a point mass pushed in the
+/// plane, rewarded for staying near 0, cut off at 200 steps.
+const POINT_ENV: &str = r#"
+import gymnasium as gym
+import numpy as np
+
+
+class Point(gym.Env):
+    def __init__(self):
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (4,), np.float64)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float64)
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x, self.v, self.t = self.np_random.uniform(-1, 1, 2), np.zeros(2), 0
+        return np.concatenate([self.x, self.v]), {}
+
+    def step(self, a):
+        self.v = self.v + 0.1 * np.asarray(a, dtype=np.float64)
+        self.x = self.x + 0.1 * self.v
+        self.t += 1
+        return np.concatenate([self.x, self.v]), -float(self.x @ self.x), False, self.t >= 200, {}
+"#;
+
+/// A Python-only task across hosts: the agent probes the head's `gym:` task with its own Python,
+/// spawns Python workers for it, and the run gives the bytes of a single-host run with Python
+/// workers: a registered Gymnasium id, and a user's `module:Class` that the agent's host has on
+/// its PYTHONPATH. A host without that module is refused at join time, with exit 2 and a message
+/// that names the task and the module, while the run goes on.
+#[test]
+fn a_gym_task_runs_on_an_agents_python_workers_with_the_single_host_bytes() {
+    let Some(hosts) = Hosts::up(&["head", "b", "c"]) else { return };
+    let tmp = Shared::new("gym");
+    let modules = tmp.0.join("modules");
+    std::fs::create_dir_all(&modules).unwrap();
+    std::fs::write(modules.join("point_env.py"), POINT_ENV).unwrap();
+    let pythonpath = match std::env::var("PYTHONPATH") {
+        Ok(p) if !p.is_empty() => format!("{}:{p}", modules.display()),
+        _ => modules.display().to_string(),
+    };
+    let with_path = format!("PYTHONPATH={pythonpath}");
+    let exe = env!("CARGO_BIN_EXE_hdca-farm");
+    for (k, env) in ["gym:LunarLanderContinuous-v3", "gym:point_env:Point"].into_iter().enumerate() {
+        let plain_dir = tmp.0.join(format!("plain-{k}"));
+        let out = bin()
+            .env("PYTHONPATH", &pythonpath)
+            .args([
+                "--log-level",
+                "warn",
+                "start",
+                "--env",
+                env,
+                "--workers",
+                "2",
+                "--max-iterations",
+                "3",
+                "--run-dir",
+            ])
+            .arg(&plain_dir)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "plain {env}: {}", String::from_utf8_lossy(&out.stderr));
+        let plain = std::fs::read(plain_dir.join("policy.json")).unwrap();
+        let listen = format!("tcp/{}:{}", hosts.ip("head"), 7447 + k);
+        let run = tmp.0.join(format!("run-{k}"));
+        let (head_log, b_log, c_log) =
+            (tmp.0.join(format!("head-{k}.log")), tmp.0.join(format!("b-{k}.log")), tmp.0.join(format!("c-{k}.log")));
+        let run_s = run.to_str().unwrap();
+        let head_args = [
+            "env",
+            &with_path,
+            exe,
+            "start",
+            "--env",
+            env,
+            "--workers",
+            "0",
+            "--listen",
+            &listen,
+            "--wait-workers",
+            "2",
+            "--max-iterations",
+            "3",
+            "--run-dir",
+            run_s,
+        ];
+        let mut head = hosts.farm_cmd("head", &head_args, &head_log);
+        if env.contains("point_env") {
+            // Host c lacks the module: refused before it joins, not left waiting.
+            let mut c = hosts.farm_cmd("c", &[exe, "host-agent", "--connect", &listen, "--workers", "2"], &c_log);
+            let st = wait_exit(&mut c, "the agent without the module", &c_log);
+            let said = log_of(&c_log);
+            assert_eq!(st.code(), Some(2), "{said}");
+            assert!(
+                said.contains("gym:point_env:Point cannot be made on this host") && said.contains("point_env"),
+                "{said}"
+            );
+            assert_eq!(metrics_lines(&run), 0, "nothing ran without workers");
+        }
+        let agent_args = ["env", &with_path, exe, "host-agent", "--connect", &listen, "--workers", "2"];
+        let mut agent = hosts.farm_cmd("b", &agent_args, &b_log);
+        assert!(wait_exit(&mut head, "the head", &head_log).success(), "{}\n{}", log_of(&head_log), log_of(&b_log));
+        assert!(wait_exit(&mut agent, "the agent", &b_log).success(), "{}", log_of(&b_log));
+        assert!(log_of(&b_log).contains(&format!("task={env}")), "{}", log_of(&b_log));
+        assert_eq!(std::fs::read(run.join("policy.json")).unwrap(), plain, "{env}");
+    }
+}
+
 impl Hosts {
     /// This test binary's [`zenoh_client`] inside `host`, playing `role` against the head at
     /// `connect`, with `vars` in its environment, its output to `log`.
