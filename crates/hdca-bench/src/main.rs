@@ -6,6 +6,8 @@ mod api;
 mod bench;
 #[cfg(feature = "remote")]
 mod remote;
+#[cfg(feature = "remote")]
+mod scale;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -86,6 +88,59 @@ enum Command {
         #[arg(long)]
         reps: usize,
     },
+    /// The head at cluster scale: many agents whose workers sleep a chosen time per rollout,
+    /// on Humanoid's policy shape, in two namespace hosts (the `remote` build with
+    /// `hdca-cli/fault-injection`; needs root).
+    #[cfg(feature = "remote")]
+    HeadScale {
+        #[command(flatten)]
+        scale: ScaleArgs,
+    },
+    /// The head's side of `head-scale` (started inside the head's host).
+    #[cfg(feature = "remote")]
+    #[command(hide = true)]
+    ScaleHead {
+        #[arg(long)]
+        listen: String,
+        #[command(flatten)]
+        scale: ScaleArgs,
+    },
+}
+
+/// `head-scale`'s shape of the simulated cluster.
+#[cfg(feature = "remote")]
+#[derive(clap::Args, Clone)]
+struct ScaleArgs {
+    /// Host agents.
+    #[arg(long, default_value_t = 64)]
+    agents: usize,
+    /// Workers per agent.
+    #[arg(long, default_value_t = 4)]
+    workers: usize,
+    /// Simulated cost of one rollout, in milliseconds (one measurement each).
+    #[arg(long, value_delimiter = ',', default_value = "100,20")]
+    rollout_ms: Vec<f64>,
+    /// Measured iterations per shape and cost.
+    #[arg(long, default_value_t = 10)]
+    iterations: usize,
+}
+
+#[cfg(feature = "remote")]
+impl ScaleArgs {
+    fn scale(&self) -> anyhow::Result<scale::Scale> {
+        anyhow::ensure!(self.agents >= 1 && self.workers >= 1, "--agents and --workers must be at least 1");
+        anyhow::ensure!(self.iterations >= 1, "--iterations must be at least 1");
+        anyhow::ensure!(
+            !self.rollout_ms.is_empty() && self.rollout_ms.iter().all(|c| c.is_finite() && *c >= 0.0),
+            "--rollout-ms: milliseconds >= 0, comma-separated"
+        );
+        Ok(scale::Scale {
+            agents: self.agents,
+            workers: self.workers,
+            rollout_ms: self.rollout_ms.clone(),
+            iterations: self.iterations,
+        })
+    }
 }
 
 /// The hdca-farm binary the farm's workers are started from: beside this one.
@@ -105,6 +160,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Remote) => remote::run(&farm_exe()?, cli.seconds, cli.reps),
         #[cfg(feature = "remote")]
         Some(Command::RemoteHead { listen, seconds, reps }) => remote::head(&farm_exe()?, &listen, seconds, reps),
+        #[cfg(feature = "remote")]
+        Some(Command::HeadScale { scale }) => scale::run(&scale::check_farm(&farm_exe()?)?, &scale.scale()?),
+        #[cfg(feature = "remote")]
+        Some(Command::ScaleHead { listen, scale }) => scale::head(&farm_exe()?, &listen, &scale.scale()?),
         None if cli.env.starts_with("gym:") && (cli.python || cli.envpool_python.is_some()) => {
             anyhow::bail!("--python and --envpool compare a native task with its peers; {} is Python-only", cli.env)
         }

@@ -103,6 +103,23 @@ pub fn from_env(kinds: &[&str], who: &str) -> Result<Vec<FaultRule>, String> {
     Ok(rules)
 }
 
+/// `HDCA_FARM_SIMULATE_ROLLOUT_US`: each rollout costs this many microseconds of sleep instead
+/// of physics, and returns a made-up return (the head-at-scale benchmark: hdca-bench
+/// `head-scale`). Test-only like the faults, and refused the same way by any other build: a
+/// worker that skipped physics must never be mistaken for one that did not.
+pub fn simulated_rollout() -> Result<Option<std::time::Duration>, String> {
+    let Ok(v) = std::env::var("HDCA_FARM_SIMULATE_ROLLOUT_US") else { return Ok(None) };
+    if !cfg!(feature = "fault-injection") {
+        return Err(format!(
+            "HDCA_FARM_SIMULATE_ROLLOUT_US is set ({v:?}), but simulated rollouts are a test-only feature of builds \
+             with `--features fault-injection`; unset it"
+        ));
+    }
+    let us: u64 =
+        v.trim().parse().map_err(|_| format!("HDCA_FARM_SIMULATE_ROLLOUT_US={v:?}: not a number of microseconds"))?;
+    Ok(Some(std::time::Duration::from_micros(us)))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

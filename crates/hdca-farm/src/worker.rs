@@ -132,6 +132,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), FarmError> {
     if let Some(f) = faults.iter().find(|f| f.selector == crate::faults::Selector::Start) {
         inject(&f.kind);
     }
+    let simulate = crate::faults::simulated_rollout().map_err(FarmError::Config)?;
     let task = args.task.task().load_with(&models_dir(), &args.task).map_err(|e| FarmError::Task(e.to_string()))?;
     let info = task.info();
     let (obs_dim, act_dim) = (task.obs_dim(), task.act_dim());
@@ -243,7 +244,13 @@ pub fn run(args: &WorkerArgs) -> Result<(), FarmError> {
                     }
                     let noise = job.dense.map(|(seed, scale, ball)| DenseNoise { seed, scale, ball });
                     let req = EvalRequest { index: 0, deltas: job.deltas, seeds: job.seeds, noise, block: vec![] };
-                    let mut r = match runner.try_evaluate_request(&mut params, &job.block, &req, norm.as_ref()) {
+                    let evaluated = match simulate {
+                        Some(cost) => {
+                            Ok(simulated(&params, &job.block, &req, cost, obs_dim, args.normalize, info.max_steps))
+                        }
+                        None => runner.try_evaluate_request(&mut params, &job.block, &req, norm.as_ref()),
+                    };
+                    let mut r = match evaluated {
                         Ok(r) => r,
                         Err(why) => {
                             // A refused observation (non-finite or beyond Runner::OBS_LIMIT): the
@@ -313,4 +320,39 @@ pub fn run(args: &WorkerArgs) -> Result<(), FarmError> {
             Err(e) => return Err(ipc("wait for jobs")(e)),
         }
     }
+}
+
+/// A job as a simulated worker answers it (`HDCA_FARM_SIMULATE_ROLLOUT_US`, test builds only):
+/// `cost` of sleep per rollout and no physics; each rollout runs the task's full step limit,
+/// returns minus the squared norm of its parameters (so a job's answer still depends on its
+/// perturbation), and pushes unit-variance zero-mean observation statistics when the run
+/// normalises: the messages have the sizes of real ones.
+fn simulated(
+    base: &[f64],
+    block: &[u32],
+    req: &EvalRequest,
+    cost: Duration,
+    obs_dim: usize,
+    normalize: bool,
+    max_steps: u32,
+) -> hdca_core::EvalResult {
+    let mut params = base.to_vec();
+    for (&b, &d) in block.iter().zip(&req.deltas) {
+        params[b as usize] += d;
+    }
+    if let Some(n) = &req.noise {
+        for (p, d) in params.iter_mut().zip(hdca_core::dense_noise(n, base.len())) {
+            *p += d;
+        }
+    }
+    let ret = -params.iter().map(|p| p * p).sum::<f64>();
+    let n = req.seeds.len();
+    std::thread::sleep(cost * n as u32);
+    let steps = u64::from(max_steps);
+    let obs_stats = normalize.then(|| hdca_core::RunningStats {
+        count: steps * n as u64,
+        mean: vec![0.0; obs_dim],
+        m2: vec![(steps * n as u64) as f64; obs_dim],
+    });
+    hdca_core::EvalResult { returns: vec![ret; n], steps: vec![steps; n], obs_stats, failed: false, sim_warnings: 0 }
 }
