@@ -323,7 +323,11 @@ def write_overlay(plan, task, variant):
     target = overlay_path(plan, task, variant)
     target.parent.mkdir(parents=True, exist_ok=True)
     source = variant.config or "task defaults"
-    target.write_text(f"# Written by scripts/study for {plan.name}/{variant.name}: {source} + set\n" + toml_dumps(apply_set(doc, variant.set)))
+    text = f"# Written by scripts/study for {plan.name}/{variant.name}: {source} + set\n" + toml_dumps(apply_set(doc, variant.set))
+    # Whole or not at all: the tasks of a job array write it at once while others read it.
+    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, target)
 
 
 def has_checkpoint(d):
@@ -829,6 +833,10 @@ def write_report(plan, plots=True):
 
 
 def _interrupt(signum, frame):
+    # One SIGTERM is enough: Slurm sends it to every process of a job, and a batch script may
+    # pass on another; a second must not count as the second Ctrl-C that kills the running
+    # hdca-farm before its checkpoint (run_child). Only SIGINT escalates.
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     raise KeyboardInterrupt
 
 

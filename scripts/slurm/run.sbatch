@@ -40,6 +40,14 @@ die() { echo "run.sbatch: $*" >&2; exit 2; }
 [[ $# -ge 1 ]] || die "usage: sbatch [SBATCH OPTIONS] scripts/slurm/run.sbatch RUN_DIR [start flags...]"
 run_dir="$1"
 shift
+# The head's workers and endpoint are this script's to set (the agents', Slurm's).
+for arg in "$@"; do
+    case "$arg" in
+    --workers | --workers=* | --external | --external=* | --wait-workers | --wait-workers=* | --listen | --listen=* \
+        | --tls-dir | --tls-dir=* | --tls-allow | --tls-allow=* | --auth-file | --auth-file=*)
+        die "$arg: run.sbatch sets the head's workers and endpoint itself (HDCA_FARM_WORKERS, HDCA_FARM_TLS_DIR, HDCA_FARM_AUTH_DIR; see its header)" ;;
+    esac
+done
 root="${HDCA_FARM_ROOT:-${SLURM_SUBMIT_DIR:-$PWD}}"
 [[ -x "$root/scripts/hdca-farm" ]] \
     || die "$root is not an hdca-farm checkout (no scripts/hdca-farm): submit from it or set HDCA_FARM_ROOT"
@@ -57,7 +65,8 @@ fi
 [[ -x "$bin" ]] || die "$bin is not an executable"
 
 node="${SLURMD_NODENAME:-$(hostname -s)}"
-addr="$(scontrol show node "$node" -o | tr ' ' '\n' | sed -n 's/^NodeAddr=//p')"
+node_line="$(scontrol show node "$node" -o)" || die "scontrol show node $node failed"
+addr="$(tr ' ' '\n' <<<"$node_line" | sed -n 's/^NodeAddr=//p')"
 [[ -n "$addr" ]] || die "scontrol gives no NodeAddr for node $node"
 port="${HDCA_FARM_PORT:-$(( 20000 + SLURM_JOB_ID % 20000 ))}"
 nodes="${SLURM_JOB_NUM_NODES:-1}"
@@ -98,6 +107,15 @@ trap 'on_signal TERM' TERM
 trap 'on_signal USR1' USR1
 trap 'on_signal INT' INT
 
+# An agent that ends with an error leaves a note named after its node here (the checkout is on
+# the file system every node shares, as its binaries are): before the head's first iteration
+# of this job, the head would otherwise wait for that node's workers for ever.
+notes="$root/target/slurm/job-$SLURM_JOB_ID"
+rm -rf "$notes"
+mkdir -p "$notes"
+metrics_at_start=0
+[[ -f "$run_dir/metrics.jsonl" ]] && metrics_at_start="$(wc -l <"$run_dir/metrics.jsonl")"
+
 # Each agent's own TLS folder and password file are named after its node, which only the node
 # knows: hence the small shell around it.
 agent_script='
@@ -105,21 +123,35 @@ args=(host-agent --connect "$1" --workers "$2" --wait 300)
 n="${SLURMD_NODENAME:-$(hostname -s)}"
 [[ -n "${HDCA_FARM_TLS_DIR:-}" ]] && args+=(--tls-dir "$HDCA_FARM_TLS_DIR/$n")
 [[ -n "${HDCA_FARM_AUTH_DIR:-}" ]] && args+=(--auth-file "$HDCA_FARM_AUTH_DIR/$n.auth")
-exec "$0" "${args[@]}"'
+rc=0
+"$0" "${args[@]}" || rc=$?
+[[ "$rc" == 0 ]] || echo "$rc" >"$3/$n"
+exit "$rc"'
 srun --overlap --nodes="$nodes" --ntasks="$nodes" --ntasks-per-node=1 --kill-on-bad-exit=0 \
-    bash -c "$agent_script" "$bin" "$endpoint" "$workers" &
+    bash -c "$agent_script" "$bin" "$endpoint" "$workers" "$notes" &
 agents_pid=$!
 
-"${head_cmd[@]}" --workers 0 --listen "$endpoint" --wait-workers $(( nodes * workers )) "${head_flags[@]}" &
+# (`${a[@]+"${a[@]}"}`: an empty array under `set -u` in bash before 4.4, as on older clusters.)
+"${head_cmd[@]}" --workers 0 --listen "$endpoint" --wait-workers $(( nodes * workers )) ${head_flags[@]+"${head_flags[@]}"} &
 head_pid=$!
 
-# Wait for the head; should every agent end first (a bad binary, a refused join), the head would
-# wait for workers forever, so stop it.
+# Wait for the head. Should an agent fail before this job's first iteration (a refused join, a
+# head it cannot reach), or every agent end, the head would wait for workers for ever: stop it.
 while kill -0 "$head_pid" 2>/dev/null; do
-    if [[ -z "$stop_signal" ]] && ! kill -0 "$agents_pid" 2>/dev/null; then
-        echo "run.sbatch: every host agent has ended; stopping the head (see the agents' lines above)" >&2
-        kill -TERM "$head_pid" 2>/dev/null || true
-        stop_signal=agents
+    if [[ -z "$stop_signal" ]]; then
+        failed="$(ls "$notes" 2>/dev/null | tr '\n' ' ')" || failed=""
+        metrics_now=0
+        [[ -f "$run_dir/metrics.jsonl" ]] && metrics_now="$(wc -l <"$run_dir/metrics.jsonl")"
+        if [[ -n "$failed" && "$metrics_now" == "$metrics_at_start" ]]; then
+            echo "run.sbatch: the host agent on ${failed% } ended with an error before the first iteration; stopping the head" \
+                "(see the agent's lines above)" >&2
+            kill -TERM "$head_pid" 2>/dev/null || true
+            stop_signal=agents
+        elif ! kill -0 "$agents_pid" 2>/dev/null; then
+            echo "run.sbatch: every host agent has ended; stopping the head (see the agents' lines above)" >&2
+            kill -TERM "$head_pid" 2>/dev/null || true
+            stop_signal=agents
+        fi
     fi
     sleep 1 &
     wait $! 2>/dev/null || true
@@ -132,17 +164,21 @@ for _ in $(seq 30); do kill -0 "$agents_pid" 2>/dev/null || break; sleep 1; done
 kill -TERM "$agents_pid" 2>/dev/null || true
 wait "$agents_pid" 2>/dev/null || true
 
+rm -rf "$notes"
 if [[ "$rc" == 0 ]]; then
-    echo "run.sbatch: $run_dir: $what ended"
+    echo "run.sbatch: $run_dir: $what ended (exit 0)"
     exit 0
 fi
 if [[ "$rc" == 130 ]]; then
+    if [[ "$stop_signal" == agents ]]; then
+        echo "run.sbatch: exit 1" >&2
+        exit 1
+    fi
     if [[ "$stop_signal" == USR1 ]]; then
         echo "run.sbatch: requeueing job $SLURM_JOB_ID to go on from the checkpoint"
         scontrol requeue "$SLURM_JOB_ID" || echo "run.sbatch: scontrol requeue failed; resubmit to resume" >&2
     fi
-    [[ "$stop_signal" == agents ]] && exit 1
-    echo "run.sbatch: $run_dir stopped at a checkpoint; the same command (or a requeue) resumes it"
+    echo "run.sbatch: $run_dir stopped at a checkpoint; the same command (or a requeue) resumes it (exit 75)"
     exit 75
 fi
 echo "run.sbatch: the head exited $rc" >&2

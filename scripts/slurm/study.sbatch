@@ -33,7 +33,11 @@ stop_signal=""
 on_signal() {
     stop_signal="$1"
     echo "study.sbatch: SIG$1: stopping the run at a checkpoint"
-    [[ -n "${study_pid:-}" ]] && kill -TERM "$study_pid" 2>/dev/null || true
+    # SIGTERM from Slurm (scancel, a requeue, the time limit) reaches every process of the job
+    # already; SIGUSR1 (the time limit's warning) only this shell, so pass that one on.
+    if [[ "$1" != TERM && -n "${study_pid:-}" ]]; then
+        kill -TERM "$study_pid" 2>/dev/null || true
+    fi
 }
 trap 'on_signal TERM' TERM
 trap 'on_signal USR1' USR1
@@ -52,6 +56,8 @@ if [[ "$rc" == 130 ]]; then
         echo "study.sbatch: requeueing ${SLURM_ARRAY_JOB_ID}_$k to go on from the checkpoint"
         scontrol requeue "${SLURM_ARRAY_JOB_ID}_$k" || echo "study.sbatch: scontrol requeue failed; resubmit to resume" >&2
     fi
+    echo "study.sbatch: stopped at a checkpoint; a requeue (or the same command) resumes it (exit 75)"
     exit 75
 fi
+echo "study.sbatch: exit $rc"
 exit "$rc"

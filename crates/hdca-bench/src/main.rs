@@ -131,8 +131,8 @@ impl ScaleArgs {
         anyhow::ensure!(self.agents >= 1 && self.workers >= 1, "--agents and --workers must be at least 1");
         anyhow::ensure!(self.iterations >= 1, "--iterations must be at least 1");
         anyhow::ensure!(
-            !self.rollout_ms.is_empty() && self.rollout_ms.iter().all(|c| c.is_finite() && *c >= 0.0),
-            "--rollout-ms: milliseconds >= 0, comma-separated"
+            !self.rollout_ms.is_empty() && self.rollout_ms.iter().all(|c| c.is_finite() && *c > 0.0),
+            "--rollout-ms: milliseconds > 0, comma-separated (the ideal iteration time is a multiple of it)"
         );
         Ok(scale::Scale {
             agents: self.agents,

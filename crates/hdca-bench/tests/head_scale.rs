@@ -35,8 +35,12 @@ fn head_scale_smoke_reports_both_shapes_no_faster_than_the_ideal() {
         assert_eq!(row["waves"], (rollouts as u64).div_ceil(6));
         assert_eq!(row["iteration_s"].as_array().unwrap().len(), 2);
         // Each worker sleeps 5 ms per rollout, one rollout at a time: no iteration can beat that.
-        let (median, ideal) = (row["median_s"].as_f64().unwrap(), row["ideal_s"].as_f64().unwrap());
-        assert!(median >= ideal, "{shape}: median {median} s under the ideal {ideal} s");
+        let ideal = row["ideal_s"].as_f64().unwrap();
+        for wall in row["iteration_s"].as_array().unwrap() {
+            let wall = wall.as_f64().unwrap();
+            assert!(wall >= ideal, "{shape}: an iteration of {wall} s, under the ideal {ideal} s");
+        }
+        assert!(row["median_s"].as_f64().unwrap() >= ideal);
         let cores = row["head_cores"].as_f64().unwrap();
         assert!(cores > 0.0 && cores.is_finite(), "{shape}: head cores {cores}");
     }

@@ -687,10 +687,8 @@ fn a_gym_task_runs_on_an_agents_python_workers_with_the_single_host_bytes() {
             let st = wait_exit(&mut c, "the agent without the module", &c_log);
             let said = log_of(&c_log);
             assert_eq!(st.code(), Some(2), "{said}");
-            assert!(
-                said.contains("gym:point_env:Point cannot be made on this host") && said.contains("point_env"),
-                "{said}"
-            );
+            assert!(said.contains("gym:point_env:Point cannot be made on this host"), "{said}");
+            assert!(said.contains("No module named 'point_env'"), "the reason, from this host's Python: {said}");
             assert_eq!(metrics_lines(&run), 0, "nothing ran without workers");
         }
         let agent_args = ["env", &with_path, exe, "host-agent", "--connect", &listen, "--workers", "2"];

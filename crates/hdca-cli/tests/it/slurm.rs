@@ -154,7 +154,7 @@ fn a_batch_job_runs_a_head_and_an_agent_with_the_single_host_bytes() {
     c.wait_gone(&id, &[&out]);
     let log = log_of(&out);
     assert!(log.contains(&format!("head on n1 at tls/{}:", c.hosts.ip("n1"))), "{log}");
-    assert!(log.contains("remote host joined") && log.contains("start ended"), "{log}");
+    assert!(log.contains("remote host joined") && log.contains("start ended (exit 0)"), "{log}");
     assert_eq!(std::fs::read(run.join("policy.json")).unwrap(), plain, "{log}");
 }
 
@@ -202,9 +202,10 @@ fn scontrol_requeue_and_the_time_limit_warning_end_with_the_undisturbed_bytes() 
     c.wait_gone(&id, &[&out]);
     let log = log_of(&out);
     assert!(log.contains("DUE TO JOB REQUEUE") && log.contains("SIGTERM: stopping the run at a checkpoint"), "{log}");
-    assert!(log.contains("stopped at a checkpoint; the same command (or a requeue) resumes it"), "{log}");
+    // Each stop ended the script with 75 (it says so as it exits), and the last job with 0.
+    assert_eq!(log.matches("resumes it (exit 75)").count(), 2, "{log}");
     assert!(log.contains("SIGUSR1: stopping the run at a checkpoint") && log.contains("requeueing job"), "{log}");
-    assert!(log.contains("resume ended"), "{log}");
+    assert!(log.contains("resume ended (exit 0)"), "{log}");
     let iterations: Vec<u64> = metrics(&run)
         .iter()
         .filter(|m| m.get("accepted").is_some())
@@ -292,7 +293,9 @@ fn a_job_array_runs_a_plan_and_reports_as_scripts_study_does() {
             assert!(line.starts_with(&format!("study: [{}/4]", k + 1)) && line.contains(how), "array task {k}: {text}");
         }
     }
-    assert!(log_of(&logs[0]).contains("SIGTERM: stopping the run at a checkpoint"), "{}", log_of(&logs[0]));
+    let first = log_of(&logs[0]);
+    assert!(first.contains("SIGTERM: stopping the run at a checkpoint"), "{first}");
+    assert!(first.contains("(exit 75)") && first.contains("study.sbatch: exit 0"), "{first}");
 
     let st = Command::new(root().join("scripts/study"))
         .arg(&serial)
@@ -330,4 +333,25 @@ fn a_job_array_runs_a_plan_and_reports_as_scripts_study_does() {
             assert_eq!(policy("on-slurm"), policy("one-by-one"), "{variant} seed {seed}");
         }
     }
+}
+
+/// An agent that fails before the run's first iteration (here: its password file is missing)
+/// would leave the head waiting for its workers for the rest of the job: run.sbatch stops the
+/// head and the job ends with exit 1, naming the node.
+#[test]
+fn a_batch_job_whose_agent_fails_at_the_start_ends_instead_of_waiting() {
+    let Some(c) = Cluster::up("agent-fails") else { return };
+    let auth = c.dir.0.join("auth");
+    std::fs::create_dir_all(&auth).unwrap();
+    std::fs::write(auth.join("head.auth"), "n1:0f3c9a51e2b84d7a\n").unwrap(); // and no n1.auth
+    let run = c.dir.0.join("run");
+    let out = c.dir.0.join("job.out");
+    let args = ["-o", out.to_str().unwrap(), "scripts/slurm/run.sbatch", run.to_str().unwrap(), "--env", "Swimmer"];
+    let id = c.sbatch(&args, &[("HDCA_FARM_AUTH_DIR", &auth), ("HDCA_FARM_WORKERS", Path::new("2"))]);
+    c.wait_gone(&id, &[&out]);
+    let log = log_of(&out);
+    assert!(log.contains("the host agent on n1 ended with an error before the first iteration"), "{log}");
+    assert!(log.contains("n1.auth"), "the agent's own error names its file: {log}");
+    assert!(log.contains("run.sbatch: exit 1"), "{log}");
+    assert_eq!(metrics_lines(&run), 0);
 }
