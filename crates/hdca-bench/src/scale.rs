@@ -10,8 +10,9 @@
 //! workers and a Zenoh head) and measures, per iteration: wall time against the ideal
 //! (rollout cost × waves of rollouts over the workers), and the head process's CPU time. Two
 //! iteration shapes: ARS's Humanoid (230 directions × 2 sides, one rollout each, as dense-noise
-//! seeds) and HDCA's (64 full-block candidates, each a 5,916-coordinate delta, plus the current
-//! policy's 4 rollouts: one screening round).
+//! seeds) and HDCA's screen-confirm round (64 full-block candidates, each a 5,916-coordinate
+//! delta, plus the current policy's 4 rollouts), the heaviest messages HDCA sends; the default
+//! chain-confirm's iterations are ARS steps and one confirmation.
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
