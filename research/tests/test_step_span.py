@@ -7,7 +7,6 @@ import tempfile
 import unittest
 
 import numpy as np
-
 from hdca_research import step_span
 
 
