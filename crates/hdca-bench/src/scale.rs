@@ -241,14 +241,24 @@ pub fn head(farm_exe: &Path, listen: &str, s: &Scale) -> anyhow::Result<()> {
             let ideal = waves as f64 * cost_ms / 1000.0;
             farm.evaluate(&proposal(shape, 1, n_params), &params, Some(&norm))?; // warm-up: the policy reaches everyone
             println!("measuring");
-            let (mut walls, mut cpus) = (Vec::new(), Vec::new());
+            let (mut walls, mut cpus, mut first_starts, mut deliveries) =
+                (Vec::new(), Vec::new(), Vec::new(), Vec::new());
             let (cpu0, t0) = (cpu_seconds(me), Instant::now());
+            let unix =
+                || std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
             for k in 0..s.iterations {
-                let (c, t) = (cpu_seconds(me), Instant::now());
+                let (c, t, began) = (cpu_seconds(me), Instant::now(), unix());
                 let out = farm.evaluate(&proposal(shape, 2 + k as u64, n_params), &params, Some(&norm))?;
+                let ended = unix();
                 anyhow::ensure!(out.iter().all(|r| !r.failed), "an evaluation failed");
                 walls.push(t.elapsed().as_secs_f64());
                 cpus.push(cpu_seconds(me) - c);
+                // A simulated rollout's return is the time it ended (one clock: every host is a
+                // namespace of this machine). The first began `cost` before it ended.
+                let ends = out.iter().flat_map(|r| r.returns.iter().copied());
+                let (first, last) = ends.fold((f64::INFINITY, 0.0f64), |(lo, hi), x| (lo.min(x), hi.max(x)));
+                first_starts.push(first - cost_ms / 1000.0 - began);
+                deliveries.push(ended - last);
             }
             let (cpu_total, wall_total) = (cpu_seconds(me) - cpu0, t0.elapsed().as_secs_f64());
             println!("measured");
@@ -259,15 +269,19 @@ pub fn head(farm_exe: &Path, listen: &str, s: &Scale) -> anyhow::Result<()> {
             let head_cores = cpu_total / wall_total;
             let jobs_per_s = (rollouts * s.iterations) as f64 / wall_total;
             let overhead = med / ideal - 1.0;
+            let (to_first, delivery) = (median(&mut first_starts.clone()), median(&mut deliveries.clone()));
             eprintln!(
                 "{shape}: {rollouts} rollouts/iteration over {workers} workers ({waves} waves of {cost_ms} ms = ideal {:.0} ms): \
-                 median {:.0} ms, p90 {:.0} ms, max {:.0} ms; overhead {:+.1}% of the ideal; head {:.2} cores, {:.1} ms CPU per \
-                 iteration; {jobs_per_s:.0} jobs/s",
+                 median {:.0} ms, p90 {:.0} ms, max {:.0} ms; overhead {:+.1}% of the ideal (first rollout began after {:.1} ms, \
+                 the head had the last result {:.1} ms after it ended); head {:.2} cores, {:.1} ms CPU per iteration; \
+                 {jobs_per_s:.0} jobs/s",
                 ideal * 1e3,
                 med * 1e3,
                 q(0.9) * 1e3,
                 q(1.0) * 1e3,
                 overhead * 100.0,
+                to_first * 1e3,
+                delivery * 1e3,
                 head_cores,
                 median(&mut cpus.clone()) * 1e3,
             );
@@ -275,6 +289,7 @@ pub fn head(farm_exe: &Path, listen: &str, s: &Scale) -> anyhow::Result<()> {
                 "shape": shape, "rollout_ms": cost_ms, "rollouts_per_iteration": rollouts, "workers": workers,
                 "waves": waves, "ideal_s": ideal, "iteration_s": walls, "median_s": med, "p90_s": q(0.9), "max_s": q(1.0),
                 "overhead_of_ideal": overhead, "head_cores": head_cores, "head_cpu_s_per_iteration": cpus,
+                "first_rollout_began_after_s": first_starts, "last_result_at_head_after_s": deliveries,
                 "jobs_per_s": jobs_per_s, "join_s": join_s,
             }));
         }

@@ -41,6 +41,13 @@ fn head_scale_smoke_reports_both_shapes_no_faster_than_the_ideal() {
             assert!(wall >= ideal, "{shape}: an iteration of {wall} s, under the ideal {ideal} s");
         }
         assert!(row["median_s"].as_f64().unwrap() >= ideal);
+        // The head's own latency: both readings exist for every iteration and are not negative
+        // beyond clock noise (a simulated rollout's return is when it ended, on this one clock).
+        for key in ["first_rollout_began_after_s", "last_result_at_head_after_s"] {
+            let v = row[key].as_array().unwrap();
+            assert_eq!(v.len(), 2, "{key}");
+            assert!(v.iter().all(|x| x.as_f64().unwrap() > -0.005), "{key}: {v:?}");
+        }
         let cores = row["head_cores"].as_f64().unwrap();
         assert!(cores > 0.0 && cores.is_finite(), "{shape}: head cores {cores}");
     }

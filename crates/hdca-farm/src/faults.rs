@@ -104,7 +104,7 @@ pub fn from_env(kinds: &[&str], who: &str) -> Result<Vec<FaultRule>, String> {
 }
 
 /// `HDCA_FARM_SIMULATE_ROLLOUT_US`: each rollout costs this many microseconds of sleep instead
-/// of physics, and returns a made-up return (the head-at-scale benchmark: hdca-bench
+/// of physics, and its "return" is the time it ended (the head-at-scale benchmark: hdca-bench
 /// `head-scale`). Test-only like the faults, and refused the same way by any other build: a
 /// worker that skipped physics must never be mistaken for one that did not.
 pub fn simulated_rollout() -> Result<Option<std::time::Duration>, String> {

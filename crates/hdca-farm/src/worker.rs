@@ -323,10 +323,12 @@ pub fn run(args: &WorkerArgs) -> Result<(), FarmError> {
 }
 
 /// A job as a simulated worker answers it (`HDCA_FARM_SIMULATE_ROLLOUT_US`, test builds only):
-/// `cost` of sleep per rollout and no physics; each rollout runs the task's full step limit,
-/// returns minus the squared norm of its parameters (so a job's answer still depends on its
-/// perturbation), and pushes unit-variance zero-mean observation statistics when the run
-/// normalises: the messages have the sizes of real ones.
+/// `cost` of sleep per rollout and no physics. The perturbation is still applied (a dense one
+/// drawn, as a real worker does), each rollout runs the task's full step limit, and its
+/// "return" is the wall-clock time it ended (seconds since the Unix epoch), which the head-scale
+/// benchmark reads to tell the head's latency from the workers' time. Unit-variance zero-mean
+/// observation statistics go with it when the run normalises: the messages have the sizes of
+/// real ones.
 fn simulated(
     base: &[f64],
     block: &[u32],
@@ -345,14 +347,19 @@ fn simulated(
             *p += d;
         }
     }
-    let ret = -params.iter().map(|p| p * p).sum::<f64>();
+    std::hint::black_box(&params);
     let n = req.seeds.len();
-    std::thread::sleep(cost * n as u32);
+    let returns = (0..n)
+        .map(|_| {
+            std::thread::sleep(cost);
+            std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())
+        })
+        .collect();
     let steps = u64::from(max_steps);
     let obs_stats = normalize.then(|| hdca_core::RunningStats {
         count: steps * n as u64,
         mean: vec![0.0; obs_dim],
         m2: vec![(steps * n as u64) as f64; obs_dim],
     });
-    hdca_core::EvalResult { returns: vec![ret; n], steps: vec![steps; n], obs_stats, failed: false, sim_warnings: 0 }
+    hdca_core::EvalResult { returns, steps: vec![steps; n], obs_stats, failed: false, sim_warnings: 0 }
 }
