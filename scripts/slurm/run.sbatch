@@ -139,6 +139,10 @@ head_pid=$!
 # head it cannot reach), or every agent end, the head would wait for workers for ever: stop it.
 while kill -0 "$head_pid" 2>/dev/null; do
     if [[ -z "$stop_signal" ]]; then
+        # Liveness first, the notes second: an agent writes its note before its srun task ends,
+        # so once srun is seen gone every note is there to read.
+        agents_alive=1
+        kill -0 "$agents_pid" 2>/dev/null || agents_alive=0
         failed="$(ls "$notes" 2>/dev/null | tr '\n' ' ')" || failed=""
         metrics_now=0
         [[ -f "$run_dir/metrics.jsonl" ]] && metrics_now="$(wc -l <"$run_dir/metrics.jsonl")"
@@ -147,7 +151,7 @@ while kill -0 "$head_pid" 2>/dev/null; do
                 "(see the agent's lines above)" >&2
             kill -TERM "$head_pid" 2>/dev/null || true
             stop_signal=agents
-        elif ! kill -0 "$agents_pid" 2>/dev/null; then
+        elif [[ "$agents_alive" == 0 ]]; then
             echo "run.sbatch: every host agent has ended; stopping the head (see the agents' lines above)" >&2
             kill -TERM "$head_pid" 2>/dev/null || true
             stop_signal=agents
