@@ -180,7 +180,17 @@ if [[ "$rc" == 130 ]]; then
     fi
     if [[ "$stop_signal" == USR1 ]]; then
         echo "run.sbatch: requeueing job $SLURM_JOB_ID to go on from the checkpoint"
-        scontrol requeue "$SLURM_JOB_ID" || echo "run.sbatch: scontrol requeue failed; resubmit to resume" >&2
+        if scontrol requeue "$SLURM_JOB_ID"; then
+            # Let the requeue end this instance (SIGTERM) rather than ending first: slurmd
+            # refuses to launch again a batch job it saw finish before the requeue landed.
+            for _ in $(seq 120); do
+                [[ "$stop_signal" == TERM ]] && break
+                sleep 1 &
+                wait $! 2>/dev/null || true
+            done
+        else
+            echo "run.sbatch: scontrol requeue failed; resubmit to resume" >&2
+        fi
     fi
     echo "run.sbatch: $run_dir stopped at a checkpoint; the same command (or a requeue) resumes it (exit 75)"
     exit 75

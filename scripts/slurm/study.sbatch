@@ -54,7 +54,17 @@ wait "$study_pid" || rc=$?
 if [[ "$rc" == 130 ]]; then
     if [[ "$stop_signal" == USR1 ]]; then
         echo "study.sbatch: requeueing ${SLURM_ARRAY_JOB_ID}_$k to go on from the checkpoint"
-        scontrol requeue "${SLURM_ARRAY_JOB_ID}_$k" || echo "study.sbatch: scontrol requeue failed; resubmit to resume" >&2
+        if scontrol requeue "${SLURM_ARRAY_JOB_ID}_$k"; then
+            # Let the requeue end this instance (see run.sbatch): slurmd refuses to launch again
+            # a batch job it saw finish before the requeue landed.
+            for _ in $(seq 120); do
+                [[ "$stop_signal" == TERM ]] && break
+                sleep 1 &
+                wait $! 2>/dev/null || true
+            done
+        else
+            echo "study.sbatch: scontrol requeue failed; resubmit to resume" >&2
+        fi
     fi
     echo "study.sbatch: stopped at a checkpoint; a requeue (or the same command) resumes it (exit 75)"
     exit 75

@@ -94,6 +94,23 @@ impl Cluster {
         self.wait(&format!("job {id} to end"), logs, || self.state(id).is_empty());
     }
 
+    /// Start requeued job `id` again without Slurm's hold, until `started`. Slurm holds a
+    /// requeued job about two minutes (its begin time), and refuses a launch within the second
+    /// of the kill (the old credential is revoked until then): so once the job is pending, wait
+    /// 3 s and make it eligible, as an operator would (again every 10 s while it is pending).
+    fn start_requeued(&self, id: &str, logs: &[&Path], mut started: impl FnMut() -> bool) {
+        self.wait(&format!("job {id} to be requeued"), logs, || self.state(id) == "PENDING" || started());
+        std::thread::sleep(Duration::from_secs(3));
+        let mut last: Option<Instant> = None;
+        self.wait(&format!("job {id} to start again"), logs, || {
+            if self.state(id) == "PENDING" && last.is_none_or(|t| t.elapsed() > Duration::from_secs(10)) {
+                let _ = self.cmd("scontrol").args(["update", &format!("jobid={id}"), "StartTime=now"]).output();
+                last = Some(Instant::now());
+            }
+            started()
+        });
+    }
+
     fn wait(&self, what: &str, logs: &[&Path], mut ok: impl FnMut() -> bool) {
         let deadline = Instant::now() + Duration::from_secs(240);
         while !ok() {
@@ -179,16 +196,8 @@ fn scontrol_requeue_and_the_time_limit_warning_end_with_the_undisturbed_bytes() 
     args.extend(["--env", "Swimmer", "--max-iterations", "12"]);
     args.extend(more);
     let id = c.sbatch(&args, &[("HDCA_FARM_AUTH_DIR", &auth), ("HDCA_FARM_WORKERS", Path::new("2"))]);
-    // A requeued job waits about two minutes before it may start again (Slurm sets its begin
-    // time); make it eligible now, as an operator would.
-    let restarted = |n: u32| {
-        c.wait(&format!("the job's restart {n}"), &[&out], || {
-            if c.state(&id) == "PENDING" {
-                let _ = c.cmd("scontrol").args(["update", &format!("jobid={id}"), "StartTime=now"]).output();
-            }
-            log_of(&out).contains(&format!("(restart {n}): resume"))
-        })
-    };
+    let restarted =
+        |n: u32| c.start_requeued(&id, &[&out], || log_of(&out).contains(&format!("(restart {n}): resume")));
     let checkpoint = |k: u32| {
         let at = run.join(format!("checkpoints/iter-{k:08}.json"));
         c.wait(&format!("the run's checkpoint {k}"), &[&out], || at.is_file());
@@ -276,12 +285,7 @@ fn a_job_array_runs_a_plan_and_reports_as_scripts_study_does() {
     c.wait("task 0's first checkpoint", &log_refs, || first.is_file());
     let task0 = format!("{array_id}_0");
     c.slurm(&["scontrol", "requeue", &task0]);
-    c.wait("task 0 to start again", &log_refs, || {
-        if c.state(&task0) == "PENDING" {
-            let _ = c.cmd("scontrol").args(["update", &format!("jobid={task0}"), "StartTime=now"]).output();
-        }
-        log_of(&logs[0]).contains("(restart 1)")
-    });
+    c.start_requeued(&task0, &log_refs, || log_of(&logs[0]).contains("(restart 1)"));
     c.wait_gone(report_id, &log_refs);
     c.wait_gone(array_id, &log_refs);
     for (k, log) in logs.iter().enumerate() {
