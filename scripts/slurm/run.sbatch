@@ -109,10 +109,11 @@ trap 'on_signal INT' INT
 
 # An agent that ends with an error leaves a note named after its node here (the checkout is on
 # the file system every node shares, as its binaries are): before the head's first iteration
-# of this job, the head would otherwise wait for that node's workers for ever.
-notes="$root/target/slurm/job-$SLURM_JOB_ID"
-rm -rf "$notes"
-mkdir -p "$notes"
+# of this job, the head would otherwise wait for that node's workers for ever. A fresh folder
+# each time, not one named by the job id alone: two clusters sharing a checkout number their
+# jobs alike (seen when two test clusters both ran a job 1 and one read the other's note).
+mkdir -p "$root/target/slurm"
+notes="$(mktemp -d "$root/target/slurm/job-$SLURM_JOB_ID.XXXXXX")" || die "cannot make a folder under $root/target/slurm"
 metrics_at_start=0
 [[ -f "$run_dir/metrics.jsonl" ]] && metrics_at_start="$(wc -l <"$run_dir/metrics.jsonl")"
 
