@@ -23,6 +23,18 @@
 //!    significantly worse than θ shortens the next chains' ARS steps by that factor; an
 //!    acceptance lengthens them again, up to `ars.step-size`.
 //!
+//! 6. **Reset** (`chain.reset-after` = k, with `chain.carry-worse`; off by default). After k
+//!    chains in a row that tested significantly worse than θ, the next starts from θ again.
+//!
+//! 7. **The end's verified stop** (`chain.verify-end`, off by default). A rejected chain's end
+//!    whose confirmation rollouts pass the stop rule's screen is verified as θ would be, and
+//!    the run stops there if it passes. θ is the certified policy, the chain ARS's iterate; this
+//!    lets the verified stop see either, as it sees ARS's iterate.
+//!
+//! With `reexpress` (and the policy's bias) the statistics rewrite θ's first layer so that its
+//! function is unchanged when they move; the carried chain's offset is rewritten the same way
+//! (the map is linear), so θ + o keeps its function too.
+//!
 //! Why: near Hopper's top a random candidate of any radius is worse, and a single ARS-sized step
 //! improves too little for a few paired rollouts to show it; K steps along ARS's estimates add up
 //! to an improvement the test can see. As in [`crate::screen`], the confirmation data are
@@ -56,6 +68,14 @@ pub struct ChainState {
     /// acceptance, as for a fixed-evaluation candidate 1; no chain reads it.
     #[serde(default, with = "crate::nonfinite::option")]
     pub radius: Option<f64>,
+    /// `chain.reset-after`: chains in a row that tested significantly worse than θ (left out
+    /// of the checkpoint at 0, so states without the setting keep their bytes).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub worse_streak: u64,
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
 }
 
 /// HDCA with `evaluation = "chain-confirm"`.
@@ -188,22 +208,39 @@ impl ChainConfirm {
             ctx.accept_sparse(&block, &c.offset);
             self.search.adapt_radius(&mut self.state.radius, 1);
             self.state.offset = None;
+            self.state.worse_streak = 0;
             if shrink < 1.0 {
                 self.state.scale = Some((self.scale() / shrink).min(1.0));
             }
-        } else if self.cfg.carry || shrink < 1.0 {
+            return Next::Done(c.report);
+        }
+        // The end of a rejected chain, for `chain.verify-end` (the chain's offset may be
+        // carried into the state below).
+        let end = self.cfg.verify_end.then(|| (c.offset.clone(), cand.returns.clone()));
+        if self.cfg.carry || shrink < 1.0 {
             // Continue the rejected chain unless the same data say it is worse than θ; a worse
             // one also shortens the next chains' steps.
             let worse = confirm::worse(self.alpha, shift, &current, cand);
             if self.cfg.carry {
-                let keep = !worse || self.cfg.carry_worse;
+                let mut keep = !worse || self.cfg.carry_worse;
+                if self.cfg.reset_after > 0 {
+                    self.state.worse_streak = if worse { self.state.worse_streak + 1 } else { 0 };
+                    if self.state.worse_streak >= self.cfg.reset_after {
+                        // k worse verdicts in a row: this chain is given up on, from θ again.
+                        keep = false;
+                        self.state.worse_streak = 0;
+                    }
+                }
                 self.state.offset = if keep { Some(c.offset) } else { None };
             }
             if worse && shrink < 1.0 {
                 self.state.scale = Some((self.scale() * shrink).max(MIN_SCALE));
             }
         }
-        Next::Done(c.report)
+        match end {
+            Some((offset, returns)) => Next::DoneOrVerify { report: c.report, offset, returns },
+            None => Next::Done(c.report),
+        }
     }
 }
 
@@ -259,6 +296,22 @@ impl Method for ChainConfirm {
 
     fn merges_round_stats(&self) -> bool {
         self.cfg.merge_stats
+    }
+
+    /// The carried chain, and (with `chain.merge-stats`) the chain under way, are offsets from
+    /// θ: re-expressed with it, θ + o keeps its function.
+    fn reexpress(&mut self, f: &dyn Fn(&mut [f64])) {
+        if let Some(o) = self.state.offset.as_mut() {
+            f(o);
+        }
+        if let Some(c) = self.chain.as_mut() {
+            f(&mut c.offset);
+        }
+    }
+
+    fn end_accepted(&mut self) {
+        self.state.offset = None;
+        self.state.worse_streak = 0;
     }
 
     fn state(&self) -> ChainState {

@@ -248,6 +248,17 @@ section! {
         /// step size fixed. The test's verdict is the trust signal ARS itself lacks: a step that
         /// made things worse was too long for where θ is.
         pub shrink: f64 = 1.0,
+        /// With `carry-worse`: after this many chains in a row that tested significantly worse
+        /// than θ, the next chain starts from θ again (0: never). A chain that has wandered
+        /// into a basin worse than θ's is given up on by the test's own verdicts, as a restart.
+        pub reset_after: u64 = 0,
+        /// The verified stop screens the chain's end as well as θ: when a rejected candidate's
+        /// confirmation rollouts pass `verify.screen`'s rule, it gets `verify.episodes` fresh
+        /// episodes, and if they average the target the run stops with the chain's end as its
+        /// policy. θ's and the ends' verifications share `verify.interval`. Needs
+        /// `verify.episodes` > 0. ARS's verified stop checks its iterate; this checks the
+        /// chain, HDCA's counterpart of that iterate, under the same 100-episode rule.
+        pub verify_end: bool = false,
     }
 }
 
@@ -541,6 +552,18 @@ impl HdcaConfig {
             }
             if self.chain.carry_worse && !self.chain.carry {
                 return bad("chain.carry-worse", "continues carried chains: it needs chain.carry = true".into());
+            }
+            if self.chain.reset_after > 0 && !self.chain.carry_worse {
+                return bad(
+                    "chain.reset-after",
+                    "resets chains that go on after testing worse: it needs chain.carry-worse = true".into(),
+                );
+            }
+            if self.chain.verify_end && self.verify.episodes == 0 {
+                return bad(
+                    "chain.verify-end",
+                    "a chain's end stops the run only after a verification: it needs verify.episodes > 0".into(),
+                );
             }
         }
         let g = &self.geometry;

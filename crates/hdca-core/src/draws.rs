@@ -47,6 +47,8 @@ pub mod kind {
     pub const SCREEN: u64 = 7;
     /// Episodes of a verified stop: seeds no training rollout ever uses.
     pub const VERIFY: u64 = 8;
+    /// Episodes of a verified stop of a chain's end (`chain.verify-end`), apart from θ's.
+    pub const VERIFY_END: u64 = 9;
 }
 
 /// A deterministic random stream (ChaCha8 keyed by [`derive()`]).

@@ -72,6 +72,11 @@ pub(crate) enum Next {
     Round(Proposal),
     /// The iteration's update is done; the driver ends the iteration with this report.
     Done(IterationReport),
+    /// As `Done`, and a policy other than θ may have reached the target: θ + `offset` (every
+    /// coordinate), whose true returns `returns` the verified stop screens as it screens θ's
+    /// (`chain.verify-end`). If it passes, the driver verifies that policy; if the verification
+    /// passes too, θ moves there ([`Method::end_accepted`]) and the run stops.
+    DoneOrVerify { report: IterationReport, offset: Vec<f64>, returns: Vec<f64> },
 }
 
 /// One optimization method under the shared driver.
@@ -113,6 +118,16 @@ pub(crate) trait Method {
     fn merges_round_stats(&self) -> bool {
         false
     }
+
+    /// The observation statistics moved and θ's first layer was re-expressed by `f` (a linear
+    /// map, `reexpress`): re-express what the method keeps relative to θ the same way, so that
+    /// θ + offset keeps its function too (chain-confirm's carried chain).
+    fn reexpress(&mut self, f: &dyn Fn(&mut [f64])) {
+        let _ = f;
+    }
+
+    /// θ moved to the policy of a `Next::DoneOrVerify` that passed its verification.
+    fn end_accepted(&mut self) {}
 
     /// A snapshot of what the method carries between iterations.
     fn state(&self) -> Self::State;

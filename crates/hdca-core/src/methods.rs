@@ -123,6 +123,14 @@ impl Method for AnyMethod {
         each!(self, m => m.merges_round_stats())
     }
 
+    fn reexpress(&mut self, f: &dyn Fn(&mut [f64])) {
+        each!(self, m => m.reexpress(f))
+    }
+
+    fn end_accepted(&mut self) {
+        each!(self, m => m.end_accepted())
+    }
+
     fn state(&self) -> MethodState {
         match self {
             AnyMethod::Fixed(m) => MethodState::Fixed(m.state()),

@@ -36,6 +36,9 @@ enum Stage {
     Verify { round1: Proposal, results: Vec<EvalResult> },
     /// A round the method asked for.
     Method,
+    /// A verification of θ + `offset`, the policy a method's `Next::DoneOrVerify` named; the
+    /// iteration's report waits for its verdict. `score`: the mean − std of its screen.
+    VerifyEnd { report: IterationReport, offset: Vec<f64>, score: f64 },
 }
 
 /// What every method shares of the run's state (all of [`OptimizerState`] but the method's).
@@ -212,18 +215,44 @@ impl Hdca {
         self.method.propose(&ctx)
     }
 
-    /// The verification round: V episodes of the current policy on seeds of their own, in
-    /// chunks so that a farm spreads them over its workers.
-    fn propose_verification(&self) -> Proposal {
+    /// The verification round: V episodes of the current policy (or of θ + `end`, on seeds
+    /// apart from θ's) on seeds of their own, in chunks so that a farm spreads them over its
+    /// workers.
+    fn propose_verification(&self, end: Option<&[f64]>) -> Proposal {
         let cfg = &self.state.config;
         let i = self.state.iteration;
-        let seeds: Vec<u64> =
-            (0..cfg.verify.episodes as u64).map(|m| derive(cfg.seed, &[kind::VERIFY, i, m])).collect();
+        let stream = if end.is_some() { kind::VERIFY_END } else { kind::VERIFY };
+        let seeds: Vec<u64> = (0..cfg.verify.episodes as u64).map(|m| derive(cfg.seed, &[stream, i, m])).collect();
+        let (deltas, block) = match end {
+            Some(o) => (o.to_vec(), (0..o.len() as u32).collect()),
+            None => (Vec::new(), Vec::new()),
+        };
         let evals = seeds
             .chunks(VERIFY_CHUNK)
-            .map(|c| EvalRequest { index: 0, deltas: Vec::new(), seeds: c.to_vec(), noise: None, block: Vec::new() })
+            .map(|c| EvalRequest {
+                index: 0,
+                deltas: deltas.clone(),
+                seeds: c.to_vec(),
+                noise: None,
+                block: block.clone(),
+            })
             .collect();
         Proposal { iteration: i, block: Vec::new(), evals, confirmation: true }
+    }
+
+    /// The verified stop's screen of a policy's true returns: the score, and whether a
+    /// verification may run now (the target reached, and none in the last `verify.interval`
+    /// iterations).
+    fn screen(&self, returns: &SampleStats) -> (f64, bool) {
+        let cfg = &self.state.config;
+        let score = match cfg.verify.screen {
+            Screen::MeanMinusStd => returns.mean - returns.std(),
+            Screen::Mean => returns.mean,
+        };
+        let i = self.state.iteration;
+        let due = self.state.last_verified.is_none_or(|l| i >= l + cfg.verify.interval);
+        let reached = cfg.termination.target.is_some_and(|t| score >= t);
+        (score, reached && due)
     }
 
     /// Ask for another round of the same iteration.
@@ -238,13 +267,19 @@ impl Hdca {
     /// What the method answered a round with: ask for its next round, or end the iteration.
     fn method_answered(&mut self, next: Next) -> IterationReport {
         match next {
-            Next::Round(proposal) => {
-                if self.method.merges_round_stats() {
-                    self.merge_round_stats();
-                }
-                self.next_round(proposal, Stage::Method)
-            }
+            Next::Round(proposal) => self.next_round(proposal, Stage::Method),
             Next::Done(report) => self.finish_iteration(report),
+            Next::DoneOrVerify { report, offset, returns } => {
+                let stats = SampleStats::of(&returns);
+                let (_, verify) = self.screen(&stats);
+                if verify && returns.len() >= 2 && self.state.config.verify.episodes > 0 {
+                    let next = self.propose_verification(Some(&offset));
+                    let score = stats.mean - stats.std();
+                    self.next_round(next, Stage::VerifyEnd { report, offset, score })
+                } else {
+                    self.finish_iteration(report)
+                }
+            }
         }
     }
 
@@ -267,22 +302,32 @@ impl Hdca {
         report
     }
 
-    /// End the run at the target (the iteration is not counted: θ^i is the answer).
-    fn stop_at_target(&mut self, mut report: IterationReport, verified: Option<Verification>) -> IterationReport {
+    /// End the run at the target (the iteration is not counted: θ^i is the answer). `score`:
+    /// the screen's mean − std (None: the current policy's, from the report).
+    fn stop_at_target(
+        &mut self,
+        mut report: IterationReport,
+        verified: Option<Verification>,
+        score: Option<f64>,
+    ) -> IterationReport {
         self.fill_spent(&mut report);
-        let score = report.current.mean - report.current.std();
+        let score = score.unwrap_or(report.current.mean - report.current.std());
         let reason = StopReason::TargetReached { mean_minus_std: score, verified };
         self.state.stopped = Some(reason.clone());
         report.stop = Some(reason);
         report
     }
 
-    /// Merge the statistics of the rounds answered so far into the run's, in round order, now
-    /// rather than when the iteration ends (`chain.merge-stats`): the next round's
-    /// policies, θ's included, then run under the newer normalisation.
+    /// With `chain.merge-stats`, merge the statistics of the rounds answered so far into the
+    /// run's, in round order, before the method answers the last of them rather than when the
+    /// iteration ends: the next round's policies, θ's included, then run under the newer
+    /// normalisation. Before, not after: with `reexpress`, θ and what the method keeps relative
+    /// to it are rewritten before it builds the next round or applies an update from them.
     fn merge_round_stats(&mut self) {
-        let stats = std::mem::take(&mut self.spent.stats);
-        self.apply_stats(&stats);
+        if self.method.merges_round_stats() {
+            let stats = std::mem::take(&mut self.spent.stats);
+            self.apply_stats(&stats);
+        }
     }
 
     /// Merge rounds' statistics into the run's (unless frozen), re-expressing the first layer
@@ -301,7 +346,10 @@ impl Hdca {
                 own.merge(r);
             }
             if let (Some(layer), Some((mean, std))) = (layer, before) {
-                reexpress(&mut st.params, layer, (&mean, &std), (&own.mean, &own.std()));
+                let after = (own.mean.clone(), own.std());
+                let f = |p: &mut [f64]| reexpress(p, layer, (&mean, &std), (&after.0, &after.1));
+                f(&mut st.params);
+                self.method.reexpress(&f);
             }
         }
     }
@@ -380,17 +428,13 @@ impl Hdca {
         }
 
         if let Some(target) = cfg.termination.target.filter(|_| !current_failed && !screened) {
-            let score = match cfg.verify.screen {
-                Screen::MeanMinusStd => report.current.mean - report.current.std(),
-                Screen::Mean => report.current.mean,
-            };
+            let (score, due) = self.screen(&report.current);
             if score >= target {
                 if cfg.verify.episodes == 0 {
-                    return self.stop_at_target(report, None);
+                    return self.stop_at_target(report, None, None);
                 }
-                let i = self.state.iteration;
-                if self.state.last_verified.is_none_or(|l| i >= l + cfg.verify.interval) {
-                    let next = self.propose_verification();
+                if due {
+                    let next = self.propose_verification(None);
                     return self.next_round(next, Stage::Verify { round1: proposal, results });
                 }
             }
@@ -401,16 +445,13 @@ impl Hdca {
         }
 
         let first = FirstRound { proposal, results, report, current_returns, current_shaped, cand_offset };
+        self.merge_round_stats();
         let next = self.method.first_round(&mut self.state.ctx(), first);
         self.method_answered(next)
     }
 
-    fn after_verification(
-        &mut self,
-        round1: Proposal,
-        first: Vec<EvalResult>,
-        results: &[EvalResult],
-    ) -> IterationReport {
+    /// The verdict of a verification round, recorded as the iteration's verification.
+    fn verdict(&mut self, results: &[EvalResult]) -> Verification {
         let cfg = &self.state.config;
         let target = cfg.termination.target.expect("verification runs only against a target");
         let returns: Vec<f64> = results.iter().filter(|r| !r.failed).flat_map(|r| r.returns.iter().copied()).collect();
@@ -424,13 +465,43 @@ impl Hdca {
         };
         self.state.last_verified = Some(self.state.iteration);
         self.spent.verification = Some(v.clone());
+        v
+    }
+
+    fn after_verification(
+        &mut self,
+        round1: Proposal,
+        first: Vec<EvalResult>,
+        results: &[EvalResult],
+    ) -> IterationReport {
+        let v = self.verdict(results);
         if v.passed {
+            let shift = self.state.config.objective.shift_per_step;
             let mut report = IterationReport::empty(round1.iteration, self.radius());
             report.current = SampleStats::of(&first[0].returns);
-            report.current_shaped = SampleStats::of(&shaped(&first[0], cfg.objective.shift_per_step));
-            return self.stop_at_target(report, Some(v));
+            report.current_shaped = SampleStats::of(&shaped(&first[0], shift));
+            return self.stop_at_target(report, Some(v), None);
         }
         self.first_round(round1, first, true)
+    }
+
+    /// The verification of a chain's end (`chain.verify-end`) has been answered: θ moves there
+    /// and the run stops if it passed, else the iteration ends as the method reported it.
+    fn after_end_verification(
+        &mut self,
+        mut report: IterationReport,
+        offset: Vec<f64>,
+        score: f64,
+        results: &[EvalResult],
+    ) -> IterationReport {
+        let v = self.verdict(results);
+        if !v.passed {
+            return self.finish_iteration(report);
+        }
+        self.state.ctx().accept_dense(&offset);
+        self.method.end_accepted();
+        report.accepted = true;
+        self.stop_at_target(report, Some(v), Some(score))
     }
 }
 
@@ -476,7 +547,7 @@ impl Optimizer for Hdca {
         let steps: u64 = results.iter().flat_map(|r| &r.steps).fold(0u64, |a, &b| a.saturating_add(b));
         st.env_steps = st.env_steps.saturating_add(steps);
         st.rollouts = st.rollouts.saturating_add(proposal.evals.iter().map(|e| e.seeds.len() as u64).sum::<u64>());
-        let verifying = matches!(self.stage, Stage::Verify { .. });
+        let verifying = matches!(self.stage, Stage::Verify { .. } | Stage::VerifyEnd { .. });
         if verifying {
             st.verification_env_steps = st.verification_env_steps.saturating_add(steps);
         }
@@ -504,7 +575,9 @@ impl Optimizer for Hdca {
         Ok(match std::mem::take(&mut self.stage) {
             Stage::First => self.first_round(proposal, results.to_vec(), false),
             Stage::Verify { round1, results: first } => self.after_verification(round1, first, results),
+            Stage::VerifyEnd { report, offset, score } => self.after_end_verification(report, offset, score, results),
             Stage::Method => {
+                self.merge_round_stats();
                 let next = self.method.next_round(&mut self.state.ctx(), &proposal, results);
                 self.method_answered(next)
             }

@@ -122,9 +122,12 @@ impl MethodState {
         match MethodState::kind_of(config) {
             "screen-confirm" => MethodState::ScreenConfirm(ScreenState { radius, last_step, gradient }),
             // A chain never read `last_step` (its acceptances stored one with `momentum`).
-            "chain-confirm" => {
-                MethodState::ChainConfirm(ChainState { offset: chain_offset, scale: chain_scale, radius })
-            }
+            "chain-confirm" => MethodState::ChainConfirm(ChainState {
+                offset: chain_offset,
+                scale: chain_scale,
+                radius,
+                worse_streak: 0,
+            }),
             "fixed" => MethodState::Fixed(FixedState { radius, last_step, carried_returns }),
             "ars" => MethodState::Ars,
             "es" => MethodState::Es(EsState { adam }),

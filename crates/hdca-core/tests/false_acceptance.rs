@@ -211,15 +211,17 @@ fn chain_carry_keeps_false_acceptance_at_or_below_alpha_across_iterations() {
     // as well). Each confirmation's seeds are still fresh, so every decision taken at the
     // optimum (until the first acceptance moves θ off it) accepts a worse candidate with
     // probability at most α. `chain.carry-worse` carries the chains that tested worse
-    // as well, which are the most likely to be far from θ.
+    // as well, which are the most likely to be far from θ; `chain.reset-after` restarts such a
+    // chain from θ after k worse verdicts in a row, so candidates also depend on the verdicts.
     let task = NoisyQuadratic { optimum: vec![0.5; 6], noise: 1.0, shared: 0.7 };
-    for (shrink, carry_worse) in [(1.0, false), (0.7, false), (1.0, true)] {
-        let (mut decisions, mut false_accepts, mut carried, mut shrunk) = (0u64, 0u64, 0u64, 0u64);
+    for (shrink, carry_worse, reset_after) in [(1.0, false, 0), (0.7, false, 0), (1.0, true, 0), (1.0, true, 2)] {
+        let (mut decisions, mut false_accepts, mut carried, mut shrunk, mut streaks) = (0u64, 0u64, 0u64, 0u64, 0u64);
         for seed in 0..1000 {
             let mut cfg = chain_config(seed, 1e-3);
             cfg.chain.carry = true;
             cfg.chain.shrink = shrink;
             cfg.chain.carry_worse = carry_worse;
+            cfg.chain.reset_after = reset_after;
             cfg.termination.max_iterations = Some(3);
             let mut opt = Hdca::new(cfg, task.optimum.clone(), None).unwrap();
             while let Ok(p) = opt.ask() {
@@ -227,6 +229,7 @@ fn chain_carry_keeps_false_acceptance_at_or_below_alpha_across_iterations() {
                 let MethodState::ChainConfirm(chain) = opt.state().method else { unreachable!("a chain-confirm run") };
                 carried += (decided && chain.offset.is_some()) as u64;
                 shrunk += (decided && chain.scale.is_some_and(|s| s < 1.0)) as u64;
+                streaks += (decided && chain.worse_streak > 0) as u64;
                 let r = opt.tell(&task.evaluate(opt.params(), &p)).unwrap();
                 if decided {
                     decisions += 1;
@@ -239,12 +242,16 @@ fn chain_carry_keeps_false_acceptance_at_or_below_alpha_across_iterations() {
         }
         let rate = false_accepts as f64 / decisions as f64;
         eprintln!(
-            "chain-carry, shrink {shrink}, carry-worse {carry_worse}: false-acceptance rate {rate:.4} over {decisions} decisions \
-             ({carried} on carried chains, {shrunk} with a shortened step)"
+            "chain-carry, shrink {shrink}, carry-worse {carry_worse}, reset-after {reset_after}: false-acceptance rate \
+             {rate:.4} over {decisions} decisions ({carried} on carried chains, {shrunk} with a shortened step, {streaks} \
+             after a worse verdict in a row)"
         );
         assert!(carried > decisions / 3, "the test should exercise carried chains: {carried} of {decisions}");
         if shrink < 1.0 {
             assert!(shrunk > decisions / 50, "the test should exercise shortened steps: {shrunk} of {decisions}");
+        }
+        if reset_after > 0 {
+            assert!(streaks > decisions / 50, "the test should exercise worse streaks: {streaks} of {decisions}");
         }
         assert!(
             rate <= bound_for(decisions),

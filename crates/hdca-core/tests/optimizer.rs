@@ -749,6 +749,189 @@ fn chain_shrink_shortens_steps_after_a_worse_chain_and_lengthens_them_after_an_a
     }
 }
 
+#[test]
+fn chain_reset_after_starts_from_theta_again_after_k_worse_chains_in_a_row() {
+    let resetting = |seed: u64, k: u64| {
+        let c = carried(seed);
+        HdcaConfig { chain: ChainConfig { carry_worse: true, reset_after: k, ..c.chain }, ..c }
+    };
+    same_bytes_and_better(resetting(3, 2), 3.0);
+    resumes_mid_iteration_to_the_same_bytes(resetting(4, 2), 2);
+
+    let worse = |r: &mut [EvalResult]| r[1].returns.iter_mut().enumerate().for_each(|(k, x)| *x -= 50.0 + k as f64);
+    let tie = |r: &mut [EvalResult]| r[1].returns = r[0].returns.clone();
+    let through_json = |opt: &Hdca| {
+        Hdca::restore(serde_json::from_str(&serde_json::to_string(&opt.state()).unwrap()).unwrap()).unwrap()
+    };
+    // Worse, then worse again: the first worse chain goes on (carry-worse), the second resets.
+    let (opt, first, _) = to_first_confirmation(resetting(8, 2), worse);
+    let st = chain(&opt.state());
+    assert_eq!(st.offset.as_deref(), Some(&first.evals[1].deltas[..]), "one worse chain goes on");
+    assert_eq!(st.worse_streak, 1);
+    let (mut opt, _, r) = confirm_from(through_json(&opt), worse);
+    assert!(!r.accepted);
+    assert_eq!(opt.params(), &[0.0; 6][..], "θ changes only by an accepted test");
+    assert_eq!((chain(&opt.state()).offset, chain(&opt.state()).worse_streak), (None, 0), "the second resets");
+    let next = opt.ask().unwrap();
+    for (p, m) in next.evals[1].deltas.iter().zip(&next.evals[2].deltas) {
+        assert!((p + m).abs() < 1e-12, "the pairs are centred on θ again");
+    }
+    // Worse, a tie, worse: the tie ends the streak, so the chain still goes on.
+    let (opt, _, _) = to_first_confirmation(resetting(8, 2), worse);
+    let (opt, _, _) = confirm_from(opt, tie);
+    assert_eq!(chain(&opt.state()).worse_streak, 0);
+    let (opt, third, _) = confirm_from(opt, worse);
+    assert_eq!(chain(&opt.state()).offset.as_deref(), Some(&third.evals[1].deltas[..]));
+    assert_eq!(chain(&opt.state()).worse_streak, 1);
+    // With k = 1 carry-worse carries nothing worse; unset (0) it never resets, and the state's
+    // JSON has no streak (old checkpoints' bytes).
+    let (opt, _, _) = to_first_confirmation(resetting(8, 1), worse);
+    assert_eq!(chain(&opt.state()).offset, None);
+    let (opt, _, _) = to_first_confirmation(resetting(8, 0), worse);
+    assert!(chain(&opt.state()).offset.is_some());
+    assert!(!serde_json::to_string(&opt.state()).unwrap().contains("worse_streak"));
+    // It resets chains that go on after testing worse: without carry-worse it is refused.
+    let c = carried(8);
+    let alone = HdcaConfig { chain: ChainConfig { reset_after: 2, ..c.chain }, ..c };
+    let err = Hdca::new(alone, vec![0.0; 6], None).unwrap_err().to_string();
+    assert!(err.contains("chain.reset-after"), "{err}");
+}
+
+#[test]
+fn chain_verify_end_verifies_a_rejected_chains_end_and_stops_there() {
+    use hdca_core::draws::{derive, kind};
+    let ending = |seed: u64| {
+        let c = carried(seed);
+        HdcaConfig {
+            chain: ChainConfig { verify_end: true, ..c.chain },
+            termination: Termination { target: Some(5.0), ..c.termination },
+            ..c
+        }
+    };
+    same_bytes_and_better(ending(3), 1.0); // it stops at the target 5
+    resumes_mid_iteration_to_the_same_bytes(ending(4), 2);
+
+    // θ = 0 scores about 4, below the target 5. Its chain's end ties with θ on the confirmation
+    // seeds, both raised to about 9: rejected, but the end passes the stop rule's screen.
+    let high = |r: &mut [EvalResult]| {
+        r[1].returns = vec![9.0, 9.1, 8.9, 9.05];
+        r[0].returns = r[1].returns.clone();
+    };
+    let (mut opt, conf, r) = to_first_confirmation(ending(8), high);
+    assert!(r.round_pending && !r.accepted, "a rejected end that passes the screen is verified");
+    let end = conf.evals[1].deltas.clone();
+    let verify = opt.ask().unwrap();
+    assert!(verify.confirmation);
+    assert!(verify.evals.iter().all(|e| e.index == 0 && e.deltas == end && e.block.len() == 6), "θ + the end");
+    let seeds: Vec<u64> = verify.evals.iter().flat_map(|e| e.seeds.clone()).collect();
+    assert_eq!(seeds.len(), 12);
+    let i = verify.iteration;
+    let thetas: Vec<u64> = (0..12).map(|m| derive(8, &[kind::VERIFY, i, m])).collect();
+    assert!(seeds.iter().all(|s| !thetas.contains(s)), "seeds apart from θ's verification");
+
+    // It passes: θ moves to the end, which is the run's policy, and the run stops verified.
+    let mut passed = evaluate(&opt, &verify, 0.3);
+    passed.iter_mut().for_each(|r| r.returns.iter_mut().for_each(|x| *x = 6.0));
+    let before = opt.state().accepted;
+    let mut stopped = opt.clone();
+    let r = stopped.tell(&passed).unwrap();
+    assert!(r.accepted && !r.round_pending);
+    let Some(StopReason::TargetReached { verified: Some(v), mean_minus_std }) = &r.stop else { panic!("{:?}", r.stop) };
+    assert!(v.passed && v.episodes == 12 && (v.mean - 6.0).abs() < 1e-12);
+    assert!(*mean_minus_std > 8.8, "the end's screen, not θ's: {mean_minus_std}");
+    assert_eq!(stopped.params(), &end[..], "θ + the end (θ was 0)");
+    assert_eq!(stopped.state().accepted, before + 1);
+    assert_eq!(chain(&stopped.state()).offset, None);
+    assert!(stopped.ask().is_err(), "the run is over");
+
+    // It fails: the iteration ends as it would have, θ stays, the chain is carried, and the
+    // next verification (θ's or an end's) waits out verify.interval.
+    let mut failed = evaluate(&opt, &verify, 0.3);
+    failed.iter_mut().for_each(|r| r.returns.iter_mut().for_each(|x| *x = 4.0));
+    let r = opt.tell(&failed).unwrap();
+    assert!(!r.accepted && !r.round_pending && r.stop.is_none());
+    assert!(r.verification.as_ref().is_some_and(|v| !v.passed));
+    assert_eq!(opt.params(), &[0.0; 6][..]);
+    assert_eq!(chain(&opt.state()).offset.as_deref(), Some(&end[..]));
+    let (opt, _, r) = confirm_from(opt, high);
+    assert!(!r.round_pending, "one iteration later (interval 3) the end is not verified again");
+    let (opt, _, r) = confirm_from(opt, high);
+    assert!(!r.round_pending);
+    let (_, _, r) = confirm_from(opt, high);
+    assert!(r.round_pending, "three iterations later it is");
+
+    // Off (the default) a rejected end is never verified; on, it needs verification episodes.
+    let (_, _, r) = to_first_confirmation(carried(8), high);
+    assert!(!r.round_pending);
+    let mut cfg = ending(8);
+    cfg.verify.episodes = 0;
+    let err = Hdca::new(cfg, vec![0.0; 6], None).unwrap_err().to_string();
+    assert!(err.contains("chain.verify-end"), "{err}");
+}
+
+#[test]
+fn reexpression_keeps_the_function_of_the_carried_chain_too() {
+    // A linear policy with a bias on 2 observations and 2 actions: W (2 × 2) then b (2).
+    let layer = hdca_core::config::FirstLayer { rows: 2, cols: 2 };
+    let act = |p: &[f64], st: &RunningStats, o: [f64; 2]| -> Vec<f64> {
+        let s = st.std();
+        (0..2).map(|r| (0..2).map(|c| p[r * 2 + c] * (o[c] - st.mean[c]) / s[c]).sum::<f64>() + p[4 + r]).collect()
+    };
+    let with_stats = |opt: &Hdca, p: &Proposal| -> Vec<EvalResult> {
+        let mut results = evaluate(opt, p, 0.3);
+        for (r, e) in results.iter_mut().zip(&p.evals) {
+            let x = Stream::from_key(e.seeds[0] ^ 0x5eed).normal();
+            r.obs_stats = Some(RunningStats { count: 10, mean: vec![3.0 + x, -2.0 * x], m2: vec![40.0 + x * x, 3.0] });
+        }
+        results
+    };
+    for merge in [false, true] {
+        let mut cfg = carried(7);
+        cfg.chain.merge_stats = merge;
+        cfg.reexpress = Some(layer);
+        let mut opt = Hdca::new(cfg, vec![0.3, -0.2, 0.5, 0.1, 0.05, -0.4], Some(2)).unwrap();
+        let mut checked = 0;
+        while opt.iteration() < 4 {
+            let p = opt.ask().unwrap();
+            let mut results = with_stats(&opt, &p);
+            if p.confirmation {
+                results[1].returns = results[0].returns.clone(); // a tie: the chain is carried
+            }
+            let (theta, stats) = (opt.params().to_vec(), opt.obs_stats().unwrap().clone());
+            let carried_before = chain(&opt.state()).offset;
+            let r = opt.tell(&results).unwrap();
+            let after = (opt.params().to_vec(), opt.obs_stats().unwrap().clone(), chain(&opt.state()).offset);
+            // Whenever the statistics moved between two states with a carried chain, θ + o
+            // computes what it computed before.
+            if let (Some(o0), Some(o1)) = (carried_before, after.2.clone())
+                && after.1 != stats
+                && !r.round_pending
+                && o0 == o1
+            {
+                unreachable!("a moved normalisation must rewrite the carried offset");
+            }
+            if p.confirmation && !r.round_pending {
+                let o_old = p.evals[1].deltas.clone();
+                let o_new = after.2.clone().expect("a tie is carried");
+                assert_ne!(after.1, stats, "the iteration's statistics were merged");
+                let plus = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x + y).collect::<Vec<f64>>();
+                for obs in [[0.0, 0.0], [1.5, -3.0], [10.0, 4.0]] {
+                    for (want, got) in [
+                        (act(&theta, &stats, obs), act(&after.0, &after.1, obs)),
+                        (act(&plus(&theta, &o_old), &stats, obs), act(&plus(&after.0, &o_new), &after.1, obs)),
+                    ] {
+                        for (w, g) in want.iter().zip(&got) {
+                            assert!((w - g).abs() < 1e-9, "merge {merge}: {w} vs {g}");
+                        }
+                    }
+                }
+                checked += 1;
+            }
+        }
+        assert!(checked >= 3, "merge {merge}: {checked} carried chains checked");
+    }
+}
+
 /// Run `cfg` up to its first confirmation round, answer it with `tamper` applied to the
 /// results, and return the optimizer, that round and the iteration's report.
 fn to_first_confirmation(cfg: HdcaConfig, tamper: impl Fn(&mut [EvalResult])) -> (Hdca, Proposal, IterationReport) {

@@ -89,7 +89,14 @@ fn scenarios() -> Vec<Scenario> {
             config: HdcaConfig {
                 evaluation: Evaluation::ChainConfirm,
                 screen: ScreenConfig { confirm_rollouts: 4, ..Default::default() },
-                chain: ChainConfig { steps: 2, carry: true, carry_worse: true, merge_stats: true, shrink: 0.5 },
+                chain: ChainConfig {
+                    steps: 2,
+                    carry: true,
+                    carry_worse: true,
+                    merge_stats: true,
+                    shrink: 0.5,
+                    ..Default::default()
+                },
                 ars: ArsConfig { step_size: 0.3, noise: 0.1, directions: 4, top: 2, reward_shift: 0.0 },
                 objective: Objective { shift_per_step: 0.25 },
                 ..base(Algorithm::Hdca, 23)

@@ -235,3 +235,69 @@ fn chain_rounds_with_merged_statistics_reach_every_worker() {
     let unmerged = run(&["train"], false, "merge-off");
     assert!(unmerged != inproc, "merging the statistics per round changed nothing");
 }
+
+#[test]
+fn a_chains_end_verified_on_the_farm_stops_the_run_with_the_in_process_bytes() {
+    // `chain.verify-end` with the reset rule (Swimmer, seed 3, short chains of 4 directions and
+    // 10 verification episodes to keep it quick): θ's screen stays below 40, and at iteration 6
+    // a chain's end passes the screen and its verification episodes, which are a round of jobs
+    // with deltas in every coordinate. The run stops there with the end as its
+    // policy, the same bytes on the farm as in process. The second config adds re-expression
+    // with merged statistics, which rewrite θ (and the carried chain) between rounds: the
+    // farm must send that θ before each round.
+    let cfg_dir = tmp!("verify-end-cfg");
+    std::fs::create_dir_all(&cfg_dir).unwrap();
+    let chain = "steps = 2\ncarry = true\ncarry-worse = true\nreset-after = 2\nverify-end = true\n";
+    let verify = "[ars]\ndirections = 4\ntop = 2\n[verify]\nepisodes = 10\ninterval = 1\n";
+    let configs = [
+        (
+            "end",
+            format!(
+                "[hdca]\nevaluation = \"chain-confirm\"\n[chain]\n{chain}{verify}[stop]\ntarget = 40.0\nmax-iterations = 20\n"
+            ),
+        ),
+        (
+            "reexpress",
+            format!(
+                "[policy]\nbias = true\n[hdca]\nevaluation = \"chain-confirm\"\nnormalize-until = 0\nreexpress = true\n\
+                 [chain]\n{chain}merge-stats = true\n{verify}[stop]\nmax-iterations = 4\n"
+            ),
+        ),
+    ];
+    for (name, text) in configs {
+        let cfg = cfg_dir.join(format!("{name}.toml"));
+        std::fs::write(&cfg, text).unwrap();
+        let run = |cmd: &[&str], tag: &str| -> (Vec<u8>, Vec<serde_json::Value>) {
+            let dir = tmp!(&format!("verify-end-{name}-{tag}"));
+            let o = bin()
+                .args(["--log-level", "warn"])
+                .args(cmd)
+                .args(["--env", "Swimmer", "--seed", "3", "--config"])
+                .arg(&cfg)
+                .arg("--run-dir")
+                .arg(&dir)
+                .output()
+                .unwrap();
+            assert!(o.status.success(), "{name} {tag}: {}", String::from_utf8_lossy(&o.stderr));
+            (std::fs::read(dir.join("policy.json")).unwrap(), metrics(&dir))
+        };
+        let (farm, lines) = run(&["start", "--workers", "2"], "w2");
+        let (inproc, _) = run(&["train"], "inproc");
+        assert!(farm == inproc, "{name}: the farm's policy differs from the in-process trainer's");
+        let last = lines.last().unwrap();
+        if name == "end" {
+            // The end's stop: θ moved (accepted) in an iteration whose confirmation ran (a
+            // best candidate) and whose verification passed; θ's own screen never started one.
+            assert_eq!(last["iteration"], 6, "{last}");
+            assert!(last["accepted"].as_bool().unwrap() && last["best_mean"].is_number(), "{last}");
+            assert!(last["verification"]["passed"].as_bool().unwrap(), "{last}");
+            assert!(last["mean"].as_f64().unwrap() - last["std"].as_f64().unwrap() < 40.0, "{last}");
+            assert!(
+                lines.iter().all(|l| l["verification"].is_null() || l["best_mean"].is_number()),
+                "only ends verified"
+            );
+        } else {
+            assert_eq!(lines.len(), 4);
+        }
+    }
+}
