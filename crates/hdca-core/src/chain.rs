@@ -258,6 +258,7 @@ impl ChainConfirm {
         "ars",
         "screen.confirm_rollouts",
         "chain",
+        "race.branches",
     ];
 }
 

@@ -146,6 +146,8 @@ section! {
         @nested pub screen: ScreenConfig = ScreenConfig::default(),
         /// Chain settings (`evaluation = "chain-confirm"`).
         @nested pub chain: ChainConfig = ChainConfig::default(),
+        /// Racing branches of chain-confirm (`race.branches` > 1).
+        @nested pub race: RaceConfig = RaceConfig::default(),
         /// Where HDCA/ABCA candidates are drawn (the defaults are the paper's).
         @nested pub geometry: Geometry = Geometry::default(),
         /// The training objective, as opposed to the reported return (every method).
@@ -260,6 +262,41 @@ section! {
         /// chain, HDCA's counterpart of that iterate, under the same 100-episode rule.
         pub verify_end: bool = false,
     }
+}
+
+section! {
+    /// `[race]`: several chain-confirm branches, each with a certified θ of its own, raced by
+    /// paired tests on fresh seeds (see [`crate::race`]). One branch (the default) is plain
+    /// chain-confirm.
+    #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(default)]
+    pub struct RaceConfig {
+        /// Branches B; iteration i advances branch i mod B. 1: no race.
+        pub branches: usize = 1,
+        /// A race every this many iterations: the leader (whose θ is the run's) against the other
+        /// branch that measured best, on fresh paired seeds; the challenger takes over only if
+        /// the one-sided paired test at `alpha` says it is better.
+        pub every: u64 = 4,
+        /// Paired rollouts of the leader and the challenger in a race (>= 2).
+        pub rollouts: usize = 8,
+        /// At each race, a branch other than the leader whose latest measured mean is below
+        /// on-track × target × (env steps spent / `stop.max-env-steps`) is restarted. 0: never.
+        /// Needs a positive target and an env-step budget.
+        pub on_track: f64 = 0.0,
+        /// Where a restarted branch begins: `scratch` (θ^0) | `incumbent` (the leader's θ).
+        pub restart: RaceRestart = RaceRestart::Scratch,
+    }
+}
+
+/// Where a restarted branch begins ([`RaceConfig::restart`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RaceRestart {
+    /// The run's initial policy θ^0.
+    #[default]
+    Scratch,
+    /// The leader's θ, the best certified policy.
+    Incumbent,
 }
 
 section! {
@@ -455,6 +492,11 @@ impl HdcaConfig {
         self.evaluation == Evaluation::ChainConfirm && self.algorithm == Algorithm::Hdca
     }
 
+    /// This run races chain-confirm branches (`race.branches` > 1).
+    pub fn racing(&self) -> bool {
+        self.chaining() && self.race.branches > 1
+    }
+
     /// Check the hyperparameters against a policy of `dim` parameters.
     pub fn validate(&self, dim: usize) -> Result<(), CoreError> {
         let bad = |key: &'static str, why: String| Err(CoreError::Config { key, why });
@@ -558,6 +600,33 @@ impl HdcaConfig {
                     "chain.reset-after",
                     "resets chains that go on after testing worse: it needs chain.carry-worse = true".into(),
                 );
+            }
+            let r = &self.race;
+            if r.branches == 0 || r.branches > limits::MAX_BRANCHES {
+                return bad("race.branches", format!("must be in 1..={}, got {}", limits::MAX_BRANCHES, r.branches));
+            }
+            if r.branches > 1 {
+                if r.every == 0 {
+                    return bad("race.every", "must be at least 1".into());
+                }
+                if r.rollouts < 2 || r.rollouts > limits::MAX_ROLLOUTS {
+                    return bad(
+                        "race.rollouts",
+                        format!("must be at least 2 (the paired test needs a variance), got {}", r.rollouts),
+                    );
+                }
+                if !(r.on_track.is_finite() && r.on_track >= 0.0) {
+                    return bad("race.on-track", format!("must be a finite number >= 0, got {}", r.on_track));
+                }
+                let t = &self.termination;
+                if r.on_track > 0.0 && !(t.target.is_some_and(|x| x > 0.0) && t.max_env_steps.is_some_and(|b| b > 0)) {
+                    return bad(
+                        "race.on-track",
+                        "the on-track line is a share of the target by the budget spent: it needs a positive stop.target \
+                         and stop.max-env-steps"
+                            .into(),
+                    );
+                }
             }
             if self.chain.verify_end && self.verify.episodes == 0 {
                 return bad(
@@ -699,6 +768,8 @@ pub mod limits {
     pub const MAX_ROUNDS: usize = 64;
     /// ARS steps chained into one chain-confirm candidate.
     pub const MAX_CHAIN_STEPS: usize = 1_000;
+    /// Racing branches (each holds a policy's parameters).
+    pub const MAX_BRANCHES: usize = 64;
     /// Radii (geometry.radii entries, gld.radii).
     pub const MAX_RADII: usize = 64;
     /// Rollouts of one round of one iteration.

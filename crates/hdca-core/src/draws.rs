@@ -49,6 +49,8 @@ pub mod kind {
     pub const VERIFY: u64 = 8;
     /// Episodes of a verified stop of a chain's end (`chain.verify-end`), apart from θ's.
     pub const VERIFY_END: u64 = 9;
+    /// Paired seeds of a race between branches (`race.branches`).
+    pub const RACE: u64 = 10;
 }
 
 /// A deterministic random stream (ChaCha8 keyed by [`derive()`]).

@@ -58,6 +58,7 @@ pub mod confirm;
 pub mod es;
 pub mod gld;
 pub mod hdca;
+pub mod race;
 pub mod screen;
 
 // 4. What a checkpoint holds (the methods' states, tagged), the method a config runs, and the
@@ -70,7 +71,7 @@ pub use chain::ChainState;
 pub use cmaes::CmaesState;
 pub use config::{
     Algorithm, ArsConfig, ChainConfig, CmaesConfig, Correction, Covariance, EsConfig, Evaluation, FirstLayer, Geometry,
-    GldConfig, HdcaConfig, Objective, Screen, ScreenConfig, Termination, VerifyConfig,
+    GldConfig, HdcaConfig, Objective, RaceConfig, RaceRestart, Screen, ScreenConfig, Termination, VerifyConfig,
 };
 pub use dense::{DenseNoise, dense_noise};
 pub use error::CoreError;
@@ -78,7 +79,8 @@ pub use es::{AdamState, EsState};
 pub use hdca::FixedState;
 pub use optimizer::{Hdca, Optimizer};
 pub use proposal::{EvalRequest, EvalResult, Proposal, candidate_params};
-pub use report::{IterationReport, StopReason, Verification};
+pub use race::{BranchState, RaceState};
+pub use report::{IterationReport, RaceReport, StopReason, Verification};
 pub use running::RunningStats;
 pub use screen::ScreenState;
 pub use state::{MethodState, OptimizerState, STATE_VERSION, Step};

@@ -21,6 +21,8 @@ pub(crate) struct Ctx<'a> {
     pub iteration: u64,
     /// The training objective's shift per environment step.
     pub shift: f64,
+    /// Environment steps spent so far (before the rounds under way).
+    pub env_steps: u64,
     /// θ^i; a method changes it only to apply an update.
     pub params: &'a mut Vec<f64>,
     /// Updates applied so far.

@@ -12,6 +12,7 @@ use crate::gld::Gld;
 use crate::hdca::{Fixed, Search};
 use crate::method::{Ctx, FirstRound, Method, Next};
 use crate::proposal::{EvalResult, Proposal};
+use crate::race::Race;
 use crate::screen::ScreenConfirm;
 use crate::state::MethodState;
 
@@ -21,6 +22,7 @@ pub(crate) enum AnyMethod {
     Fixed(Fixed),
     ScreenConfirm(ScreenConfirm),
     ChainConfirm(ChainConfirm),
+    Race(Box<Race>),
     Ars(Ars),
     Es(Es),
     Gld(Gld),
@@ -34,6 +36,7 @@ macro_rules! each {
             AnyMethod::Fixed($m) => $body,
             AnyMethod::ScreenConfirm($m) => $body,
             AnyMethod::ChainConfirm($m) => $body,
+            AnyMethod::Race($m) => $body,
             AnyMethod::Ars($m) => $body,
             AnyMethod::Es($m) => $body,
             AnyMethod::Gld($m) => $body,
@@ -50,7 +53,10 @@ impl AnyMethod {
             MethodState::ScreenConfirm(s) if config.screening() => {
                 AnyMethod::ScreenConfirm(ScreenConfirm::new(config, s))
             }
-            MethodState::ChainConfirm(s) if config.chaining() => AnyMethod::ChainConfirm(ChainConfirm::new(config, s)),
+            MethodState::ChainConfirm(s) if config.chaining() && !config.racing() => {
+                AnyMethod::ChainConfirm(ChainConfirm::new(config, s))
+            }
+            MethodState::Race(s) if config.racing() => AnyMethod::Race(Box::new(Race::new(config, s))),
             MethodState::Ars if config.algorithm == Algorithm::Ars => AnyMethod::Ars(Ars::new(config)),
             MethodState::Es(s) if config.algorithm == Algorithm::Es => AnyMethod::Es(Es::new(config, s)),
             MethodState::Gld if config.algorithm == Algorithm::Gld => AnyMethod::Gld(Gld::new(config)),
@@ -84,6 +90,7 @@ impl HdcaConfig {
             Algorithm::Cmaes => &[Cmaes::READS],
             Algorithm::Abca => &[Search::READS, Fixed::READS],
             Algorithm::Hdca if self.screening() => &[Search::READS, ScreenConfirm::READS],
+            Algorithm::Hdca if self.racing() => &[ChainConfirm::READS, Race::READS],
             Algorithm::Hdca if self.chaining() => &[ChainConfirm::READS],
             Algorithm::Hdca => &[Search::READS, Fixed::READS, Fixed::TEST_READS],
         };
@@ -136,6 +143,7 @@ impl Method for AnyMethod {
             AnyMethod::Fixed(m) => MethodState::Fixed(m.state()),
             AnyMethod::ScreenConfirm(m) => MethodState::ScreenConfirm(m.state()),
             AnyMethod::ChainConfirm(m) => MethodState::ChainConfirm(m.state()),
+            AnyMethod::Race(m) => MethodState::Race(m.state()),
             AnyMethod::Ars(_) => MethodState::Ars,
             AnyMethod::Es(m) => MethodState::Es(m.state()),
             AnyMethod::Gld(_) => MethodState::Gld,

@@ -38,7 +38,7 @@ enum Stage {
     Method,
     /// A verification of θ + `offset`, the policy a method's `Next::DoneOrVerify` named; the
     /// iteration's report waits for its verdict. `score`: the mean − std of its screen.
-    VerifyEnd { report: IterationReport, offset: Vec<f64>, score: f64 },
+    VerifyEnd { report: Box<IterationReport>, offset: Vec<f64>, score: f64 },
 }
 
 /// What every method shares of the run's state (all of [`OptimizerState`] but the method's).
@@ -63,6 +63,7 @@ impl Run {
             seed: self.config.seed,
             iteration: self.iteration,
             shift: self.config.objective.shift_per_step,
+            env_steps: self.env_steps,
             params: &mut self.params,
             accepted: &mut self.accepted,
         }
@@ -275,7 +276,7 @@ impl Hdca {
                 if verify && returns.len() >= 2 && self.state.config.verify.episodes > 0 {
                     let next = self.propose_verification(Some(&offset));
                     let score = stats.mean - stats.std();
-                    self.next_round(next, Stage::VerifyEnd { report, offset, score })
+                    self.next_round(next, Stage::VerifyEnd { report: Box::new(report), offset, score })
                 } else {
                     self.finish_iteration(report)
                 }
@@ -575,7 +576,7 @@ impl Optimizer for Hdca {
         Ok(match std::mem::take(&mut self.stage) {
             Stage::First => self.first_round(proposal, results.to_vec(), false),
             Stage::Verify { round1, results: first } => self.after_verification(round1, first, results),
-            Stage::VerifyEnd { report, offset, score } => self.after_end_verification(report, offset, score, results),
+            Stage::VerifyEnd { report, offset, score } => self.after_end_verification(*report, offset, score, results),
             Stage::Method => {
                 self.merge_round_stats();
                 let next = self.method.next_round(&mut self.state.ctx(), &proposal, results);

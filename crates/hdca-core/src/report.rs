@@ -106,6 +106,27 @@ pub struct IterationReport {
     /// Ask/tell rounds this iteration took.
     #[serde(default)]
     pub rounds: u32,
+    /// Racing branches (`race.branches` > 1): what this iteration did.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub race: Option<RaceReport>,
+}
+
+/// What an iteration of racing branches did ([`crate::race`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RaceReport {
+    /// The branch this iteration advanced.
+    pub branch: usize,
+    /// The leader after the iteration (its θ_b is the run's θ).
+    pub leader: usize,
+    /// The branch that raced the leader, if a race ran.
+    pub challenger: Option<usize>,
+    /// The challenger won: θ moved to its θ_b.
+    pub switched: bool,
+    /// The race's T − t(1−α, ν) (NaN without a race, or when a side failed).
+    #[serde(with = "crate::nonfinite::float")]
+    pub margin: f64,
+    /// Branches restarted below the on-track line.
+    pub restarted: Vec<usize>,
 }
 
 impl IterationReport {
@@ -131,6 +152,7 @@ impl IterationReport {
             verification: None,
             radius,
             rounds: 0,
+            race: None,
         }
     }
 }

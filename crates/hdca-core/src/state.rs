@@ -15,6 +15,7 @@ use crate::cmaes::CmaesState;
 use crate::config::{Algorithm, HdcaConfig};
 use crate::es::{AdamState, EsState};
 use crate::hdca::FixedState;
+use crate::race::RaceState;
 use crate::report::StopReason;
 use crate::running::RunningStats;
 use crate::screen::ScreenState;
@@ -74,6 +75,8 @@ pub enum MethodState {
     ScreenConfirm(ScreenState),
     /// HDCA with `evaluation = "chain-confirm"`.
     ChainConfirm(ChainState),
+    /// HDCA's chain-confirm with racing branches (`race.branches` > 1).
+    Race(RaceState),
     /// ARS: nothing.
     Ars,
     /// ES: Adam's moments.
@@ -89,6 +92,7 @@ impl MethodState {
     pub fn kind_of(config: &HdcaConfig) -> &'static str {
         match config.algorithm {
             Algorithm::Hdca if config.screening() => "screen-confirm",
+            Algorithm::Hdca if config.racing() => "race",
             Algorithm::Hdca if config.chaining() => "chain-confirm",
             Algorithm::Hdca | Algorithm::Abca => "fixed",
             Algorithm::Ars => "ars",
@@ -109,6 +113,7 @@ impl MethodState {
             MethodState::Fixed(_) => "fixed",
             MethodState::ScreenConfirm(_) => "screen-confirm",
             MethodState::ChainConfirm(_) => "chain-confirm",
+            MethodState::Race(_) => "race",
             MethodState::Ars => "ars",
             MethodState::Es(_) => "es",
             MethodState::Gld => "gld",
@@ -128,6 +133,7 @@ impl MethodState {
                 radius,
                 worse_streak: 0,
             }),
+            "race" => MethodState::Race(RaceState::default()),
             "fixed" => MethodState::Fixed(FixedState { radius, last_step, carried_returns }),
             "ars" => MethodState::Ars,
             "es" => MethodState::Es(EsState { adam }),

@@ -260,3 +260,72 @@ fn chain_carry_keeps_false_acceptance_at_or_below_alpha_across_iterations() {
         );
     }
 }
+
+/// A race of `cfg` (two branches, a race every iteration) at iteration 1, which advances branch
+/// 1 and then races it against the leader 0: the leader at `leader`, branch 1 at `challenger`,
+/// measured best so that it is the one to challenge.
+fn race_trial(seed: u64, leader: &[f64], challenger: &[f64]) -> Hdca {
+    let mut cfg = chain_config(seed, 1e-3);
+    cfg.chain.carry = true;
+    cfg.race = hdca_core::RaceConfig { branches: 2, every: 1, rollouts: 6, ..Default::default() };
+    let mut st = Hdca::new(cfg, leader.to_vec(), None).unwrap().state();
+    st.iteration = 1;
+    let MethodState::Race(r) = &mut st.method else { unreachable!("a race") };
+    r.start = leader.to_vec();
+    r.branches = [(leader, None), (challenger, Some(1e9))]
+        .into_iter()
+        .map(|(p, m)| hdca_core::BranchState { params: p.to_vec(), chain: Default::default(), last_mean: m })
+        .collect();
+    Hdca::restore(st).unwrap()
+}
+
+#[test]
+fn a_race_moves_theta_to_a_challenger_that_is_not_better_at_most_alpha_of_the_time() {
+    // The leader sits at the optimum and the challenger just off it (worse by far less than the
+    // noise, the edge of the null), chosen from earlier data; the race's seeds are fresh. A
+    // switch is a false acceptance. (The challenger's own chain runs first and may move it, by
+    // its own test, but never to the optimum.)
+    let task = NoisyQuadratic { optimum: vec![0.5; 6], noise: 1.0, shared: 0.7 };
+    let off: Vec<f64> = task.optimum.iter().map(|x| x + 1e-3).collect();
+    let (mut races, mut switches) = (0u64, 0u64);
+    for seed in 0..TRIALS {
+        let mut opt = race_trial(seed, &task.optimum, &off);
+        loop {
+            let p = opt.ask().unwrap();
+            let r = opt.tell(&task.evaluate(opt.params(), &p)).unwrap();
+            if !r.round_pending {
+                let race = r.race.expect("a race report");
+                races += race.challenger.is_some() as u64;
+                if race.switched {
+                    assert!(task.value(opt.params()) < task.value(&task.optimum));
+                    switches += 1;
+                }
+                break;
+            }
+        }
+    }
+    let rate = switches as f64 / races as f64;
+    eprintln!("race: false switches {rate:.4} over {races} races");
+    assert_eq!(races, TRIALS, "every trial should race");
+    assert!(rate <= bound_for(races), "rate {rate} > {}", bound_for(races));
+}
+
+#[test]
+fn a_race_moves_theta_to_a_better_challenger_most_of_the_time() {
+    let task = NoisyQuadratic { optimum: vec![0.5; 6], noise: 1.0, shared: 0.7 };
+    let behind = vec![0.0; 6]; // f = −1.5, the challenger at the optimum f = 0
+    let switched: u64 = (0..400)
+        .map(|seed| {
+            let mut opt = race_trial(seed, &behind, &task.optimum);
+            loop {
+                let p = opt.ask().unwrap();
+                let r = opt.tell(&task.evaluate(opt.params(), &p)).unwrap();
+                if !r.round_pending {
+                    return r.race.is_some_and(|x| x.switched) as u64;
+                }
+            }
+        })
+        .sum();
+    eprintln!("race: a better challenger took over in {switched} of 400 races");
+    assert!(switched >= 300, "only {switched} of 400");
+}

@@ -2,8 +2,9 @@
 
 use hdca_core::{
     Algorithm, ArsConfig, ChainConfig, ChainState, CoreError, EvalResult, Evaluation, Geometry, Hdca, HdcaConfig,
-    IterationReport, MethodState, Objective, Optimizer, OptimizerState, Proposal, RunningStats, Screen, ScreenConfig,
-    ScreenState, StopReason, Termination, VerifyConfig, candidate_params, draws::Stream,
+    IterationReport, MethodState, Objective, Optimizer, OptimizerState, Proposal, RaceConfig, RaceRestart, RaceState,
+    RunningStats, Screen, ScreenConfig, ScreenState, StopReason, Termination, VerifyConfig, candidate_params,
+    draws::Stream,
 };
 
 /// The chain-confirm state of a snapshot.
@@ -929,6 +930,158 @@ fn reexpression_keeps_the_function_of_the_carried_chain_too() {
             }
         }
         assert!(checked >= 3, "merge {merge}: {checked} carried chains checked");
+    }
+}
+
+/// Racing branches: 3 carried chains, a race every 2 iterations on 6 paired seeds.
+fn raced(seed: u64) -> HdcaConfig {
+    let c = carried(seed);
+    HdcaConfig { race: RaceConfig { branches: 3, every: 2, rollouts: 6, ..Default::default() }, ..c }
+}
+
+fn race_state(st: &OptimizerState) -> RaceState {
+    match &st.method {
+        MethodState::Race(r) => r.clone(),
+        other => panic!("a {} state", other.kind()),
+    }
+}
+
+#[test]
+fn racing_branches_are_deterministic_resume_mid_race_and_survive_faults() {
+    let (pa, _) = same_bytes_and_better(raced(3), 3.0);
+    // Races ran: a round of two requests on seeds of their own after some iterations' chains.
+    assert!(pa.iter().any(|p| p.confirmation && p.evals.len() == 2 && p.evals[1].seeds.len() == 6));
+    // Resumed from the start of iteration 3, whose race round is the last of its rounds.
+    let full = resumes_mid_iteration_to_the_same_bytes(raced(4), 3);
+    let st = race_state(&full.state());
+    assert_eq!(st.branches.len(), 3);
+    // The run's θ is the leader's θ_b, bit for bit.
+    assert_eq!(full.params(), &st.branches[st.leader].params[..]);
+
+    // Faults in every kind of round, the race's included: the same faults give the same bytes.
+    let faults = |i: u64, round: u32, k: usize| (i * 5 + round as u64 * 3 + k as u64).is_multiple_of(4);
+    let (_, a) = run_rounds(&mut Hdca::new(raced(5), vec![0.0; 6], None).unwrap(), &faults);
+    let (_, b) = run_rounds(&mut Hdca::new(raced(5), vec![0.0; 6], None).unwrap(), &faults);
+    assert_eq!(a, b);
+    assert!(a.len() > 10, "the run should go on through the faults");
+
+    // One branch is chain-confirm itself: the same state kind and the same bytes.
+    let one = HdcaConfig { race: RaceConfig { branches: 1, every: 2, ..Default::default() }, ..carried(6) };
+    let (_, x) = same_bytes_and_better(one.clone(), 3.0);
+    let (_, y) = same_bytes_and_better(carried(6), 3.0);
+    assert_eq!(x, y);
+    assert_eq!(Hdca::new(one, vec![0.0; 6], None).unwrap().state().method.kind(), "chain-confirm");
+}
+
+/// An optimizer of `cfg` at iteration `i` (a race due at its end) whose branches are `params`
+/// with measured means `means`, led by `leader`.
+fn race_at(cfg: HdcaConfig, i: u64, params: Vec<Vec<f64>>, means: Vec<Option<f64>>, leader: usize) -> Hdca {
+    let mut st = Hdca::new(cfg, params[leader].clone(), None).unwrap().state();
+    st.iteration = i;
+    let MethodState::Race(r) = &mut st.method else { panic!("a race") };
+    r.start = vec![0.0; 6];
+    r.leader = leader;
+    r.branches = params
+        .into_iter()
+        .zip(means)
+        .map(|(params, last_mean)| hdca_core::BranchState { params, chain: Default::default(), last_mean })
+        .collect();
+    Hdca::restore(st).unwrap()
+}
+
+/// Answer every round of one iteration with `tamper` on the race round; the iteration's report.
+fn one_iteration(opt: &mut Hdca, tamper: impl Fn(&Proposal, &mut [EvalResult])) -> IterationReport {
+    loop {
+        let p = opt.ask().unwrap();
+        let mut results = evaluate(opt, &p, 0.3);
+        let race = p.confirmation && p.evals[0].seeds.len() == 6;
+        if race {
+            tamper(&p, &mut results);
+        }
+        let r = opt.tell(&results).unwrap();
+        if !r.round_pending {
+            return r;
+        }
+    }
+}
+
+#[test]
+fn a_challenger_takes_over_only_on_a_passed_test_and_off_track_branches_restart() {
+    // Iteration 1 advances branch 1 (1 mod 3) and ends with a race (every 2). Branch 2 measured
+    // best of the others, so it challenges the leader 0.
+    let near = vec![0.9; 6];
+    let far = vec![0.2; 6];
+    let params = vec![vec![0.0; 6], far.clone(), near.clone()];
+    let means = vec![Some(4.0), Some(0.0), Some(9.0)];
+    let mut opt = race_at(raced(8), 1, params.clone(), means.clone(), 0);
+    let race_round = std::cell::RefCell::new(None);
+    let r = one_iteration(&mut opt, |p, _| *race_round.borrow_mut() = Some(p.clone()));
+    let race = r.race.clone().expect("a race report");
+    assert_eq!((race.branch, race.challenger), (1, Some(2)));
+    let p = race_round.into_inner().unwrap();
+    assert!(p.evals[0].deltas.is_empty() && p.evals[1].deltas == near, "the leader against θ_2 (θ = 0)");
+    // f(0.9…) = 9.94 against f(0) = 4: the challenger wins and θ is its θ_b, bit for bit.
+    assert!(race.switched && race.margin > 0.0 && r.accepted, "{race:?}");
+    assert_eq!(race.leader, 2);
+    assert_eq!(opt.params(), &near[..]);
+    assert_eq!(race_state(&opt.state()).switches, 1);
+
+    // The same race, answered as a tie: no switch, θ stays.
+    let mut opt = race_at(raced(8), 1, params.clone(), means.clone(), 0);
+    let r = one_iteration(&mut opt, |_, res| res[1].returns = res[0].returns.clone());
+    let race = r.race.unwrap();
+    assert!(!race.switched && race.leader == 0);
+    assert_eq!(opt.params(), &[0.0; 6][..]);
+    // A failed side decides nothing.
+    let mut opt = race_at(raced(8), 1, params.clone(), means.clone(), 0);
+    let r = one_iteration(&mut opt, |_, res| res[1] = EvalResult::failed());
+    assert!(!r.race.unwrap().switched && race_state(&opt.state()).leader == 0);
+
+    // On track: with a target of 10 and 4,000 env steps of a 10,000 budget spent, the line is
+    // 0.5 × 10 × 0.4 = 2. Branch 1 (mean 0) restarts from θ^0 (scratch) or from the leader's θ.
+    for (restart, from) in [(RaceRestart::Scratch, vec![0.0; 6]), (RaceRestart::Incumbent, near.clone())] {
+        let mut cfg = raced(8);
+        cfg.race.on_track = 0.5;
+        cfg.race.restart = restart;
+        cfg.termination.target = Some(10.0);
+        cfg.termination.max_env_steps = Some(10_000);
+        let mut st = race_at(cfg, 1, params.clone(), means.clone(), 0).state();
+        st.env_steps = 4_000;
+        let mut opt = Hdca::restore(st).unwrap();
+        // Branch 1's chain confirms (its mean is then measured again): make it stay below 2.
+        let r = loop {
+            let p = opt.ask().unwrap();
+            let mut results = evaluate(&opt, &p, 0.3);
+            if p.confirmation && p.evals[0].seeds.len() == 4 {
+                results.iter_mut().for_each(|x| x.returns.iter_mut().for_each(|v| *v = 1.0));
+            }
+            let r = opt.tell(&results).unwrap();
+            if !r.round_pending {
+                break r;
+            }
+        };
+        let race = r.race.unwrap();
+        assert_eq!(race.restarted, vec![1], "{race:?}");
+        let st = race_state(&opt.state());
+        assert!(race.switched, "branch 2 takes over first, so the incumbent is θ_2");
+        assert_eq!(st.branches[1].params, from);
+        assert_eq!(st.branches[1].last_mean, None);
+        assert_eq!(st.restarts, 1);
+        assert!(!race.restarted.contains(&st.leader), "the leader never restarts");
+    }
+
+    // Bad settings are named.
+    for (race, key) in [
+        (RaceConfig { branches: 0, ..Default::default() }, "race.branches"),
+        (RaceConfig { branches: 2, rollouts: 1, ..Default::default() }, "race.rollouts"),
+        (RaceConfig { branches: 2, every: 0, ..Default::default() }, "race.every"),
+        (RaceConfig { branches: 2, on_track: 0.5, ..Default::default() }, "race.on-track"),
+    ] {
+        let mut cfg = raced(1);
+        cfg.race = race;
+        cfg.termination.max_env_steps = None;
+        let err = Hdca::new(cfg, vec![0.0; 6], None).unwrap_err().to_string();
+        assert!(err.contains(key), "{err}");
     }
 }
 

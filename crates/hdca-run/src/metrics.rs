@@ -61,6 +61,9 @@ pub struct MetricsLine {
     pub sim_warnings: u64,
     /// The confirmation round could not measure the winner or θ.
     pub confirmation_failed: bool,
+    /// Racing branches (`race.branches` > 1): the branch advanced, the leader, the race and the
+    /// restarts of the iteration (null without a race).
+    pub race: Option<hdca_core::RaceReport>,
     /// Why the run stopped, on its last line.
     pub stop: Option<String>,
     /// The verified stop: its episodes and figures, `false` for a stop on the screen alone, null
@@ -104,6 +107,7 @@ impl MetricsLine {
             workers: None,
             sim_warnings: report.sim_warnings,
             confirmation_failed: report.confirmation_failed,
+            race: report.race.clone(),
             stop: report.stop.as_ref().map(|r| r.to_string()),
             verified: crate::train::verified_json(report.stop.as_ref()),
         }

@@ -947,12 +947,16 @@ mod tests {
     fn every_declared_key_is_read_by_some_method() {
         let evaluations =
             [hdca_core::Evaluation::Fixed, hdca_core::Evaluation::ScreenConfirm, hdca_core::Evaluation::ChainConfirm];
-        let configs: Vec<HdcaConfig> = Algorithm::ALL
+        let mut configs: Vec<HdcaConfig> = Algorithm::ALL
             .into_iter()
             .flat_map(|algorithm| {
                 evaluations.map(|evaluation| HdcaConfig { algorithm, evaluation, ..Default::default() })
             })
             .collect();
+        // The race's own keys are read once there is a race.
+        let mut racing = HdcaConfig { evaluation: hdca_core::Evaluation::ChainConfirm, ..Default::default() };
+        racing.race.branches = 2;
+        configs.push(racing);
         for f in schema() {
             if let Some(core) = &f.core {
                 assert!(

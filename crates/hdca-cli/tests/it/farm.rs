@@ -301,3 +301,39 @@ fn a_chains_end_verified_on_the_farm_stops_the_run_with_the_in_process_bytes() {
         }
     }
 }
+
+#[test]
+fn racing_branches_give_the_in_process_bytes_on_the_farm_through_crashes() {
+    // Three branches (Swimmer, short chains), a race every 2 iterations: the branches' rounds go
+    // out shifted to their own θ_b, and the races are rounds of their own. Workers crash on three
+    // jobs (SIGSEGV, abort, SIGKILL), and the run ends with the in-process trainer's bytes.
+    let cfg_dir = tmp!("race-cfg");
+    std::fs::create_dir_all(&cfg_dir).unwrap();
+    let cfg = cfg_dir.join("race.toml");
+    std::fs::write(
+        &cfg,
+        "[hdca]\nevaluation = \"chain-confirm\"\n[chain]\nsteps = 2\ncarry = true\ncarry-worse = true\n[ars]\ndirections = 4\n\
+         top = 2\n[race]\nbranches = 3\nevery = 2\nrollouts = 4\n[stop]\nmax-iterations = 8\n",
+    )
+    .unwrap();
+    let run = |cmd: &[&str], fault: Option<&str>, tag: &str| -> (Vec<u8>, Vec<serde_json::Value>) {
+        let dir = tmp!(&format!("race-{tag}"));
+        let mut c = bin();
+        c.args(["--log-level", "warn"]).args(cmd).args(["--env", "Swimmer", "--seed", "5", "--config"]).arg(&cfg);
+        if let Some(f) = fault {
+            c.env("HDCA_FARM_FAULT", f);
+        }
+        let o = c.arg("--run-dir").arg(&dir).output().unwrap();
+        assert!(o.status.success(), "{tag}: {}", String::from_utf8_lossy(&o.stderr));
+        (std::fs::read(dir.join("policy.json")).unwrap(), metrics(&dir))
+    };
+    let (farm, lines) = run(&["start", "--workers", "2"], Some("segv@job=25,abort@job=90,kill@job=160"), "w2");
+    let (inproc, _) = run(&["train"], None, "inproc");
+    assert!(farm == inproc, "the farm's policy differs from the in-process trainer's");
+    assert_eq!(lines.last().unwrap()["worker_restarts"], 3);
+    let races: Vec<&serde_json::Value> =
+        lines.iter().map(|l| &l["race"]).filter(|r| !r["challenger"].is_null()).collect();
+    assert_eq!(races.len(), 4, "a race every 2 iterations: {lines:?}");
+    let branches: Vec<u64> = lines.iter().map(|l| l["race"]["branch"].as_u64().unwrap()).collect();
+    assert_eq!(branches, [0, 1, 2, 0, 1, 2, 0, 1], "iteration i advances branch i mod 3");
+}
