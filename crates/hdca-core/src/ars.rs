@@ -5,48 +5,113 @@
 //! α/(b·σ_R)·Σ(r⁺ − r⁻)·δ_k with σ_R the standard deviation of the 2b returns used. V2 is ARS
 //! with the policy's observation normalisation, whose statistics come from training rollouts
 //! only. Returns are shaped by the run's objective and then by ARS's own per-step shift.
+//!
+//! **Restarts** (`race.on-track` > 0): the control for HDCA's racing branches ([`crate::race`]),
+//! with the same on-track rule. Every `race.every` iterations, if the current policy's measured
+//! mean lies below on-track × target × (env steps spent / budget), ARS starts again from θ^0 (its
+//! observation statistics kept, as they are a branch's). ARS has no test, so it has one iterate
+//! and no race: a restart gives up what the iterate had, where HDCA's leader never restarts.
 
 use crate::baseline::{Pairs, antithetic_proposal, baseline_round, complete_pairs, mean};
 pub use crate::config::ArsConfig;
+use serde::{Deserialize, Serialize};
+
 use crate::config::HdcaConfig;
 use crate::dense::dense_noise;
 use crate::method::{Ctx, FirstRound, Method, Next};
 use crate::proposal::{EvalResult, Proposal};
-use crate::report::IterationReport;
+use crate::report::{IterationReport, RaceReport};
 
-/// ARS under the driver: its `[ars]` settings, and nothing carried between iterations.
+/// What ARS carries between iterations: only what its restarts need (nothing is written for a
+/// run without them, so its checkpoint is `{"kind": "ars"}` as before).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ArsState {
+    /// θ^0, where a restart begins (recorded in the first iteration of a run with restarts).
+    #[serde(default, skip_serializing_if = "Vec::is_empty", with = "crate::nonfinite::vec")]
+    pub start: Vec<f64>,
+    /// Restarts so far.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub restarts: u64,
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
+}
+
+/// ARS under the driver: its `[ars]` settings, and (with restarts) θ^0.
 #[derive(Clone, Debug)]
 pub(crate) struct Ars {
     cfg: ArsConfig,
     /// Rollouts of the current policy's measurement (reports and the stop rule only).
     rollouts: usize,
+    /// The on-track line's factor, the checks' period, the target and the budget (restarts).
+    on_track: f64,
+    every: u64,
+    target: Option<f64>,
+    budget: Option<u64>,
+    state: ArsState,
 }
 
 impl Ars {
-    pub(crate) fn new(cfg: &HdcaConfig) -> Self {
-        Self { cfg: cfg.ars.clone(), rollouts: cfg.rollouts }
+    pub(crate) fn new(cfg: &HdcaConfig, state: ArsState) -> Self {
+        Self {
+            cfg: cfg.ars.clone(),
+            rollouts: cfg.rollouts,
+            on_track: cfg.race.on_track,
+            every: cfg.race.every,
+            target: cfg.termination.target,
+            budget: cfg.termination.max_env_steps,
+            state,
+        }
+    }
+
+    /// Restart from θ^0 if the current policy measured below the on-track line at a check.
+    fn restart(&mut self, ctx: &mut Ctx, measured: f64, report: &mut IterationReport) {
+        let (Some(target), Some(budget)) = (self.target, self.budget) else { return };
+        if self.on_track <= 0.0 || budget == 0 || !(ctx.iteration + 1).is_multiple_of(self.every) {
+            return;
+        }
+        let line = self.on_track * target * (ctx.env_steps as f64 / budget as f64).min(1.0);
+        let restarted = measured < line && self.state.start.len() == ctx.dim();
+        if restarted {
+            ctx.params.clone_from(&self.state.start);
+            self.state.restarts += 1;
+        }
+        let restarted = if restarted { vec![0] } else { Vec::new() };
+        report.race =
+            Some(RaceReport { branch: 0, leader: 0, challenger: None, switched: false, margin: f64::NAN, restarted });
     }
 }
 
 impl Ars {
     /// The settings ARS reads, beside those every method reads ([`HdcaConfig::reads`]).
-    pub(crate) const READS: &'static [&'static str] = &["ars"];
+    pub(crate) const READS: &'static [&'static str] = &["ars", "race.on_track", "race.every"];
 }
 
 impl Method for Ars {
-    type State = ();
+    type State = ArsState;
 
     fn propose(&self, ctx: &Ctx) -> Proposal {
         antithetic_proposal(ctx, self.rollouts, self.cfg.directions, self.cfg.noise)
     }
 
     fn first_round(&mut self, ctx: &mut Ctx, first: FirstRound) -> Next {
-        Next::Done(baseline_round(ctx, first, |ctx, proposal, results, report| {
+        if self.on_track > 0.0 && ctx.iteration == 0 && self.state.start.is_empty() {
+            self.state.start = ctx.params.clone();
+        }
+        let measured = first.report.current.mean;
+        let mut report = baseline_round(ctx, first, |ctx, proposal, results, report| {
             update(&self.cfg, ctx, proposal, results, report)
-        }))
+        });
+        if self.on_track > 0.0 {
+            self.restart(ctx, measured, &mut report);
+        }
+        Next::Done(report)
     }
 
-    fn state(&self) {}
+    fn state(&self) -> ArsState {
+        self.state.clone()
+    }
 }
 
 fn update(a: &ArsConfig, ctx: &mut Ctx, proposal: &Proposal, results: &[EvalResult], report: &mut IterationReport) {

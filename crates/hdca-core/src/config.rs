@@ -281,7 +281,8 @@ section! {
         pub rollouts: usize = 8,
         /// At each race, a branch other than the leader whose latest measured mean is below
         /// on-track × target × (env steps spent / `stop.max-env-steps`) is restarted. 0: never.
-        /// Needs a positive target and an env-step budget.
+        /// Needs a positive target and an env-step budget. `--algo ars` takes the same rule as
+        /// the control: every `every` iterations, below the line, it restarts from θ^0.
         pub on_track: f64 = 0.0,
         /// Where a restarted branch begins: `scratch` (θ^0) | `incumbent` (the leader's θ).
         pub restart: RaceRestart = RaceRestart::Scratch,
@@ -497,6 +498,28 @@ impl HdcaConfig {
         self.chaining() && self.race.branches > 1
     }
 
+    /// `race.on-track` and `race.every`, for racing branches and for ARS's restarts.
+    fn validate_on_track(&self) -> Result<(), CoreError> {
+        let bad = |key: &'static str, why: String| Err(CoreError::Config { key, why });
+        let r = &self.race;
+        if r.every == 0 {
+            return bad("race.every", "must be at least 1".into());
+        }
+        if !(r.on_track.is_finite() && r.on_track >= 0.0) {
+            return bad("race.on-track", format!("must be a finite number >= 0, got {}", r.on_track));
+        }
+        let t = &self.termination;
+        if r.on_track > 0.0 && !(t.target.is_some_and(|x| x > 0.0) && t.max_env_steps.is_some_and(|b| b > 0)) {
+            return bad(
+                "race.on-track",
+                "the on-track line is a share of the target by the budget spent: it needs a positive stop.target and \
+                 stop.max-env-steps"
+                    .into(),
+            );
+        }
+        Ok(())
+    }
+
     /// Check the hyperparameters against a policy of `dim` parameters.
     pub fn validate(&self, dim: usize) -> Result<(), CoreError> {
         let bad = |key: &'static str, why: String| Err(CoreError::Config { key, why });
@@ -568,6 +591,10 @@ impl HdcaConfig {
                 format!("must be at least 2 (the paired test needs a variance), got {}", self.screen.confirm_rollouts),
             );
         }
+        if self.algorithm == Algorithm::Ars && self.race.on_track != 0.0 {
+            // ARS's restarts (the control for racing branches) take the same on-track rule.
+            self.validate_on_track()?;
+        }
         if self.chaining() {
             if self.chain.steps == 0 || self.chain.steps > limits::MAX_CHAIN_STEPS {
                 return bad(
@@ -612,21 +639,14 @@ impl HdcaConfig {
                 if r.rollouts < 2 || r.rollouts > limits::MAX_ROLLOUTS {
                     return bad(
                         "race.rollouts",
-                        format!("must be at least 2 (the paired test needs a variance), got {}", r.rollouts),
+                        format!(
+                            "must be in 2..={} (the paired test needs a variance), got {}",
+                            limits::MAX_ROLLOUTS,
+                            r.rollouts
+                        ),
                     );
                 }
-                if !(r.on_track.is_finite() && r.on_track >= 0.0) {
-                    return bad("race.on-track", format!("must be a finite number >= 0, got {}", r.on_track));
-                }
-                let t = &self.termination;
-                if r.on_track > 0.0 && !(t.target.is_some_and(|x| x > 0.0) && t.max_env_steps.is_some_and(|b| b > 0)) {
-                    return bad(
-                        "race.on-track",
-                        "the on-track line is a share of the target by the budget spent: it needs a positive stop.target \
-                         and stop.max-env-steps"
-                            .into(),
-                    );
-                }
+                self.validate_on_track()?;
             }
             if self.chain.verify_end && self.verify.episodes == 0 {
                 return bad(

@@ -67,6 +67,7 @@ mod methods;
 pub mod optimizer;
 pub mod state;
 
+pub use ars::ArsState;
 pub use chain::ChainState;
 pub use cmaes::CmaesState;
 pub use config::{

@@ -57,7 +57,7 @@ impl AnyMethod {
                 AnyMethod::ChainConfirm(ChainConfirm::new(config, s))
             }
             MethodState::Race(s) if config.racing() => AnyMethod::Race(Box::new(Race::new(config, s))),
-            MethodState::Ars if config.algorithm == Algorithm::Ars => AnyMethod::Ars(Ars::new(config)),
+            MethodState::Ars(s) if config.algorithm == Algorithm::Ars => AnyMethod::Ars(Ars::new(config, s)),
             MethodState::Es(s) if config.algorithm == Algorithm::Es => AnyMethod::Es(Es::new(config, s)),
             MethodState::Gld if config.algorithm == Algorithm::Gld => AnyMethod::Gld(Gld::new(config)),
             MethodState::Cmaes(s) if config.algorithm == Algorithm::Cmaes => AnyMethod::Cmaes(Cmaes::new(config, s)),
@@ -144,7 +144,7 @@ impl Method for AnyMethod {
             AnyMethod::ScreenConfirm(m) => MethodState::ScreenConfirm(m.state()),
             AnyMethod::ChainConfirm(m) => MethodState::ChainConfirm(m.state()),
             AnyMethod::Race(m) => MethodState::Race(m.state()),
-            AnyMethod::Ars(_) => MethodState::Ars,
+            AnyMethod::Ars(m) => MethodState::Ars(m.state()),
             AnyMethod::Es(m) => MethodState::Es(m.state()),
             AnyMethod::Gld(_) => MethodState::Gld,
             AnyMethod::Cmaes(m) => MethodState::Cmaes(m.state()),

@@ -10,6 +10,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::ars::ArsState;
 use crate::chain::ChainState;
 use crate::cmaes::CmaesState;
 use crate::config::{Algorithm, HdcaConfig};
@@ -77,8 +78,8 @@ pub enum MethodState {
     ChainConfirm(ChainState),
     /// HDCA's chain-confirm with racing branches (`race.branches` > 1).
     Race(RaceState),
-    /// ARS: nothing.
-    Ars,
+    /// ARS: nothing, or with restarts θ^0.
+    Ars(ArsState),
     /// ES: Adam's moments.
     Es(EsState),
     /// GLD: nothing.
@@ -114,7 +115,7 @@ impl MethodState {
             MethodState::ScreenConfirm(_) => "screen-confirm",
             MethodState::ChainConfirm(_) => "chain-confirm",
             MethodState::Race(_) => "race",
-            MethodState::Ars => "ars",
+            MethodState::Ars(_) => "ars",
             MethodState::Es(_) => "es",
             MethodState::Gld => "gld",
             MethodState::Cmaes(_) => "cmaes",
@@ -135,7 +136,7 @@ impl MethodState {
             }),
             "race" => MethodState::Race(RaceState::default()),
             "fixed" => MethodState::Fixed(FixedState { radius, last_step, carried_returns }),
-            "ars" => MethodState::Ars,
+            "ars" => MethodState::Ars(ArsState::default()),
             "es" => MethodState::Es(EsState { adam }),
             "cmaes" => MethodState::Cmaes(CmaesState::default()),
             _ => MethodState::Gld,

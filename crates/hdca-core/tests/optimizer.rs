@@ -1085,6 +1085,56 @@ fn a_challenger_takes_over_only_on_a_passed_test_and_off_track_branches_restart(
     }
 }
 
+#[test]
+fn ars_restarts_from_theta0_below_the_on_track_line_as_the_control_for_races() {
+    let ars = |on_track: f64| {
+        let mut cfg = config(Algorithm::Ars, 3);
+        cfg.ars = ArsConfig { step_size: 0.05, noise: 0.05, directions: 4, top: 2, reward_shift: 0.0 };
+        cfg.race = RaceConfig { on_track, every: 3, ..Default::default() };
+        cfg.termination = Termination { max_iterations: Some(9), target: Some(9.9), max_env_steps: Some(2_000) };
+        cfg
+    };
+    // Without restarts the state is what it always was.
+    let plain = Hdca::new(ars(0.0), vec![0.0; 6], None).unwrap();
+    assert_eq!(serde_json::to_value(&plain.state().method).unwrap(), serde_json::json!({"kind": "ars"}));
+    // A line far above anything reachable: every check (iterations 2, 5, 8) restarts from θ^0.
+    let theta0 = vec![0.2; 6];
+    let mut opt = Hdca::new(ars(100.0), theta0.clone(), None).unwrap();
+    let mut restarted_at = Vec::new();
+    while let Ok(p) = opt.ask() {
+        let r = opt.tell(&evaluate(&opt, &p, 0.3)).unwrap();
+        assert!(r.accepted, "ARS steps every iteration");
+        if r.race.as_ref().is_some_and(|x| x.restarted == [0]) {
+            restarted_at.push(r.iteration);
+            assert_eq!(opt.params(), &theta0[..], "a restart begins at θ^0 exactly");
+        } else {
+            assert_ne!(opt.params(), &theta0[..]);
+        }
+    }
+    assert_eq!(restarted_at, [2, 5, 8]);
+    let MethodState::Ars(st) = opt.state().method else { panic!("an ARS state") };
+    assert_eq!((st.restarts, st.start), (3, theta0.clone()));
+    // Resumed from any checkpoint, the same bytes; a low line never restarts.
+    let mut part = Hdca::new(ars(100.0), theta0.clone(), None).unwrap();
+    while part.iteration() < 4 {
+        let p = part.ask().unwrap();
+        part.tell(&evaluate(&part, &p, 0.3)).unwrap();
+    }
+    let mut resumed =
+        Hdca::restore(serde_json::from_str(&serde_json::to_string(&part.state()).unwrap()).unwrap()).unwrap();
+    run(&mut resumed, 0.3);
+    assert_eq!(resumed.state(), opt.state());
+    let mut low = Hdca::new(ars(1e-9), vec![0.0; 6], None).unwrap();
+    run(&mut low, 0.3);
+    let MethodState::Ars(st) = low.state().method else { panic!("an ARS state") };
+    assert_eq!(st.restarts, 0);
+    // The same rule's settings are checked by name.
+    let mut bad = ars(0.5);
+    bad.termination.max_env_steps = None;
+    let err = Hdca::new(bad, vec![0.0; 6], None).unwrap_err().to_string();
+    assert!(err.contains("race.on-track"), "{err}");
+}
+
 /// Run `cfg` up to its first confirmation round, answer it with `tamper` applied to the
 /// results, and return the optimizer, that round and the iteration's report.
 fn to_first_confirmation(cfg: HdcaConfig, tamper: impl Fn(&mut [EvalResult])) -> (Hdca, Proposal, IterationReport) {
