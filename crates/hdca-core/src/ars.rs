@@ -78,8 +78,15 @@ impl Ars {
             self.state.restarts += 1;
         }
         let restarted = if restarted { vec![0] } else { Vec::new() };
-        report.race =
-            Some(RaceReport { branch: 0, leader: 0, challenger: None, switched: false, margin: f64::NAN, restarted });
+        report.race = Some(RaceReport {
+            branch: 0,
+            branch_accepted: report.accepted,
+            leader: 0,
+            challenger: None,
+            switched: false,
+            margin: f64::NAN,
+            restarted,
+        });
     }
 }
 
@@ -96,7 +103,9 @@ impl Method for Ars {
     }
 
     fn first_round(&mut self, ctx: &mut Ctx, first: FirstRound) -> Next {
-        if self.on_track > 0.0 && ctx.iteration == 0 && self.state.start.is_empty() {
+        // θ^0: θ has not moved before ARS's first update (an iteration whose current policy
+        // failed to run never reaches the method).
+        if self.on_track > 0.0 && self.state.start.is_empty() {
             self.state.start = ctx.params.clone();
         }
         let measured = first.report.current.mean;

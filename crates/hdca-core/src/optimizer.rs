@@ -502,6 +502,9 @@ impl Hdca {
         self.state.ctx().accept_dense(&offset);
         self.method.end_accepted();
         report.accepted = true;
+        // The end was verified under the statistics in force now: the run ends with them, not
+        // with this iteration's rounds merged in (with chain.merge-stats none are left).
+        self.spent.stats.clear();
         self.stop_at_target(report, Some(v), Some(score))
     }
 }

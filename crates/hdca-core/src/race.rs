@@ -34,7 +34,7 @@ use crate::chain::{ChainConfirm, ChainState};
 use crate::config::{HdcaConfig, RaceConfig, RaceRestart};
 use crate::draws::{derive, kind};
 use crate::method::{Ctx, FirstRound, Method, Next};
-use crate::proposal::{EvalRequest, EvalResult, Proposal, shaped};
+use crate::proposal::{EvalRequest, EvalResult, Proposal, candidate_params, shaped};
 use crate::report::{IterationReport, RaceReport};
 use crate::welch::{SampleStats, paired_test};
 
@@ -82,6 +82,11 @@ pub(crate) struct Race {
     chains: Vec<ChainConfirm>,
     /// The iteration under way.
     now: Option<Now>,
+    /// A policy the workers measured becomes θ_b (or θ) bit for bit: built from the run's θ and
+    /// the request's deltas as the workers built it. Not with `chain.merge-stats` and
+    /// `reexpress`, where the statistics (and so θ) may be rewritten between the measurement and
+    /// the decision: the rewritten branch is then kept, as chain-confirm keeps it.
+    exact: bool,
 }
 
 /// An iteration between its rounds.
@@ -101,6 +106,8 @@ struct Now {
 struct Done {
     report: IterationReport,
     end: Option<(Vec<f64>, Vec<f64>)>,
+    /// The branch's own confirmation accepted (θ_b moved).
+    branch_accepted: bool,
 }
 
 impl Race {
@@ -109,7 +116,8 @@ impl Race {
         let chains = (0..b)
             .map(|k| ChainConfirm::new(cfg, state.branches.get(k).map(|s| s.chain.clone()).unwrap_or_default()))
             .collect();
-        Self { hdca: cfg.clone(), cfg: cfg.race.clone(), alpha: cfg.alpha, state, chains, now: None }
+        let exact = !(cfg.chain.merge_stats && cfg.reexpress.is_some());
+        Self { hdca: cfg.clone(), cfg: cfg.race.clone(), alpha: cfg.alpha, state, chains, now: None, exact }
     }
 
     /// The settings a race reads beside chain-confirm's.
@@ -166,6 +174,8 @@ impl Race {
             return out;
         }
         let mut params = std::mem::take(&mut self.state.branches[b].params);
+        // θ does not move when another branch's θ_b does: the run's count of updates stays.
+        let mut accepted = 0;
         let out = {
             let mut view = Ctx {
                 seed: ctx.seed,
@@ -173,7 +183,7 @@ impl Race {
                 shift: ctx.shift,
                 env_steps: ctx.env_steps,
                 params: &mut params,
-                accepted: &mut *ctx.accepted,
+                accepted: &mut accepted,
             };
             f(&mut self.chains[b], &mut view)
         };
@@ -183,14 +193,20 @@ impl Race {
 
     /// The branch answered: shift its next round, or end its part of the iteration.
     fn branch_answered(&mut self, ctx: &mut Ctx, b: usize, next: Next) -> Next {
-        let done = match next {
+        let mut done = match next {
             Next::Round(p) => return Next::Round(self.shift(b, ctx.params, p, false)),
-            Next::Done(report) => Done { report, end: None },
-            Next::DoneOrVerify { report, offset, returns } => Done { report, end: Some((offset, returns)) },
+            Next::Done(report) => Done { report, end: None, branch_accepted: false },
+            Next::DoneOrVerify { report, offset, returns } => {
+                Done { report, end: Some((offset, returns)), branch_accepted: false }
+            }
         };
+        done.branch_accepted = done.report.accepted;
+        if b != self.state.leader {
+            done.report.accepted = false; // θ_b moved, not θ
+        }
         let now = self.now.as_mut().expect("an iteration is under way");
         if let Some((current, candidate)) = now.confirmed {
-            let m = if done.report.accepted { candidate } else { current };
+            let m = if done.branch_accepted { candidate } else { current };
             if m.is_some() {
                 self.state.branches[b].last_mean = m;
             }
@@ -201,24 +217,26 @@ impl Race {
                 self.state.branches[b].last_mean = Some(done.report.current.mean);
             }
         }
-        match self.challenger().filter(|_| (ctx.iteration + 1).is_multiple_of(self.cfg.every)) {
+        let due = (ctx.iteration + 1).is_multiple_of(self.cfg.every);
+        match self.challenger().filter(|_| due) {
             Some(c) => {
                 let p = self.race_round(ctx, c);
                 self.now.as_mut().expect("under way").done = Some((done, c));
                 Next::Round(p)
             }
             None => {
-                let mut report = done.report;
-                let restarted = self.restarts(ctx);
-                report.race = Some(RaceReport {
+                // A race is due but no other branch has been measured: the restarts still are.
+                let restarted = if due { self.restarts(ctx) } else { Vec::new() };
+                let race = RaceReport {
                     branch: b,
+                    branch_accepted: done.branch_accepted,
                     leader: self.state.leader,
                     challenger: None,
                     switched: false,
                     margin: f64::NAN,
                     restarted,
-                });
-                self.finish(ctx, b, report, done.end)
+                };
+                self.finish(ctx, b, done, race)
             }
         }
     }
@@ -252,7 +270,7 @@ impl Race {
     }
 
     /// The race round has been answered: the challenger takes over only on a passed test.
-    fn after_race(&mut self, ctx: &mut Ctx, results: &[EvalResult]) -> Next {
+    fn after_race(&mut self, ctx: &mut Ctx, proposal: &Proposal, results: &[EvalResult]) -> Next {
         let now = self.now.as_mut().expect("under way");
         let b = now.branch;
         let (mut done, c) = now.done.take().expect("the branch answered before the race");
@@ -267,6 +285,11 @@ impl Race {
             self.state.branches[c].last_mean = Some(SampleStats::of(&challenger.returns).mean);
             if test.margin > 0.0 {
                 self.state.leader = c;
+                if self.exact {
+                    // What the race measured: θ plus the challenger's request, as workers add it.
+                    let measured = candidate_params(ctx.params, proposal, &proposal.evals[1]);
+                    self.state.branches[c].params.clone_from(&measured);
+                }
                 ctx.params.clone_from(&self.state.branches[c].params);
                 *ctx.accepted += 1;
                 self.state.switches += 1;
@@ -275,9 +298,16 @@ impl Race {
             }
         }
         let restarted = self.restarts(ctx);
-        done.report.race =
-            Some(RaceReport { branch: b, leader: self.state.leader, challenger: Some(c), switched, margin, restarted });
-        self.finish(ctx, b, done.report, done.end)
+        let race = RaceReport {
+            branch: b,
+            branch_accepted: done.branch_accepted,
+            leader: self.state.leader,
+            challenger: Some(c),
+            switched,
+            margin,
+            restarted,
+        };
+        self.finish(ctx, b, done, race)
     }
 
     /// Restart the branches below the on-track line; returns them.
@@ -306,10 +336,19 @@ impl Race {
         out
     }
 
-    /// End the iteration: a chain's end (relative to θ_b) becomes relative to the run's θ.
-    fn finish(&mut self, ctx: &Ctx, b: usize, report: IterationReport, end: Option<(Vec<f64>, Vec<f64>)>) -> Next {
+    /// End the iteration. A chain's end (relative to θ_b) becomes relative to the run's θ; it
+    /// is verified only if it is still the policy its confirmation measured: not when θ moved
+    /// to another branch in this iteration's race, nor when its own branch was restarted.
+    fn finish(&mut self, ctx: &Ctx, b: usize, done: Done, race: RaceReport) -> Next {
         self.now = None;
-        match end {
+        let Done { mut report, end, .. } = done;
+        let measured = !race.switched && !race.restarted.contains(&b);
+        report.race = Some(race);
+        match end.filter(|_| measured) {
+            Some((offset, returns)) if b == self.state.leader => {
+                self.now = Some(Now { branch: b, confirmed: None, done: None });
+                Next::DoneOrVerify { report, offset, returns }
+            }
             Some((offset, returns)) => {
                 let offset = self
                     .params_of(b, ctx.params)
@@ -356,14 +395,23 @@ impl Method for Race {
     fn next_round(&mut self, ctx: &mut Ctx, proposal: &Proposal, results: &[EvalResult]) -> Next {
         let now = self.now.as_mut().expect("a round of this iteration is outstanding");
         if now.done.is_some() {
-            return self.after_race(ctx, results);
+            return self.after_race(ctx, proposal, results);
         }
         let b = now.branch;
-        if proposal.confirmation && results.len() == 2 {
+        let confirming = proposal.confirmation && results.len() == 2;
+        if confirming {
             let mean = |r: &EvalResult| (!r.failed).then(|| SampleStats::of(&r.returns).mean);
             now.confirmed = Some((mean(&results[0]), mean(&results[1])));
         }
+        let before =
+            (b != self.state.leader && self.exact && confirming).then(|| self.state.branches[b].params.clone());
         let next = self.on_branch(ctx, b, |chain, view| chain.next_round(view, proposal, results));
+        if let Some(before) = before
+            && before != self.state.branches[b].params
+        {
+            // Accepted: θ_b becomes what the workers measured, θ plus the shifted candidate.
+            self.state.branches[b].params = candidate_params(ctx.params, proposal, &proposal.evals[1]);
+        }
         self.branch_answered(ctx, b, next)
     }
 
@@ -371,10 +419,15 @@ impl Method for Race {
         self.hdca.chain.merge_stats
     }
 
+    /// Every θ_b and chain, and the end a race round holds back. θ^0 is kept as it is: a
+    /// restart from scratch begins at θ^0's parameters.
     fn reexpress(&mut self, f: &dyn Fn(&mut [f64])) {
         for (s, chain) in self.state.branches.iter_mut().zip(&mut self.chains) {
             f(&mut s.params);
             chain.reexpress(f);
+        }
+        if let Some((Done { end: Some((offset, _)), .. }, _)) = self.now.as_mut().and_then(|n| n.done.as_mut()) {
+            f(offset);
         }
     }
 

@@ -116,6 +116,8 @@ pub struct IterationReport {
 pub struct RaceReport {
     /// The branch this iteration advanced.
     pub branch: usize,
+    /// That branch's confirmation accepted: its θ_b moved (θ too only if it is the leader).
+    pub branch_accepted: bool,
     /// The leader after the iteration (its θ_b is the run's θ).
     pub leader: usize,
     /// The branch that raced the leader, if a race ran.

@@ -1026,6 +1026,48 @@ fn a_challenger_takes_over_only_on_a_passed_test_and_off_track_branches_restart(
     assert_eq!(opt.params(), &near[..]);
     assert_eq!(race_state(&opt.state()).switches, 1);
 
+    // Away from θ = 0 too, θ becomes exactly the policy the race measured (θ plus the
+    // challenger's request, as the workers add it), and the leader's θ_b is that θ.
+    let leader = vec![0.3, -0.7, 1.1, 0.123456789, -2.5, 0.01];
+    let challenger: Vec<f64> = leader.iter().map(|x| x + 0.6 + 1e-9).collect();
+    let mut opt = race_at(raced(8), 1, vec![leader.clone(), far.clone(), challenger.clone()], means.clone(), 0);
+    let seen = std::cell::RefCell::new(None);
+    let r = one_iteration(&mut opt, |p, res| {
+        *seen.borrow_mut() = Some(p.clone());
+        res[1].returns.iter_mut().for_each(|x| *x += 100.0);
+    });
+    assert!(r.race.as_ref().unwrap().switched);
+    let p = seen.into_inner().unwrap();
+    assert_eq!(opt.params(), &candidate_params(&leader, &p, &p.evals[1])[..]);
+    let st = race_state(&opt.state());
+    assert_eq!(&st.branches[2].params[..], opt.params());
+    // Branch 1 advanced (its own test may have moved θ_1); θ moved only by the race.
+    assert_eq!(r.race.as_ref().map(|x| x.leader), Some(2));
+
+    // A branch other than the leader that passes its own test: θ_b becomes exactly what was
+    // measured (θ plus its shifted candidate), and θ does not move (not counted as accepted).
+    let mut opt = race_at(raced(8), 2, vec![leader.clone(), far.clone(), challenger.clone()], means.clone(), 0);
+    let accepted_before = opt.state().accepted;
+    let r = loop {
+        let p = opt.ask().unwrap();
+        let mut results = evaluate(&opt, &p, 0.3);
+        let conf = p.confirmation && p.evals[0].seeds.len() == 4;
+        if conf {
+            results[1].returns.iter_mut().for_each(|x| *x += 100.0);
+        }
+        let r = opt.tell(&results).unwrap();
+        if conf {
+            assert_eq!(race_state(&opt.state()).branches[2].params, candidate_params(&leader, &p, &p.evals[1]));
+        }
+        if !r.round_pending {
+            break r;
+        }
+    };
+    let race = r.race.unwrap();
+    assert!(race.branch == 2 && race.branch_accepted && !r.accepted, "{race:?}");
+    assert_eq!(opt.params(), &leader[..]);
+    assert_eq!(opt.state().accepted, accepted_before);
+
     // The same race, answered as a tie: no switch, θ stays.
     let mut opt = race_at(raced(8), 1, params.clone(), means.clone(), 0);
     let r = one_iteration(&mut opt, |_, res| res[1].returns = res[0].returns.clone());
@@ -1069,6 +1111,19 @@ fn a_challenger_takes_over_only_on_a_passed_test_and_off_track_branches_restart(
         assert_eq!(st.restarts, 1);
         assert!(!race.restarted.contains(&st.leader), "the leader never restarts");
     }
+
+    // Restarts are checked at races only: iteration 0 (no race due with every = 2) keeps a
+    // branch far below the line.
+    let mut cfg = raced(8);
+    cfg.race.on_track = 0.5;
+    cfg.termination.target = Some(10.0);
+    cfg.termination.max_env_steps = Some(10_000);
+    let mut st = race_at(cfg, 0, params.clone(), vec![Some(4.0), Some(-100.0), Some(-100.0)], 0).state();
+    st.env_steps = 9_000;
+    let mut opt = Hdca::restore(st).unwrap();
+    let r = one_iteration(&mut opt, |_, _| {});
+    assert_eq!(r.race.unwrap().restarted, Vec::<usize>::new());
+    assert_eq!(race_state(&opt.state()).restarts, 0);
 
     // Bad settings are named.
     for (race, key) in [
