@@ -8,9 +8,10 @@
 //!
 //! **Restarts** (`race.on-track` > 0): the control for HDCA's racing branches ([`crate::race`]),
 //! with the same on-track rule. Every `race.every` iterations, if the current policy's measured
-//! mean lies below on-track × target × (env steps spent / budget), ARS starts again from θ^0 (its
-//! observation statistics kept, as they are a branch's). ARS has no test, so it has one iterate
-//! and no race: a restart gives up what the iterate had, where HDCA's leader never restarts.
+//! mean lies below on-track × target × (its age / budget), ARS starts again from θ^0, its
+//! observation statistics kept as a branch keeps them. Its age is the env steps since the run, or
+//! its latest restart, began. ARS has no test, so it has one iterate and no race: a restart gives
+//! up what the iterate had, where HDCA's leader never restarts.
 
 use crate::baseline::{Pairs, antithetic_proposal, baseline_round, complete_pairs, mean};
 pub use crate::config::ArsConfig;
@@ -32,6 +33,9 @@ pub struct ArsState {
     /// Restarts so far.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub restarts: u64,
+    /// The run's env steps at the latest restart (the iterate's age is measured from there).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub began: u64,
 }
 
 fn is_zero(n: &u64) -> bool {
@@ -71,11 +75,13 @@ impl Ars {
         if self.on_track <= 0.0 || budget == 0 || !(ctx.iteration + 1).is_multiple_of(self.every) {
             return;
         }
-        let line = self.on_track * target * (ctx.env_steps as f64 / budget as f64).min(1.0);
+        let age = ctx.env_steps.saturating_sub(self.state.began);
+        let line = self.on_track * target * (age as f64 / budget as f64).min(1.0);
         let restarted = measured < line && self.state.start.len() == ctx.dim();
         if restarted {
             ctx.params.clone_from(&self.state.start);
             self.state.restarts += 1;
+            self.state.began = ctx.env_steps;
         }
         let restarted = if restarted { vec![0] } else { Vec::new() };
         report.race = Some(RaceReport {

@@ -280,7 +280,8 @@ section! {
         /// Paired rollouts of the leader and the challenger in a race (>= 2).
         pub rollouts: usize = 8,
         /// At each race, a branch other than the leader whose latest measured mean is below
-        /// on-track × target × (env steps spent / `stop.max-env-steps`) is restarted. 0: never.
+        /// on-track × target × (its age / `stop.max-env-steps`) is restarted (its age: the run's
+        /// env steps since the branch began). 0: never.
         /// Needs a positive target and an env-step budget. `--algo ars` takes the same rule as
         /// the control: every `every` iterations, below the line, it restarts from θ^0.
         pub on_track: f64 = 0.0,

@@ -14,9 +14,11 @@
 //!    is chosen from earlier data, so a challenger that is not better takes over with
 //!    probability at most α per race, whatever B is.
 //! 2. **Restart** (`race.on-track` > 0). A branch other than the leader whose latest measured
-//!    mean lies below the on-track line, on-track × target × (env steps spent / budget), starts
+//!    mean lies below the on-track line, on-track × target × (its age / budget), starts
 //!    again: from θ^0 (`race.restart = "scratch"`) or from the leader's θ ("incumbent"), with a
-//!    fresh chain. Nothing the run's θ holds is given up: the leader never restarts.
+//!    fresh chain. A branch's age is the run's env steps since the branch began (the branches
+//!    share them, as they share the budget), so a restarted branch is held to a line that starts
+//!    at 0 again. Nothing the run's θ holds is given up: the leader never restarts.
 //!
 //! Why: which seeds fail on HalfCheetah depends on the basin a run falls into, and restarts read
 //! off the archive would succeed 0.73 of the time for HDCA (issue 30). HDCA's test can do what ARS
@@ -69,6 +71,9 @@ pub struct BranchState {
     /// θ_b's mean true return on its latest confirmation (None: not measured since it began).
     #[serde(default, with = "crate::nonfinite::option")]
     pub last_mean: Option<f64>,
+    /// The run's env steps when the branch began (its age is measured from there).
+    #[serde(default)]
+    pub began: u64,
 }
 
 /// HDCA's chain-confirm with racing branches.
@@ -132,7 +137,12 @@ impl Race {
         if self.state.branches.len() != self.cfg.branches {
             self.state.start = params.to_vec();
             self.state.branches = (0..self.cfg.branches)
-                .map(|_| BranchState { params: params.to_vec(), chain: ChainState::default(), last_mean: None })
+                .map(|_| BranchState {
+                    params: params.to_vec(),
+                    chain: ChainState::default(),
+                    last_mean: None,
+                    began: 0,
+                })
                 .collect();
             self.state.leader = 0;
         }
@@ -318,17 +328,21 @@ impl Race {
         if self.cfg.on_track <= 0.0 || budget == 0 {
             return Vec::new();
         }
-        let line = self.cfg.on_track * target * (ctx.env_steps as f64 / budget as f64).min(1.0);
+        let line = |began: u64| {
+            self.cfg.on_track * target * (ctx.env_steps.saturating_sub(began) as f64 / budget as f64).min(1.0)
+        };
         let mut out = Vec::new();
         for k in 0..self.state.branches.len() {
-            if k == self.state.leader || self.state.branches[k].last_mean.is_none_or(|m| m >= line) {
+            let b = &self.state.branches[k];
+            if k == self.state.leader || b.last_mean.is_none_or(|m| m >= line(b.began)) {
                 continue;
             }
             let from = match self.cfg.restart {
                 RaceRestart::Scratch => self.state.start.clone(),
                 RaceRestart::Incumbent => ctx.params.to_vec(),
             };
-            self.state.branches[k] = BranchState { params: from, chain: ChainState::default(), last_mean: None };
+            self.state.branches[k] =
+                BranchState { params: from, chain: ChainState::default(), last_mean: None, began: ctx.env_steps };
             self.chains[k] = ChainConfirm::new(&self.hdca, ChainState::default());
             self.state.restarts += 1;
             out.push(k);

@@ -274,7 +274,7 @@ fn race_trial(seed: u64, leader: &[f64], challenger: &[f64]) -> Hdca {
     r.start = leader.to_vec();
     r.branches = [(leader, None), (challenger, Some(1e9))]
         .into_iter()
-        .map(|(p, m)| hdca_core::BranchState { params: p.to_vec(), chain: Default::default(), last_mean: m })
+        .map(|(p, m)| hdca_core::BranchState { params: p.to_vec(), chain: Default::default(), last_mean: m, began: 0 })
         .collect();
     Hdca::restore(st).unwrap()
 }

@@ -984,7 +984,7 @@ fn race_at(cfg: HdcaConfig, i: u64, params: Vec<Vec<f64>>, means: Vec<Option<f64
     r.branches = params
         .into_iter()
         .zip(means)
-        .map(|(params, last_mean)| hdca_core::BranchState { params, chain: Default::default(), last_mean })
+        .map(|(params, last_mean)| hdca_core::BranchState { params, chain: Default::default(), last_mean, began: 0 })
         .collect();
     Hdca::restore(st).unwrap()
 }
@@ -1108,6 +1108,7 @@ fn a_challenger_takes_over_only_on_a_passed_test_and_off_track_branches_restart(
         assert!(race.switched, "branch 2 takes over first, so the incumbent is θ_2");
         assert_eq!(st.branches[1].params, from);
         assert_eq!(st.branches[1].last_mean, None);
+        assert!(st.branches[1].began > 4_000, "its age starts again at the restart");
         assert_eq!(st.restarts, 1);
         assert!(!race.restarted.contains(&st.leader), "the leader never restarts");
     }
