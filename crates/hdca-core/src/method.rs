@@ -30,6 +30,18 @@ pub(crate) struct Ctx<'a> {
 }
 
 impl Ctx<'_> {
+    /// The same view of the run with another θ and update count (a race's branch).
+    pub fn with<'b>(&self, params: &'b mut Vec<f64>, accepted: &'b mut u64) -> Ctx<'b> {
+        Ctx {
+            seed: self.seed,
+            iteration: self.iteration,
+            shift: self.shift,
+            env_steps: self.env_steps,
+            params,
+            accepted,
+        }
+    }
+
     /// The number of policy parameters.
     pub fn dim(&self) -> usize {
         self.params.len()

@@ -186,17 +186,7 @@ impl Race {
         let mut params = std::mem::take(&mut self.state.branches[b].params);
         // θ does not move when another branch's θ_b does: the run's count of updates stays.
         let mut accepted = 0;
-        let out = {
-            let mut view = Ctx {
-                seed: ctx.seed,
-                iteration: ctx.iteration,
-                shift: ctx.shift,
-                env_steps: ctx.env_steps,
-                params: &mut params,
-                accepted: &mut accepted,
-            };
-            f(&mut self.chains[b], &mut view)
-        };
+        let out = f(&mut self.chains[b], &mut ctx.with(&mut params, &mut accepted));
         self.state.branches[b].params = params;
         out
     }
@@ -386,15 +376,7 @@ impl Method for Race {
         let b = self.active(ctx.iteration);
         let mut theta = self.params_of(b, ctx.params).to_vec();
         let mut accepted = 0;
-        let view = Ctx {
-            seed: ctx.seed,
-            iteration: ctx.iteration,
-            shift: ctx.shift,
-            env_steps: ctx.env_steps,
-            params: &mut theta,
-            accepted: &mut accepted,
-        };
-        let p = self.chains[b].propose(&view);
+        let p = self.chains[b].propose(&ctx.with(&mut theta, &mut accepted));
         self.shift(b, ctx.params, p, true)
     }
 
