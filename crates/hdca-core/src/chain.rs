@@ -26,6 +26,14 @@
 //! 6. **Reset** (`chain.reset-after` = k, with `chain.carry-worse`; off by default). After k
 //!    chains in a row that tested significantly worse than θ, the next starts from θ again.
 //!
+//! 8. **Generator** (`chain.generator`, "ars" by default). With "cmaes" a chain round is one
+//!    CMA-ES generation around the chain's mean θ + o_k (`[cmaes]`: λ candidates, each on
+//!    `cmaes.rollouts` seeds of its own), and o_{k+1} = o_k + σ·y_w, the generation's step of
+//!    the mean. σ, the paths and the covariance are the chain's: checkpointed in the state and
+//!    kept across iterations, rejections and acceptances (an accepted θ is the chain's mean).
+//!    On a task without local traps CMA-ES's learned metric moves much faster than isotropic
+//!    steps (HalfCheetah, docs/reproduction.md); the test still gates θ.
+//!
 //! 7. **The end's verified stop** (`chain.verify-end`, off by default). A rejected chain's end
 //!    whose confirmation rollouts pass the stop rule's screen is verified as θ would be, and
 //!    the run stops there if it passes. θ is the certified policy, the chain ARS's iterate; this
@@ -45,7 +53,8 @@
 use serde::{Deserialize, Serialize};
 
 use crate::ars::ArsConfig;
-use crate::config::{ChainConfig, HdcaConfig, ScreenConfig};
+use crate::cmaes::{Cmaes, CmaesState};
+use crate::config::{ChainConfig, Generator, HdcaConfig, ScreenConfig};
 use crate::confirm;
 use crate::dense::{DenseNoise, dense_noise};
 use crate::draws::{derive, kind};
@@ -72,6 +81,10 @@ pub struct ChainState {
     /// of the checkpoint at 0, so states without the setting keep their bytes).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub worse_streak: u64,
+    /// `chain.generator = "cmaes"`: the chain's CMA-ES state (σ, paths, covariance; its mean is
+    /// θ + offset). Left out of the checkpoint otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cmaes: Option<CmaesState>,
 }
 
 fn is_zero(n: &u64) -> bool {
@@ -90,12 +103,17 @@ pub(crate) struct ChainConfirm {
     /// The radius rule of the reports ([`ChainState::radius`]).
     search: Search,
     state: ChainState,
+    /// `chain.generator = "cmaes"`: the chain's CMA-ES (its state is taken into `state` at
+    /// each snapshot).
+    cma: Option<Box<Cmaes>>,
     /// The chain under way.
     chain: Option<Chain>,
 }
 
 impl ChainConfirm {
-    pub(crate) fn new(cfg: &HdcaConfig, state: ChainState) -> Self {
+    pub(crate) fn new(cfg: &HdcaConfig, mut state: ChainState) -> Self {
+        let cma = (cfg.chain.generator == Generator::Cmaes)
+            .then(|| Box::new(Cmaes::new(cfg, state.cmaes.take().unwrap_or_default())));
         Self {
             ars: cfg.ars.clone(),
             screen: cfg.screen.clone(),
@@ -104,6 +122,7 @@ impl ChainConfirm {
             rollouts: cfg.rollouts,
             search: Search::new(cfg),
             state,
+            cma,
             chain: None,
         }
     }
@@ -119,6 +138,9 @@ impl ChainConfirm {
     /// Round k's N pairs θ + o_k ± ν·δ, as block deltas over every coordinate (the wire carries
     /// a block or a dense seed, not both). Indices 1..=2N in pair order.
     fn pairs_round(&self, ctx: &Ctx, k: u64, offset: &[f64]) -> Proposal {
+        if let Some(cma) = &self.cma {
+            return generation_round(cma, ctx, k, offset);
+        }
         let (i, d) = (ctx.iteration, offset.len());
         let mut evals = Vec::with_capacity(2 * self.ars.directions + 1);
         for p in 0..self.ars.directions as u64 {
@@ -152,6 +174,15 @@ impl ChainConfirm {
     /// complete pair does not move the chain), then the next round.
     fn step_then_advance(&mut self, ctx: &Ctx, mut c: Chain, results: &[EvalResult]) -> Next {
         let shift = ctx.shift;
+        if let Some(cma) = self.cma.as_mut() {
+            let shaped: Vec<EvalResult> =
+                results.iter().map(|r| EvalResult { returns: shaped(r, shift), ..r.clone() }).collect();
+            let generation = [ctx.iteration, c.steps_done as u64];
+            if let (_, Some(step)) = cma.tell(c.offset.len(), ctx.seed, &generation, &shaped) {
+                c.offset.iter_mut().zip(&step).for_each(|(o, s)| *o += s);
+            }
+            return self.advance(ctx, c);
+        }
         let (mut rp, mut rm, mut noise) = (Vec::new(), Vec::new(), Vec::new());
         debug_assert_eq!(results.len(), 2 * self.ars.directions);
         for (p, res) in results.chunks(2).enumerate() {
@@ -169,6 +200,11 @@ impl ChainConfirm {
             let step = crate::ars::step(&ars, &rp, &rm, &noise);
             c.offset.iter_mut().zip(&step).for_each(|(o, s)| *o += s);
         }
+        self.advance(ctx, c)
+    }
+
+    /// A chain round has moved the chain: the next round, or the confirmation after the last.
+    fn advance(&mut self, ctx: &Ctx, mut c: Chain) -> Next {
         c.steps_done += 1;
         let i = c.report.iteration;
         if c.steps_done < self.cfg.steps {
@@ -260,6 +296,43 @@ impl ChainConfirm {
         "chain",
         "race.branches",
     ];
+
+    /// The same with `chain.generator = "cmaes"`: `[cmaes]` moves the chain, not `[ars]`.
+    pub(crate) const CMAES_READS: &'static [&'static str] = &[
+        "alpha",
+        "reevaluate_current",
+        "evaluation",
+        "normalize_until",
+        "reexpress",
+        "cmaes",
+        "screen.confirm_rollouts",
+        "chain",
+        "race.branches",
+    ];
+}
+
+/// Round k of a CMA-ES chain: the generation's λ candidates around the chain's mean θ + o_k,
+/// each on `cmaes.rollouts` seeds of its own (no chain round, confirmation or race uses them).
+/// Indices 1..=λ.
+fn generation_round(cma: &Cmaes, ctx: &Ctx, k: u64, offset: &[f64]) -> Proposal {
+    let (i, d) = (ctx.iteration, offset.len());
+    let rollouts = cma.rollouts_per_candidate() as u64;
+    let evals = cma
+        .candidates(d, ctx.seed, &[i, k])
+        .into_iter()
+        .enumerate()
+        .map(|(p, step)| {
+            let p = p as u64;
+            EvalRequest {
+                index: p as u32 + 1,
+                deltas: offset.iter().zip(&step).map(|(o, s)| o + s).collect(),
+                seeds: (0..rollouts).map(|m| derive(ctx.seed, &[kind::SCREEN, i, k, p, m])).collect(),
+                noise: None,
+                block: (0..d as u32).collect(),
+            }
+        })
+        .collect();
+    Proposal { iteration: i, block: Vec::new(), evals, confirmation: false }
 }
 
 impl Method for ChainConfirm {
@@ -316,7 +389,7 @@ impl Method for ChainConfirm {
     }
 
     fn state(&self) -> ChainState {
-        self.state.clone()
+        ChainState { cmaes: self.cma.as_ref().map(|c| c.state()), ..self.state.clone() }
     }
 }
 

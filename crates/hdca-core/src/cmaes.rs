@@ -118,6 +118,11 @@ impl Cmaes {
     /// The settings CMA-ES reads, beside those every method reads ([`HdcaConfig::reads`]).
     pub(crate) const READS: &'static [&'static str] = &["cmaes"];
 
+    /// Rollouts per candidate (`cmaes.rollouts`).
+    pub(crate) fn rollouts_per_candidate(&self) -> usize {
+        self.cfg.rollouts
+    }
+
     fn sigma(&self) -> f64 {
         self.state.sigma.unwrap_or(self.cfg.sigma)
     }
@@ -136,9 +141,11 @@ impl Cmaes {
         })
     }
 
-    /// y = B·D·z for candidate `k` of iteration `i` (σ not applied).
-    fn direction(&self, eig: &Eigen, seed: u64, i: u64, k: u64) -> DVector<f64> {
-        let mut rng = Stream::from_key(derive(seed, &[kind::PERTURB, i, k]));
+    /// y = B·D·z for candidate `k` of the generation keyed by `generation` (σ not applied): the
+    /// run's iteration i for the baseline, (i, round) for a chain's generation.
+    fn direction(&self, eig: &Eigen, seed: u64, generation: &[u64], k: u64) -> DVector<f64> {
+        let path: Vec<u64> = [kind::PERTURB].iter().chain(generation).chain([&k]).copied().collect();
+        let mut rng = Stream::from_key(derive(seed, &path));
         let dz = DVector::from_iterator(eig.d.len(), eig.d.iter().map(|d| d * rng.normal()));
         match &eig.b {
             Some(b) => b * dz,
@@ -152,16 +159,13 @@ impl Method for Cmaes {
 
     fn propose(&self, ctx: &Ctx) -> Proposal {
         let (d, i) = (ctx.dim(), ctx.iteration);
-        let lambda = self.cfg.population_for(d);
-        let eig = self.eigen(d);
-        let sigma = self.sigma();
         let block: Vec<u32> = (0..d as u32).collect();
         let mut evals = vec![current_request(ctx, self.rollouts)];
-        for k in 0..lambda as u64 {
-            let y = self.direction(eig, ctx.seed, i, k);
+        for (k, deltas) in self.candidates(d, ctx.seed, &[i]).into_iter().enumerate() {
+            let k = k as u64;
             evals.push(EvalRequest {
                 index: k as u32 + 1,
-                deltas: y.iter().map(|y| sigma * y).collect(),
+                deltas,
                 seeds: ctx.rollout_seeds(k + 1, 0..self.cfg.rollouts as u64),
                 noise: None,
                 block: vec![],
@@ -187,33 +191,55 @@ impl Method for Cmaes {
 }
 
 impl Cmaes {
+    /// The baseline's iteration: one generation around θ, keyed by the iteration.
     fn update(&mut self, ctx: &mut Ctx, proposal: &Proposal, results: &[EvalResult], report: &mut IterationReport) {
-        let d = ctx.dim();
+        let (order, step) = self.tell(ctx.dim(), ctx.seed, &[proposal.iteration], &results[1..]);
+        let best = order[0];
+        let fitness = fitness(&results[1 + best]);
+        report.best_candidate = Some(proposal.evals[1 + best].index);
+        report.best_mean = fitness;
+        report.best_margin = fitness - mean(&results[0].returns);
+        if let Some(step) = step {
+            ctx.accept_dense(&step);
+            report.accepted = true;
+        }
+    }
+
+    /// The λ candidates of the generation keyed by `generation`, as steps σ·B·D·z_k from the
+    /// mean (every coordinate).
+    pub(crate) fn candidates(&self, d: usize, seed: u64, generation: &[u64]) -> Vec<Vec<f64>> {
+        let eig = self.eigen(d);
+        let sigma = self.sigma();
+        (0..self.cfg.population_for(d) as u64)
+            .map(|k| self.direction(eig, seed, generation, k).iter().map(|y| sigma * y).collect())
+            .collect()
+    }
+
+    /// Tell a generation its candidates' results (`results[k]`: candidate k, on the training
+    /// objective) and adapt σ and C. Returns the ranking, best first, and the mean's step σ·y_w;
+    /// no step and no update when one of the best μ failed, rather than recombining failures.
+    pub(crate) fn tell(
+        &mut self,
+        d: usize,
+        seed: u64,
+        generation: &[u64],
+        results: &[EvalResult],
+    ) -> (Vec<usize>, Option<Vec<f64>>) {
         let p = Params::new(&self.cfg, d);
         let mu = p.weights.len();
         // Rank by mean shaped return, best first; a failed candidate ranks last. Ties go to the
         // lower index, so the order is a function of the returns alone.
-        let fitness = |k: usize| {
-            let r = &results[1 + k];
-            if r.failed { f64::NEG_INFINITY } else { mean(&r.returns) }
-        };
         let mut order: Vec<usize> = (0..p.lambda).collect();
-        order.sort_by(|&a, &b| fitness(b).total_cmp(&fitness(a)).then(a.cmp(&b)));
-        let best = order[0];
-        report.best_candidate = Some(proposal.evals[1 + best].index);
-        report.best_mean = fitness(best);
-        report.best_margin = fitness(best) - mean(&results[0].returns);
-        // Fewer than μ candidates came back: no update, rather than recombining failures.
-        if order[..mu].iter().any(|&k| results[1 + k].failed) {
-            return;
+        order.sort_by(|&a, &b| fitness(&results[b]).total_cmp(&fitness(&results[a])).then(a.cmp(&b)));
+        if order[..mu].iter().any(|&k| results[k].failed) {
+            return (order, None);
         }
         let eig = self.eigen(d);
         let sigma = self.sigma();
         let ys: Vec<DVector<f64>> =
-            order[..mu].iter().map(|&k| self.direction(eig, ctx.seed, proposal.iteration, k as u64)).collect();
+            order[..mu].iter().map(|&k| self.direction(eig, seed, generation, k as u64)).collect();
         let y_w: DVector<f64> = ys.iter().zip(&p.weights).fold(DVector::zeros(d), |acc, (y, w)| acc + y * *w);
-        ctx.accept_dense((&y_w * sigma).as_slice());
-        report.accepted = true;
+        let mean_step = (&y_w * sigma).as_slice().to_vec();
 
         // C^(-1/2)·y_w = B·D⁻¹·Bᵀ·y_w.
         let whitened = match &eig.b {
@@ -281,7 +307,13 @@ impl Cmaes {
                 }
             }
         }
+        (order, Some(mean_step))
     }
+}
+
+/// A candidate's fitness: its mean return on the training objective (a failed one ranks last).
+fn fitness(r: &EvalResult) -> f64 {
+    if r.failed { f64::NEG_INFINITY } else { mean(&r.returns) }
 }
 
 /// The upper triangle of a symmetric matrix, row by row.

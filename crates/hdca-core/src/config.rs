@@ -227,8 +227,15 @@ section! {
     #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
     #[serde(default)]
     pub struct ChainConfig {
-        /// ARS steps chained into the iteration's candidate.
+        /// Steps chained into the iteration's candidate (ARS steps, or CMA-ES generations with
+        /// `generator = "cmaes"`).
         pub steps: usize = 8,
+        /// What moves the chain: "ars" (ARS V2-t steps on mirrored pairs, `[ars]`) or "cmaes"
+        /// (CMA-ES generations around the chain's mean θ + o, `[cmaes]`: population, σ₀,
+        /// covariance and rollouts). A CMA-ES chain keeps its σ, paths and covariance across
+        /// iterations and through acceptances (the mean is the chain's end either way); θ still
+        /// moves only on the confirmation test.
+        pub generator: Generator = Generator::Ars,
         /// A chain the confirmation rejects is not thrown away. The next iteration's chain
         /// continues from where it ended (θ + o_K), unless the rejected candidate was
         /// significantly worse than θ (the mirror test at α), or failed; then it starts from θ
@@ -408,6 +415,17 @@ section! {
     }
 }
 
+/// What moves a chain-confirm chain ([`ChainConfig::generator`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Generator {
+    /// ARS V2-t steps on mirrored pairs.
+    #[default]
+    Ars,
+    /// CMA-ES generations.
+    Cmaes,
+}
+
 /// The covariance CMA-ES learns ([`CmaesConfig::covariance`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -559,7 +577,7 @@ impl HdcaConfig {
             return bad("gld.radii", "GLD needs at least one radius and max-radius > 0".into());
         }
         let cm = &self.cmaes;
-        if self.algorithm == Algorithm::Cmaes {
+        if self.algorithm == Algorithm::Cmaes || (self.chaining() && self.chain.generator == Generator::Cmaes) {
             if !(cm.sigma.is_finite() && cm.sigma > 0.0) {
                 return bad("cmaes.sigma", format!("must be a positive number, got {}", cm.sigma));
             }
@@ -603,7 +621,10 @@ impl HdcaConfig {
                     format!("must be in 1..={}, got {}", limits::MAX_CHAIN_STEPS, self.chain.steps),
                 );
             }
-            if a.directions == 0 || a.top == 0 || a.top > a.directions || !(a.noise > 0.0 && a.step_size > 0.0) {
+            let by_ars = self.chain.generator == Generator::Ars;
+            if by_ars
+                && (a.directions == 0 || a.top == 0 || a.top > a.directions || !(a.noise > 0.0 && a.step_size > 0.0))
+            {
                 return bad(
                     "ars",
                     format!(
@@ -619,6 +640,17 @@ impl HdcaConfig {
             let shrink = self.chain.shrink;
             if !(shrink > 0.0 && shrink <= 1.0) {
                 return bad("chain.shrink", format!("must be in (0, 1], got {shrink}"));
+            }
+            if !by_ars && shrink < 1.0 {
+                return bad("chain.shrink", "shortens ARS steps; a CMA-ES chain adapts its own σ: use 1".into());
+            }
+            if !by_ars && self.reexpress.is_some() {
+                return bad(
+                    "chain.generator",
+                    "a CMA-ES chain's covariance is not re-expressed when the statistics move: \
+                     it needs hdca.reexpress = false"
+                        .into(),
+                );
             }
             if self.chain.carry_worse && !self.chain.carry {
                 return bad("chain.carry-worse", "continues carried chains: it needs chain.carry = true".into());

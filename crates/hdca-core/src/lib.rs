@@ -71,8 +71,9 @@ pub use ars::ArsState;
 pub use chain::ChainState;
 pub use cmaes::CmaesState;
 pub use config::{
-    Algorithm, ArsConfig, ChainConfig, CmaesConfig, Correction, Covariance, EsConfig, Evaluation, FirstLayer, Geometry,
-    GldConfig, HdcaConfig, Objective, RaceConfig, RaceRestart, Screen, ScreenConfig, Termination, VerifyConfig,
+    Algorithm, ArsConfig, ChainConfig, CmaesConfig, Correction, Covariance, EsConfig, Evaluation, FirstLayer,
+    Generator, Geometry, GldConfig, HdcaConfig, Objective, RaceConfig, RaceRestart, Screen, ScreenConfig, Termination,
+    VerifyConfig,
 };
 pub use dense::{DenseNoise, dense_noise};
 pub use error::CoreError;

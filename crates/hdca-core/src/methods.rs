@@ -5,7 +5,7 @@
 use crate::ars::Ars;
 use crate::chain::ChainConfirm;
 use crate::cmaes::Cmaes;
-use crate::config::{Algorithm, HdcaConfig};
+use crate::config::{Algorithm, Generator, HdcaConfig};
 use crate::error::CoreError;
 use crate::es::Es;
 use crate::gld::Gld;
@@ -90,8 +90,14 @@ impl HdcaConfig {
             Algorithm::Cmaes => &[Cmaes::READS],
             Algorithm::Abca => &[Search::READS, Fixed::READS],
             Algorithm::Hdca if self.screening() => &[Search::READS, ScreenConfirm::READS],
-            Algorithm::Hdca if self.racing() => &[ChainConfirm::READS, Race::READS],
-            Algorithm::Hdca if self.chaining() => &[ChainConfirm::READS],
+            Algorithm::Hdca if self.chaining() => {
+                let chain = if self.chain.generator == Generator::Cmaes {
+                    ChainConfirm::CMAES_READS
+                } else {
+                    ChainConfirm::READS
+                };
+                if self.racing() { &[chain, Race::READS] } else { &[chain] }
+            }
             Algorithm::Hdca => &[Search::READS, Fixed::READS, Fixed::TEST_READS],
         };
         Self::COMMON_READS.iter().chain(own.iter().copied().flatten()).copied().collect()

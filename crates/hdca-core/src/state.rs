@@ -133,6 +133,7 @@ impl MethodState {
                 scale: chain_scale,
                 radius,
                 worse_streak: 0,
+                cmaes: None,
             }),
             "race" => MethodState::Race(RaceState::default()),
             "fixed" => MethodState::Fixed(FixedState { radius, last_step, carried_returns }),

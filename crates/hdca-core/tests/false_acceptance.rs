@@ -5,8 +5,8 @@
 
 use hdca_core::synthetic::NoisyQuadratic;
 use hdca_core::{
-    Algorithm, ArsConfig, ChainConfig, Correction, Evaluation, Geometry, Hdca, HdcaConfig, MethodState, Optimizer,
-    ScreenConfig, Termination,
+    Algorithm, ArsConfig, ChainConfig, CmaesConfig, Correction, Evaluation, Generator, Geometry, Hdca, HdcaConfig,
+    MethodState, Optimizer, ScreenConfig, Termination,
 };
 
 const TRIALS: u64 = 3000;
@@ -153,6 +153,30 @@ fn chain_confirm_has_power_away_from_the_optimum() {
     let improved = improvements(400, &|seed| chain_config(seed, 0.05));
     eprintln!("chain-confirm: true improvements accepted in {improved} of 400 iterations");
     assert!(improved >= 240, "chain-confirm accepted a true improvement in only {improved} of 400 iterations");
+}
+
+/// The chain-confirm mode with CMA-ES generations (λ = 9 for d = 6), σ₀ = `sigma`.
+fn cma_chain_config(seed: u64, sigma: f64) -> HdcaConfig {
+    let c = chain_config(seed, sigma);
+    HdcaConfig {
+        chain: ChainConfig { generator: Generator::Cmaes, ..c.chain },
+        cmaes: CmaesConfig { sigma, ..Default::default() },
+        ..c
+    }
+}
+
+#[test]
+fn a_cmaes_chain_keeps_false_acceptance_at_or_below_alpha_and_has_power() {
+    // The generator changes how the candidate is built, not the data that decide it.
+    let rate = rate_of(TRIALS, |seed| cma_chain_config(seed, 1e-3));
+    eprintln!("chain-confirm with CMA-ES generations: false-acceptance rate {rate:.4}");
+    assert!(rate <= bound(), "rate {rate} > {}", bound());
+    // Away from the optimum, σ₀ = 0.15: CMA-ES's mean moves by about σ·|y_w| per generation
+    // (ranked on one noisy rollout each), so with 0.05 the chain's 4 generations gain too little
+    // for 4 paired rollouts to show (135 of 400).
+    let improved = improvements(400, &|seed| cma_chain_config(seed, 0.15));
+    eprintln!("chain-confirm with CMA-ES generations: true improvements accepted in {improved} of 400 iterations");
+    assert!(improved >= 240, "accepted a true improvement in only {improved} of 400 iterations");
 }
 
 #[test]

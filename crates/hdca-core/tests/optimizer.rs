@@ -1,10 +1,10 @@
 //! Behaviour of the HDCA/ABCA core on a synthetic noisy objective.
 
 use hdca_core::{
-    Algorithm, ArsConfig, ChainConfig, ChainState, CoreError, EvalResult, Evaluation, Geometry, Hdca, HdcaConfig,
-    IterationReport, MethodState, Objective, Optimizer, OptimizerState, Proposal, RaceConfig, RaceRestart, RaceState,
-    RunningStats, Screen, ScreenConfig, ScreenState, StopReason, Termination, VerifyConfig, candidate_params,
-    draws::Stream,
+    Algorithm, ArsConfig, ChainConfig, ChainState, CmaesConfig, CoreError, EvalResult, Evaluation, FirstLayer,
+    Generator, Geometry, Hdca, HdcaConfig, IterationReport, MethodState, Objective, Optimizer, OptimizerState,
+    Proposal, RaceConfig, RaceRestart, RaceState, RunningStats, Screen, ScreenConfig, ScreenState, StopReason,
+    Termination, VerifyConfig, candidate_params, draws::Stream,
 };
 
 /// The chain-confirm state of a snapshot.
@@ -560,6 +560,59 @@ fn chain_confirm_resumes_mid_iteration_and_survives_faults() {
             "screen.confirm-rollouts",
         ),
     ] {
+        let err = Hdca::new(cfg, vec![0.0; 6], None).unwrap_err().to_string();
+        assert!(err.contains(key), "{err}");
+    }
+}
+
+/// chain-confirm whose chains are CMA-ES generations (λ = 4 + ⌊3 ln 6⌋ = 9), carried on.
+fn cma_chained(seed: u64) -> HdcaConfig {
+    let c = chained(seed);
+    HdcaConfig {
+        chain: ChainConfig { generator: Generator::Cmaes, carry: true, ..c.chain },
+        cmaes: CmaesConfig { sigma: 0.1, ..Default::default() },
+        ..c
+    }
+}
+
+#[test]
+fn a_cmaes_chain_is_deterministic_improves_resumes_and_keeps_its_state() {
+    let (pa, _) = same_bytes_and_better(cma_chained(3), 3.0);
+    // Rounds of λ candidates (the first with the current policy), each a full-block delta from
+    // the chain's mean on seeds of its own, then the confirmation on fresh seeds.
+    assert_eq!(pa[0].evals.len(), 1 + 9);
+    assert!(pa[1].evals.len() == 9 && pa[2].evals.len() == 9 && !pa[2].confirmation);
+    assert!(pa[1].evals.iter().all(|e| e.block.len() == 6 && e.seeds.len() == 1 && e.noise.is_none()));
+    let conf = &pa[3];
+    assert!(conf.confirmation && conf.evals.len() == 2);
+    let chain_seeds: std::collections::HashSet<u64> =
+        pa[..3].iter().flat_map(|p| p.evals.iter().flat_map(|e| e.seeds.clone())).collect();
+    assert_eq!(chain_seeds.len(), 4 + 3 * 9, "every candidate of every generation on a seed of its own");
+    assert!(conf.evals.iter().flat_map(|e| &e.seeds).all(|s| !chain_seeds.contains(s)), "fresh seeds");
+
+    // The chain's CMA-ES state is checkpointed: one generation per chain round, and a snapshot
+    // taken inside an iteration resumes to the same bytes.
+    let full = resumes_mid_iteration_to_the_same_bytes(cma_chained(4), 2);
+    let st = chain(&full.state());
+    let cma = st.cmaes.expect("the chain's CMA-ES state");
+    assert_eq!(cma.generation, 3 * full.state().iteration, "3 generations per iteration");
+    assert!(cma.sigma.is_some_and(|s| s != 0.1) && !cma.cov.is_empty());
+    // ARS-stepped chains leave it out.
+    assert!(chain(&resumes_mid_iteration_to_the_same_bytes(chained(4), 1).state()).cmaes.is_none());
+
+    // Faults in generations: a failed candidate ranks last, and the same faults give the same
+    // bytes.
+    let faults = |i: u64, round: u32, k: usize| (i * 5 + round as u64 * 3 + k as u64).is_multiple_of(6);
+    let (_, a) = run_rounds(&mut Hdca::new(cma_chained(5), vec![0.0; 6], None).unwrap(), &faults);
+    let (_, b) = run_rounds(&mut Hdca::new(cma_chained(5), vec![0.0; 6], None).unwrap(), &faults);
+    assert_eq!(a, b);
+    assert!(a.len() > 5, "the run should go on through the faults");
+
+    // What does not apply to a CMA-ES chain is refused by name.
+    let shrink = HdcaConfig { chain: ChainConfig { shrink: 0.5, ..cma_chained(1).chain }, ..cma_chained(1) };
+    let reexpress = HdcaConfig { reexpress: Some(FirstLayer { rows: 2, cols: 2 }), ..cma_chained(1) };
+    let sigma = HdcaConfig { cmaes: CmaesConfig { sigma: 0.0, ..Default::default() }, ..cma_chained(1) };
+    for (cfg, key) in [(shrink, "chain.shrink"), (reexpress, "chain.generator"), (sigma, "cmaes.sigma")] {
         let err = Hdca::new(cfg, vec![0.0; 6], None).unwrap_err().to_string();
         assert!(err.contains(key), "{err}");
     }

@@ -1055,7 +1055,7 @@ mod tests {
             assert_eq!(text.matches(&format!("| `{}` |", f.path)).count(), 1, "{}", f.path);
         }
         assert!(
-            text.contains("| `chain.steps` | integer | `8` | ARS steps chained into the iteration's candidate. |"),
+            text.contains("| `chain.generator` | string | `\"ars\"` | What moves the chain: \"ars\" (ARS V2-t steps"),
             "{text}"
         );
     }
