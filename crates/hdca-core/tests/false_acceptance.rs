@@ -237,11 +237,21 @@ fn chain_carry_keeps_false_acceptance_at_or_below_alpha_across_iterations() {
     // probability at most α. `chain.carry-worse` carries the chains that tested worse
     // as well, which are the most likely to be far from θ; `chain.reset-after` restarts such a
     // chain from θ after k worse verdicts in a row, so candidates also depend on the verdicts.
+    // A CMA-ES chain carries its σ and covariance too, learned from every earlier generation.
     let task = NoisyQuadratic { optimum: vec![0.5; 6], noise: 1.0, shared: 0.7 };
-    for (shrink, carry_worse, reset_after) in [(1.0, false, 0), (0.7, false, 0), (1.0, true, 0), (1.0, true, 2)] {
+    for (shrink, carry_worse, reset_after, generator) in [
+        (1.0, false, 0, Generator::Ars),
+        (0.7, false, 0, Generator::Ars),
+        (1.0, true, 0, Generator::Ars),
+        (1.0, true, 2, Generator::Ars),
+        (1.0, true, 0, Generator::Cmaes),
+    ] {
         let (mut decisions, mut false_accepts, mut carried, mut shrunk, mut streaks) = (0u64, 0u64, 0u64, 0u64, 0u64);
         for seed in 0..1000 {
-            let mut cfg = chain_config(seed, 1e-3);
+            let mut cfg = match generator {
+                Generator::Ars => chain_config(seed, 1e-3),
+                Generator::Cmaes => cma_chain_config(seed, 1e-3),
+            };
             cfg.chain.carry = true;
             cfg.chain.shrink = shrink;
             cfg.chain.carry_worse = carry_worse;
@@ -266,7 +276,8 @@ fn chain_carry_keeps_false_acceptance_at_or_below_alpha_across_iterations() {
         }
         let rate = false_accepts as f64 / decisions as f64;
         eprintln!(
-            "chain-carry, shrink {shrink}, carry-worse {carry_worse}, reset-after {reset_after}: false-acceptance rate \
+            "chain-carry, {generator:?} chains, shrink {shrink}, carry-worse {carry_worse}, reset-after {reset_after}: \
+             false-acceptance rate \
              {rate:.4} over {decisions} decisions ({carried} on carried chains, {shrunk} with a shortened step, {streaks} \
              after a worse verdict in a row)"
         );
