@@ -199,28 +199,29 @@ fn chain_rounds_with_merged_statistics_reach_every_worker() {
     // `chain.merge-stats` changes the normalisation between rounds of one iteration: the
     // farm must send the new policy (θ with the newer statistics) before a round's jobs, or its
     // workers would run the round with the statistics of the round before and differ from the
-    // in-process trainer.
+    // in-process trainer. A CMA-ES chain (`chain.generator = "cmaes"`) sends its generations'
+    // candidates as deltas of every coordinate from the chain's mean, under the same rule.
     let cfg_dir = tmp!("merge-cfg");
     std::fs::create_dir_all(&cfg_dir).unwrap();
-    let overlay = |merge: bool| {
-        let path = cfg_dir.join(format!("merge-{merge}.toml"));
+    let overlay = |merge: bool, generator: &str| {
+        let path = cfg_dir.join(format!("merge-{merge}-{generator}.toml"));
         std::fs::write(
             &path,
             format!(
                 "[hdca]\nevaluation = \"chain-confirm\"\n[screen]\nconfirm-rollouts = 2\n[chain]\nsteps = 3\ncarry = true\n\
-                 merge-stats = {merge}\n[ars]\ndirections = 4\ntop = 2\n"
+                 merge-stats = {merge}\ngenerator = \"{generator}\"\n[ars]\ndirections = 4\ntop = 2\n[cmaes]\npopulation = 6\n"
             ),
         )
         .unwrap();
         path
     };
-    let run = |cmd: &[&str], merge: bool, name: &str| -> Vec<u8> {
+    let run_with = |cmd: &[&str], merge: bool, generator: &str, name: &str| -> Vec<u8> {
         let dir = tmp!(name);
         let o = bin()
             .args(["--log-level", "warn"])
             .args(cmd)
             .args(["--env", "Hopper", "--max-iterations", "3", "--config"])
-            .arg(overlay(merge))
+            .arg(overlay(merge, generator))
             .arg("--run-dir")
             .arg(&dir)
             .output()
@@ -229,11 +230,16 @@ fn chain_rounds_with_merged_statistics_reach_every_worker() {
         assert_eq!(metrics(&dir).iter().map(|m| m["rounds"].as_u64().unwrap()).min(), Some(4), "{name}");
         std::fs::read(dir.join("policy.json")).unwrap()
     };
+    let run = |cmd: &[&str], merge: bool, name: &str| run_with(cmd, merge, "ars", name);
     let farm = run(&["start", "--workers", "2"], true, "merge-w2");
     let inproc = run(&["train"], true, "merge-inproc");
     assert!(farm == inproc, "the farm's policy differs from the in-process trainer's");
     let unmerged = run(&["train"], false, "merge-off");
     assert!(unmerged != inproc, "merging the statistics per round changed nothing");
+    let cma_farm = run_with(&["start", "--workers", "2"], true, "cmaes", "merge-cma-w2");
+    let cma_inproc = run_with(&["train"], true, "cmaes", "merge-cma-inproc");
+    assert!(cma_farm == cma_inproc, "a CMA-ES chain's policy differs between the farm and in process");
+    assert!(cma_inproc != inproc, "the generator changed nothing");
 }
 
 #[test]
