@@ -4,7 +4,7 @@
 use crate::dense::DenseNoise;
 use crate::draws::{derive, kind};
 use crate::method::{Ctx, FirstRound};
-use crate::proposal::{EvalRequest, EvalResult, Proposal, shaped};
+use crate::proposal::{EvalRequest, EvalResult, Proposal, shaped_results};
 use crate::report::IterationReport;
 
 /// The current policy's request of a dense-method iteration (M rollouts, for reporting and the
@@ -69,12 +69,12 @@ pub(crate) fn baseline_round(
 ) -> IterationReport {
     let FirstRound { proposal, results, mut report, .. } = first;
     let shift = ctx.shift;
-    let shaped_results: Vec<EvalResult>;
+    let shaped: Vec<EvalResult>;
     let used = if shift == 0.0 {
         &results
     } else {
-        shaped_results = results.iter().map(|r| EvalResult { returns: shaped(r, shift), ..r.clone() }).collect();
-        &shaped_results
+        shaped = shaped_results(&results, shift);
+        &shaped
     };
     update(ctx, &proposal, used, &mut report);
     if let Some(j) = report.best_candidate {

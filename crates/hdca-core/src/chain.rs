@@ -26,6 +26,11 @@
 //! 6. **Reset** (`chain.reset-after` = k, with `chain.carry-worse`; off by default). After k
 //!    chains in a row that tested significantly worse than θ, the next starts from θ again.
 //!
+//! 7. **The end's verified stop** (`chain.verify-end`, off by default). A rejected chain's end
+//!    whose confirmation rollouts pass the stop rule's screen is verified as θ would be, and
+//!    the run stops there if it passes. θ is the certified policy, the chain ARS's iterate; this
+//!    lets the verified stop see either, as it sees ARS's iterate.
+//!
 //! 8. **Generator** (`chain.generator`, "ars" by default). With "cmaes" a chain round is one
 //!    CMA-ES generation around the chain's mean θ + o_k (`[cmaes]`: λ candidates, each on
 //!    `cmaes.rollouts` seeds of its own), and o_{k+1} = o_k + σ·y_w, the generation's step of
@@ -33,11 +38,6 @@
 //!    kept across iterations, rejections and acceptances (an accepted θ is the chain's mean).
 //!    On a task without local traps CMA-ES's learned metric moves much faster than isotropic
 //!    steps (HalfCheetah, docs/reproduction.md); the test still gates θ.
-//!
-//! 7. **The end's verified stop** (`chain.verify-end`, off by default). A rejected chain's end
-//!    whose confirmation rollouts pass the stop rule's screen is verified as θ would be, and
-//!    the run stops there if it passes. θ is the certified policy, the chain ARS's iterate; this
-//!    lets the verified stop see either, as it sees ARS's iterate.
 //!
 //! With `reexpress` (and the policy's bias) the statistics rewrite θ's first layer so that its
 //! function is unchanged when they move; the carried chain's offset is rewritten the same way
@@ -60,7 +60,7 @@ use crate::dense::{DenseNoise, dense_noise};
 use crate::draws::{derive, kind};
 use crate::hdca::Search;
 use crate::method::{Ctx, FirstRound, Method, Next};
-use crate::proposal::{EvalRequest, EvalResult, Proposal, shaped};
+use crate::proposal::{EvalRequest, EvalResult, Proposal, shaped, shaped_results};
 use crate::report::IterationReport;
 
 /// What chain-confirm carries between iterations.
@@ -175,8 +175,7 @@ impl ChainConfirm {
     fn step_then_advance(&mut self, ctx: &Ctx, mut c: Chain, results: &[EvalResult]) -> Next {
         let shift = ctx.shift;
         if let Some(cma) = self.cma.as_mut() {
-            let shaped: Vec<EvalResult> =
-                results.iter().map(|r| EvalResult { returns: shaped(r, shift), ..r.clone() }).collect();
+            let shaped = shaped_results(results, shift);
             let generation = [ctx.iteration, c.steps_done as u64];
             if let (_, Some(step)) = cma.tell(c.offset.len(), ctx.seed, &generation, &shaped) {
                 c.offset.iter_mut().zip(&step).for_each(|(o, s)| *o += s);
@@ -282,33 +281,27 @@ impl ChainConfirm {
 
 impl ChainConfirm {
     /// The settings chain-confirm reads, beside those every method reads
-    /// ([`HdcaConfig::reads`]). Its one candidate comes from `[ars]` steps, so `[hdca]`'s
-    /// candidate settings, `[geometry]` (but for the reported radius) and the screening rounds
-    /// have no effect.
+    /// ([`HdcaConfig::reads`]) and its generator's section ([`ChainConfirm::generator_reads`]).
+    /// Its one candidate comes from the chain, so `[hdca]`'s candidate settings, `[geometry]`
+    /// (but for the reported radius) and the screening rounds have no effect.
     pub(crate) const READS: &'static [&'static str] = &[
         "alpha",
         "reevaluate_current",
         "evaluation",
         "normalize_until",
         "reexpress",
-        "ars",
         "screen.confirm_rollouts",
         "chain",
         "race.branches",
     ];
 
-    /// The same with `chain.generator = "cmaes"`: `[cmaes]` moves the chain, not `[ars]`.
-    pub(crate) const CMAES_READS: &'static [&'static str] = &[
-        "alpha",
-        "reevaluate_current",
-        "evaluation",
-        "normalize_until",
-        "reexpress",
-        "cmaes",
-        "screen.confirm_rollouts",
-        "chain",
-        "race.branches",
-    ];
+    /// The section that moves the chain: `[ars]`, or `[cmaes]` with `chain.generator = "cmaes"`.
+    pub(crate) fn generator_reads(cfg: &HdcaConfig) -> &'static [&'static str] {
+        match cfg.chain.generator {
+            Generator::Ars => &["ars"],
+            Generator::Cmaes => &["cmaes"],
+        }
+    }
 }
 
 /// Round k of a CMA-ES chain: the generation's λ candidates around the chain's mean θ + o_k,

@@ -5,7 +5,7 @@
 use crate::ars::Ars;
 use crate::chain::ChainConfirm;
 use crate::cmaes::Cmaes;
-use crate::config::{Algorithm, Generator, HdcaConfig};
+use crate::config::{Algorithm, HdcaConfig};
 use crate::error::CoreError;
 use crate::es::Es;
 use crate::gld::Gld;
@@ -91,12 +91,12 @@ impl HdcaConfig {
             Algorithm::Abca => &[Search::READS, Fixed::READS],
             Algorithm::Hdca if self.screening() => &[Search::READS, ScreenConfirm::READS],
             Algorithm::Hdca if self.chaining() => {
-                let chain = if self.chain.generator == Generator::Cmaes {
-                    ChainConfirm::CMAES_READS
+                let generator = ChainConfirm::generator_reads(self);
+                if self.racing() {
+                    &[ChainConfirm::READS, generator, Race::READS]
                 } else {
-                    ChainConfirm::READS
-                };
-                if self.racing() { &[chain, Race::READS] } else { &[chain] }
+                    &[ChainConfirm::READS, generator]
+                }
             }
             Algorithm::Hdca => &[Search::READS, Fixed::READS, Fixed::TEST_READS],
         };

@@ -101,6 +101,11 @@ impl EvalResult {
 }
 
 /// Returns as the training objective sees them: return − shift × steps.
+/// Results with their returns on the training objective ([`shaped`]), the rest unchanged.
+pub(crate) fn shaped_results(results: &[EvalResult], shift: f64) -> Vec<EvalResult> {
+    results.iter().map(|r| EvalResult { returns: shaped(r, shift), ..r.clone() }).collect()
+}
+
 pub(crate) fn shaped(r: &EvalResult, shift: f64) -> Vec<f64> {
     if shift == 0.0 {
         return r.returns.clone();
